@@ -1,0 +1,67 @@
+"""The `kcapture` command line: a thin frame that parses arguments and calls one stage.
+
+Each subcommand lives in `kcapture/commands/<name>.py` with `register(subparsers)` that adds its
+parser and sets `func=run`. Command modules import only the standard library and light kcapture
+modules at the top; numpy-heavy stages, OpenCV and Open3D are imported inside `run`, so
+`kcapture --help` stays instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from kcapture import __version__
+from kcapture.errors import KcaptureError
+
+# Subcommand modules, in the order `kcapture --help` lists them.
+COMMAND_MODULES = (
+    "kcapture.commands.validate",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="kcapture",
+        description="Motion capture from several Kinect v2 sensors: calibrate, collect, fuse.")
+    parser.add_argument("--version", action="version", version=f"kcapture {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logs")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI. Returns 0 on success, 1 on a failed run, 2 on a usage error."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse exits 2 on usage errors and 0 on --help/--version
+        return int(e.code or 0)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.INFO,
+                        format="%(message)s", stream=sys.stderr)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("kcapture: interrupted", file=sys.stderr)
+        return 130
+    except (KcaptureError, ValueError, OSError) as e:
+        if args.debug:
+            raise
+        print(f"kcapture {args.command}: error: {one_line(e)}", file=sys.stderr)
+        return 1
+
+
+def one_line(error: BaseException) -> str:
+    text = str(error).strip() or type(error).__name__
+    return text.splitlines()[0]
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""One module per `kcapture` subcommand (see kcapture/cli.py)."""

@@ -1,0 +1,68 @@
+"""`kcapture validate FILE...`: check files against their formats.md schema."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser("validate", help="check board, intrinsics, rig, fused or recording files",
+                       description="Check each file against its schema in formats.md; the kind is "
+                                   "taken from the name or given with --kind.")
+    p.add_argument("files", nargs="+", type=Path)
+    p.add_argument("--kind", choices=("board", "intrinsics", "rig", "fused", "recording",
+                                      "session"))
+    p.set_defaults(func=run)
+
+
+def guess_kind(path: Path) -> str:
+    name = path.name
+    if path.is_dir() or name == "session.yaml":
+        return "session"
+    if name.endswith(".kcrec"):
+        return "recording"
+    if name.endswith((".jsonl", ".json")):
+        return "fused"
+    if name.startswith("board"):
+        return "board"
+    if name.startswith("rig"):
+        return "rig"
+    return "intrinsics"
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.board import read_board
+    from kcapture.camera import read_intrinsics
+    from kcapture.fused import read_fused
+    from kcapture.protocol import ProtocolError, decode
+    from kcapture.recording import read_recording
+    from kcapture.rig import read_rig
+    from kcapture.session import read_session
+
+    for path in args.files:
+        kind = args.kind or guess_kind(path)
+        if kind == "board":
+            summary = f"{read_board(path).type} board"
+        elif kind == "intrinsics":
+            i = read_intrinsics(path)
+            summary = f"{i.image_size[0]}x{i.image_size[1]}, fx {i.fx:.2f}, {i.distortion_model}"
+        elif kind == "rig":
+            r = read_rig(path)
+            summary = f"{len(r.sensors)} sensors, world {r.world}"
+        elif kind == "fused":
+            summary = f"{sum(1 for _ in read_fused(path))} fused frames"
+        elif kind == "session":
+            s = read_session(path if path.is_dir() else path.parent)
+            summary = f"session with sensors {', '.join(s.sensor_names)}"
+        else:
+            counts = {"ok": 0}
+            for _, data in read_recording(path):
+                try:
+                    decode(data)
+                    counts["ok"] += 1
+                except ProtocolError as e:
+                    counts[e.reason] = counts.get(e.reason, 0) + 1
+            summary = ", ".join(f"{k} {v}" for k, v in counts.items()) + " datagrams"
+        print(f"{path}: ok ({kind}: {summary})")
+    return 0

@@ -1,0 +1,56 @@
+"""Joint-level fusion: the interface every fusion mode implements, and the registry of modes.
+
+The collector (live) and `kcapture fuse` (offline) hand a Fuser one tick at a time: the bodies
+each sensor reported for that tick, already mapped into the world frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from kcapture.fused import FusedFrame
+from kcapture.rig import Rig
+
+
+@dataclass(frozen=True, eq=False)
+class SensorView:
+    """One sensor's bodies at one fusion tick, in the world frame.
+
+    tracking_ids (B,) uint64; joints (B, 25, 3) world metres; states (B, 25) uint8;
+    t is the frame's world time (s); T_world_from_sensor (4, 4) locates the sensor for
+    weights that depend on distance or viewing angle.
+    """
+
+    sensor_id: int
+    name: str
+    t: float
+    tracking_ids: np.ndarray
+    joints: np.ndarray
+    states: np.ndarray
+    T_world_from_sensor: np.ndarray
+
+
+class Fuser(Protocol):
+    """A fusion mode. `step` is called once per tick in time order; it may keep state."""
+
+    def step(self, frame: int, t: float, views: list[SensorView]) -> FusedFrame: ...
+
+
+def _mean(rig: Rig) -> Fuser:
+    from kcapture.fusion.mean import MeanFuser
+
+    return MeanFuser(rig)
+
+
+FUSERS: dict[str, Callable[[Rig], Fuser]] = {"mean": _mean}
+
+
+def make_fuser(name: str, rig: Rig) -> Fuser:
+    """The fusion mode called `name` for `rig`; ValueError names the known modes."""
+    if name not in FUSERS:
+        raise ValueError(f"unknown fusion mode {name!r} (known: {', '.join(FUSERS)})")
+    return FUSERS[name](rig)

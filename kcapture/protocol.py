@@ -1,0 +1,139 @@
+"""Wire protocol version 1 (formats.md section 1): one UDP datagram carries one frame of one sensor.
+
+All fields little-endian. Header 24 bytes, then `body_count` bodies of 333 bytes:
+tracking_id u64, positions f32[25][3] (metres, sender's frame, JointType order), states u8[25].
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+from enum import IntEnum
+from typing import Final
+
+import numpy as np
+
+from kcapture.errors import KcaptureError
+from kcapture.skeleton import MAX_BODIES, N_JOINTS
+
+MAGIC: Final = b"KCAP"
+VERSION: Final = 1
+HEADER = struct.Struct("<4sBBHIQB3s")
+HEADER_SIZE: Final = HEADER.size  # 24
+BODY_DTYPE: Final = np.dtype([("tracking_id", "<u8"), ("positions", "<f4", (N_JOINTS, 3)),
+                              ("states", "u1", (N_JOINTS,))])
+BODY_SIZE: Final = BODY_DTYPE.itemsize  # 333
+MAX_DATAGRAM: Final = HEADER_SIZE + MAX_BODIES * BODY_SIZE  # 2022
+FUSED_SENSOR_ID: Final = 65535
+SEQ_MODULUS: Final = 2**32
+
+
+class Kind(IntEnum):
+    BODY_FRAME = 1
+    HEARTBEAT = 2
+
+
+class ProtocolError(KcaptureError, ValueError):
+    """A malformed datagram. `reason` is one of REASONS, the key it is counted under."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(f"{reason}: {message}")
+        self.reason = reason
+
+
+REASONS: Final = ("bad_magic", "bad_version", "bad_kind", "bad_length", "too_many_bodies",
+                  "bad_state", "non_finite", "heartbeat_with_bodies")
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One decoded datagram: a sensor's body frame or heartbeat.
+
+    tracking_ids (B,) uint64; positions (B, 25, 3) float64 metres; states (B, 25) uint8.
+    """
+
+    sensor_id: int
+    seq: int
+    timestamp_us: int
+    kind: Kind = Kind.BODY_FRAME
+    tracking_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint64))
+    positions: np.ndarray = field(default_factory=lambda: np.zeros((0, N_JOINTS, 3)))
+    states: np.ndarray = field(default_factory=lambda: np.zeros((0, N_JOINTS), np.uint8))
+
+    @property
+    def body_count(self) -> int:
+        return len(self.tracking_ids)
+
+    @property
+    def timestamp_s(self) -> float:
+        return self.timestamp_us * 1e-6
+
+    def __eq__(self, other) -> bool:
+        return (isinstance(other, Frame) and self.sensor_id == other.sensor_id
+                and self.seq == other.seq and self.timestamp_us == other.timestamp_us
+                and self.kind == other.kind
+                and np.array_equal(self.tracking_ids, other.tracking_ids)
+                and np.array_equal(self.positions, other.positions, equal_nan=True)
+                and np.array_equal(self.states, other.states))
+
+
+def encode(frame: Frame) -> bytes:
+    """Encode a Frame as one datagram. Raises ValueError for a frame the protocol cannot carry."""
+    n = frame.body_count
+    if frame.kind == Kind.HEARTBEAT and n:
+        raise ValueError("a heartbeat carries no bodies")
+    if n > MAX_BODIES:
+        raise ValueError(f"at most {MAX_BODIES} bodies per frame, got {n}")
+    if not 0 <= frame.sensor_id <= 0xFFFF:
+        raise ValueError(f"sensor_id must fit in u16, got {frame.sensor_id}")
+    positions = np.asarray(frame.positions, dtype=np.float64).reshape(n, N_JOINTS, 3)
+    states = np.asarray(frame.states).reshape(n, N_JOINTS)
+    if not np.all(np.isfinite(positions)):
+        raise ValueError("positions must be finite (send a NotTracked joint with its last value)")
+    if np.any(states > 2):
+        raise ValueError("states must be 0, 1 or 2")
+    bodies = np.empty(n, BODY_DTYPE)
+    bodies["tracking_id"] = frame.tracking_ids
+    bodies["positions"] = positions
+    bodies["states"] = states
+    header = HEADER.pack(MAGIC, VERSION, int(frame.kind), frame.sensor_id,
+                         frame.seq % SEQ_MODULUS, frame.timestamp_us, n, b"\0\0\0")
+    return header + bodies.tobytes()
+
+
+def decode(data: bytes) -> Frame:
+    """Decode one datagram, or raise ProtocolError naming the malformed case."""
+    if len(data) < HEADER_SIZE:
+        raise ProtocolError("bad_length", f"{len(data)} bytes is shorter than the 24-byte header")
+    magic, version, kind, sensor_id, seq, ts, n, _ = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise ProtocolError("bad_magic", f"magic {magic!r}, expected b'KCAP'")
+    if version != VERSION:
+        raise ProtocolError("bad_version", f"version {version}, expected {VERSION}")
+    if kind not in (Kind.BODY_FRAME, Kind.HEARTBEAT):
+        raise ProtocolError("bad_kind", f"kind {kind}, expected 1 (body frame) or 2 (heartbeat)")
+    if n > MAX_BODIES:
+        raise ProtocolError("too_many_bodies", f"body_count {n}, at most {MAX_BODIES}")
+    if kind == Kind.HEARTBEAT and n:
+        raise ProtocolError("heartbeat_with_bodies", f"heartbeat with body_count {n}")
+    expected = HEADER_SIZE + n * BODY_SIZE
+    if len(data) != expected:
+        raise ProtocolError("bad_length", f"{len(data)} bytes, body_count {n} needs {expected}")
+    bodies = np.frombuffer(data, BODY_DTYPE, count=n, offset=HEADER_SIZE)
+    states = bodies["states"].copy()
+    if np.any(states > 2):
+        raise ProtocolError("bad_state", f"tracking state {int(states.max())}, at most 2")
+    positions = bodies["positions"].astype(np.float64)
+    if not np.all(np.isfinite(positions)):
+        raise ProtocolError("non_finite", "non-finite joint coordinate")
+    return Frame(sensor_id, seq, ts, Kind(kind), bodies["tracking_id"].copy(), positions, states)
+
+
+def heartbeat(sensor_id: int, seq: int, timestamp_us: int) -> Frame:
+    return Frame(sensor_id, seq, timestamp_us, Kind.HEARTBEAT)
+
+
+def seq_delta(newer: int, older: int) -> int:
+    """Signed distance newer - older of two u32 sequence numbers, across the wrap."""
+    d = (newer - older) % SEQ_MODULUS
+    return d - SEQ_MODULUS if d >= SEQ_MODULUS // 2 else d

@@ -1,0 +1,175 @@
+"""The rig's calibration state, `rig.yaml` (formats.md section 4)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+
+from kcapture.errors import FormatError
+from kcapture.fileio import Keys, load_yaml_mapping, write_yaml
+from kcapture.skeleton import N_JOINTS
+from kcapture.transforms import check_transform
+
+FUSED_SENSOR_ID: Final = 65535  # reserved in the UDP header for fused output
+SOURCES: Final = ("marker", "icp", "truth", "coarse")
+_SENSOR_KEYS = {"sensor_id", "intrinsics", "T_world_from_sensor", "time_offset", "source", "icp",
+                "address", "reprojection_px"}
+_ICP_KEYS = {"fitness", "inlier_rmse", "correction_deg", "correction_mm"}
+
+
+@dataclass(frozen=True)
+class SensorCalib:
+    """One sensor of the rig. `T_world_from_sensor` (4, 4) maps its Kinect camera space to world."""
+
+    name: str
+    sensor_id: int
+    T_world_from_sensor: np.ndarray
+    intrinsics: str | None = None  # path relative to rig.yaml
+    time_offset: float = 0.0  # seconds; world time = sensor time + time_offset
+    source: str = "marker"
+    icp: dict | None = None
+    address: tuple[str, ...] = ()  # allowed source IP addresses; empty = any
+    reprojection_px: float | None = None
+
+    def to_dict(self) -> dict:
+        d: dict = {"sensor_id": int(self.sensor_id)}
+        if self.intrinsics is not None:
+            d["intrinsics"] = self.intrinsics
+        d["T_world_from_sensor"] = [[float(v) for v in row] for row in self.T_world_from_sensor]
+        d["time_offset"] = float(self.time_offset)
+        d["source"] = self.source
+        if self.icp is not None:
+            d["icp"] = {k: float(v) for k, v in self.icp.items()}
+        if self.reprojection_px is not None:
+            d["reprojection_px"] = float(self.reprojection_px)
+        if self.address:
+            d["address"] = list(self.address)
+        return d
+
+
+@dataclass(frozen=True)
+class Rig:
+    """Sensors by name, the world frame, and the fusion parameters learnt on a calibration motion."""
+
+    world: str
+    sensors: dict[str, SensorCalib]
+    dmax: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (25,) metres per frame
+
+    def __post_init__(self):
+        _check_rig(self.world, self.sensors, "rig:")
+
+    @property
+    def by_id(self) -> dict[int, SensorCalib]:
+        return {s.sensor_id: s for s in self.sensors.values()}
+
+    @property
+    def names(self) -> list[str]:
+        return list(self.sensors)
+
+    def replace_sensor(self, name: str, **changes) -> Rig:
+        sensors = dict(self.sensors)
+        sensors[name] = replace(sensors[name], **changes)
+        return replace(self, sensors=sensors)
+
+    def with_dmax(self, dmax: dict[str, np.ndarray]) -> Rig:
+        return replace(self, dmax={k: np.asarray(v, dtype=np.float64) for k, v in dmax.items()})
+
+    def to_dict(self) -> dict:
+        d: dict = {"world": self.world,
+                   "sensors": {name: s.to_dict() for name, s in self.sensors.items()}}
+        if self.dmax:
+            d["fusion"] = {"dmax": {k: [round(float(v), 6) for v in arr]
+                                    for k, arr in self.dmax.items()}}
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "rig.yaml:") -> Rig:
+        k = Keys(data, where, allowed={"world", "sensors", "fusion"})
+        world = k.string("world")
+        sensors_k = k.sub("sensors")
+        sensors = {str(name): _sensor_from(str(name), sensors_k.sub(str(name), _SENSOR_KEYS))
+                   for name in sensors_k.data}
+        _check_rig(world, sensors, where)
+        dmax = {}
+        if k.has("fusion"):
+            f = k.sub("fusion", allowed={"dmax"})
+            if f.has("dmax"):
+                dk = f.sub("dmax", allowed=set(sensors))
+                for name in dk.data:
+                    arr = dk.require(name)
+                    if (not isinstance(arr, list) or len(arr) != N_JOINTS
+                            or not all(isinstance(v, (int, float)) for v in arr)):
+                        raise dk.error(name, f"expected {N_JOINTS} numbers")
+                    dmax[str(name)] = np.array(arr, dtype=np.float64)
+        return cls(world, sensors, dmax)
+
+
+def _check_rig(world: str, sensors: dict[str, SensorCalib], where: str) -> None:
+    """The checks across sensors: at least one, unique sensor_ids, a world that names one."""
+    if not sensors:
+        raise FormatError(f"{where} sensors: no sensors")
+    seen: dict[int, str] = {}
+    for name, s in sensors.items():
+        if s.sensor_id in seen:
+            raise FormatError(f"{where} sensors.{name}.sensor_id: {s.sensor_id} is also the id of "
+                              f"sensor {seen[s.sensor_id]} (duplicate sensor_id)")
+        seen[s.sensor_id] = name
+    if world != "board" and world not in sensors:
+        raise FormatError(f"{where} world: {world!r} names no sensor "
+                          f"(sensors are {', '.join(sensors)}; or use 'board')")
+
+
+def _sensor_from(name: str, s: Keys) -> SensorCalib:
+    sensor_id = s.integer("sensor_id", minimum=0)
+    if sensor_id >= FUSED_SENSOR_ID:
+        raise s.error("sensor_id", f"must be below {FUSED_SENSOR_ID} (reserved for fused output)")
+    T = s.require("T_world_from_sensor")
+    key = s.path("T_world_from_sensor")
+    if not isinstance(T, list) or not all(isinstance(r, list) for r in T):
+        raise FormatError(f"{key}: expected a 4x4 matrix, got {T!r}")
+    rows, cols = len(T), {len(r) for r in T}
+    if rows != 4 or cols != {4}:
+        raise FormatError(f"{key}: expected a 4x4 matrix, got {rows}x{'/'.join(map(str, sorted(cols)))}")
+    try:
+        arr = np.array(T, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise FormatError(f"{key}: expected numbers") from e
+    try:
+        check_transform(arr, key, tol=1e-4)
+    except ValueError as e:
+        raise FormatError(str(e)) from e
+    # Re-orthonormalise what YAML rounding left, so downstream math sees an exact rotation.
+    U, _, Vt = np.linalg.svd(arr[:3, :3])
+    arr[:3, :3] = U @ Vt
+    icp = None
+    if s.has("icp"):
+        ik = s.sub("icp", allowed=_ICP_KEYS)
+        icp = {key_: ik.number(key_) for key_ in _ICP_KEYS if ik.has(key_)}
+    address = s.get("address") or []
+    if isinstance(address, str):
+        address = [address]
+    if not isinstance(address, list) or not all(isinstance(a, str) for a in address):
+        raise s.error("address", f"expected an IP address or a list of them, got {address!r}")
+    intr = s.get("intrinsics")
+    if intr is not None and not isinstance(intr, str):
+        raise s.error("intrinsics", f"expected a file name, got {intr!r}")
+    return SensorCalib(
+        name=name, sensor_id=sensor_id, T_world_from_sensor=arr, intrinsics=intr,
+        time_offset=s.number("time_offset", default=0.0),
+        source=s.string("source", default="marker", choices=SOURCES), icp=icp,
+        address=tuple(address),
+        reprojection_px=s.number("reprojection_px") if s.has("reprojection_px") else None)
+
+
+def read_rig(path: str | os.PathLike) -> Rig:
+    """Read `rig.yaml`; errors name the file and the key, e.g.
+    `rig.yaml: sensors.k1.T_world_from_sensor: expected a 4x4 matrix, got 3x4`."""
+    return Rig.from_dict(load_yaml_mapping(path), f"{Path(path).name}:")
+
+
+def write_rig(path: str | os.PathLike, rig: Rig) -> None:
+    write_yaml(path, rig.to_dict())

@@ -1,0 +1,111 @@
+"""A session folder (formats.md section 6): `session.yaml` and the paths inside it.
+
+session.yaml:
+    main: k0                    # the main sensor
+    board: board.yaml           # relative to the session folder
+    fps: 30
+    sensors:
+      - {id: k0, sensor_id: 0}
+      - {id: k1, sensor_id: 1, coarse_T_world_from_sensor: [[...4x4...]]}   # optional
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from kcapture.errors import FormatError
+from kcapture.fileio import Keys, load_yaml_mapping, write_yaml
+from kcapture.recording import RECORDING_SUFFIX
+
+
+@dataclass(frozen=True)
+class SessionSensor:
+    id: str
+    sensor_id: int
+    coarse_T_world_from_sensor: np.ndarray | None = None  # a rough pose for a sensor without board
+
+
+@dataclass(frozen=True)
+class Session:
+    root: Path
+    main: str
+    board_file: str
+    sensors: tuple[SessionSensor, ...]
+    fps: float = 30.0
+
+    @property
+    def sensor_names(self) -> list[str]:
+        return [s.id for s in self.sensors]
+
+    def sensor(self, name: str) -> SessionSensor:
+        for s in self.sensors:
+            if s.id == name:
+                return s
+        raise FormatError(f"{self.root / 'session.yaml'}: no sensor {name!r} "
+                          f"(sensors are {', '.join(self.sensor_names)})")
+
+    @property
+    def board_path(self) -> Path:
+        return self.root / self.board_file
+
+    def intrinsics_dir(self, name: str) -> Path:
+        return self.root / name / "intrinsics"
+
+    def extrinsics_dir(self, name: str) -> Path:
+        return self.root / name / "extrinsics"
+
+    def recording(self, name: str, take: str = "take") -> Path:
+        """`<sensor>/<take>.kcrec` (take is "take" or "calib_motion" or another take name)."""
+        return self.root / name / f"{take}{RECORDING_SUFFIX}"
+
+    @property
+    def truth_dir(self) -> Path:
+        return self.root / "truth"
+
+    def to_dict(self) -> dict:
+        sensors = []
+        for s in self.sensors:
+            d: dict = {"id": s.id, "sensor_id": s.sensor_id}
+            if s.coarse_T_world_from_sensor is not None:
+                d["coarse_T_world_from_sensor"] = np.asarray(s.coarse_T_world_from_sensor).tolist()
+            sensors.append(d)
+        return {"main": self.main, "board": self.board_file, "fps": float(self.fps),
+                "sensors": sensors}
+
+
+def read_session(root: str | os.PathLike) -> Session:
+    """Read `<root>/session.yaml`; errors name the file and key."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FormatError(f"{root}: session folder not found")
+    path = root / "session.yaml"
+    k = Keys(load_yaml_mapping(path), f"{path}:", allowed={"main", "board", "fps", "sensors"})
+    raw = k.require("sensors")
+    if not isinstance(raw, list) or not raw:
+        raise k.error("sensors", "expected a non-empty list")
+    sensors = []
+    for i, item in enumerate(raw):
+        s = Keys(item, f"{path}: sensors[{i}]", allowed={"id", "sensor_id",
+                                                          "coarse_T_world_from_sensor"})
+        coarse = None
+        if s.has("coarse_T_world_from_sensor"):
+            coarse = np.array(s.get("coarse_T_world_from_sensor"), dtype=np.float64)
+            if coarse.shape != (4, 4):
+                raise s.error("coarse_T_world_from_sensor", f"expected 4x4, got {coarse.shape}")
+        sensors.append(SessionSensor(s.string("id"), s.integer("sensor_id", minimum=0), coarse))
+    names = [s.id for s in sensors]
+    if len(set(names)) != len(names):
+        raise k.error("sensors", "duplicate sensor id")
+    main = k.string("main", default=names[0])
+    if main not in names:
+        raise k.error("main", f"{main!r} names no sensor")
+    return Session(root, main, k.string("board", default="board.yaml"), tuple(sensors),
+                   k.number("fps", default=30.0, positive=True))
+
+
+def write_session(session: Session) -> None:
+    write_yaml(session.root / "session.yaml", session.to_dict())
