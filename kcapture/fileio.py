@@ -70,14 +70,15 @@ class Keys:
     """
 
     def __init__(self, data: Any, where: str, allowed: set[str] | None = None):
+        label = where.rstrip(":")
         if not isinstance(data, dict):
-            raise FormatError(f"{where}: expected a mapping, got {type(data).__name__}")
+            raise FormatError(f"{label}: expected a mapping, got {type(data).__name__}")
         self.data = data
         self.where = where
         if allowed is not None:
             unknown = sorted(set(map(str, data)) - allowed)
             if unknown:
-                raise FormatError(f"{where}: unknown key(s) {', '.join(unknown)}")
+                raise FormatError(f"{label}: unknown key(s) {', '.join(unknown)}")
 
     def path(self, key: str) -> str:
         return f"{self.where}.{key}" if not self.where.endswith(":") else f"{self.where} {key}"

@@ -1,0 +1,177 @@
+"""Round trips and named errors for the formats.md files."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import yaml
+
+from kcapture.board import Board, read_board, write_board
+from kcapture.camera import Intrinsics, read_intrinsics, write_intrinsics
+from kcapture.errors import FormatError
+from kcapture.fused import FusedBody, FusedFrame, read_fused, to_arrays, write_fused
+from kcapture.recording import RecordingWriter, read_recording, write_recording
+from kcapture.rig import Rig, SensorCalib, read_rig, write_rig
+from kcapture.session import Session, SessionSensor, read_session, write_session
+from kcapture.transforms import look_at
+
+
+def test_board_round_trip_and_errors(tmp_path):
+    b = Board("charuco", 7, 5, 0.04, 0.03, "DICT_5X5_100")
+    write_board(tmp_path / "board.yaml", b)
+    assert read_board(tmp_path / "board.yaml") == b
+    chess = Board("chessboard", 10, 7, 0.025, 0.0, "")
+    write_board(tmp_path / "chess.yaml", chess)
+    assert read_board(tmp_path / "chess.yaml") == chess and chess.inner_corners == (9, 6)
+    (tmp_path / "bad.yaml").write_text("type: charuco\nsquares_x: 7\nsquares_y: 5\nsquare_len: 0.04\n")
+    with pytest.raises(FormatError, match=r"bad.yaml: unknown key\(s\) square_len"):
+        read_board(tmp_path / "bad.yaml")
+    (tmp_path / "bad2.yaml").write_text(yaml.safe_dump({**b.to_dict(), "dictionary": "DICT_9X9_1"}))
+    with pytest.raises(FormatError, match="bad2.yaml: dictionary: unknown OpenCV ArUco dictionary"):
+        read_board(tmp_path / "bad2.yaml")
+    (tmp_path / "bad3.yaml").write_text(yaml.safe_dump({**b.to_dict(), "marker_length": 0.05}))
+    with pytest.raises(FormatError, match="marker_length: must be smaller"):
+        read_board(tmp_path / "bad3.yaml")
+
+
+def test_board_corner_points_match_opencv():
+    b = Board()
+    cv_corners = np.asarray(b.cv_board().getChessboardCorners())
+    assert np.allclose(b.corner_points(), cv_corners)
+
+
+@pytest.mark.parametrize("dist", [(0.09, -0.27, 0.001, -0.002, 0.095),
+                                  (0.1, -0.2, 0.0, 0.0, 0.05, 0.01, -0.02, 0.03)])
+def test_intrinsics_round_trip_both_models(tmp_path, dist):
+    i = Intrinsics((512, 424), 365.1, 365.3, 255.2, 206.0, dist, "k0_ir", rms_px=0.14,
+                   views_used=24, views_rejected=("ir_0007.png",), board={"squares_x": 7})
+    write_intrinsics(tmp_path / "k0.yaml", i)
+    data = yaml.safe_load((tmp_path / "k0.yaml").read_text())
+    assert data["distortion_model"] == ("plumb_bob" if len(dist) == 5 else "rational_polynomial")
+    assert data["projection_matrix"]["data"][:3] == [365.1, 0.0, 255.2]
+    back = read_intrinsics(tmp_path / "k0.yaml")
+    assert back == i
+
+
+def test_intrinsics_errors_name_key(tmp_path):
+    d = Intrinsics.kinect_default().to_dict()
+    d["distortion_coefficients"] = {"rows": 1, "cols": 4, "data": [0, 0, 0, 0]}
+    (tmp_path / "k1.yaml").write_text(yaml.safe_dump(d))
+    with pytest.raises(FormatError, match="k1.yaml: distortion_coefficients: plumb_bob needs 5"):
+        read_intrinsics(tmp_path / "k1.yaml")
+    with pytest.raises(FormatError, match="missing.yaml: file not found"):
+        read_intrinsics(tmp_path / "missing.yaml")
+
+
+def _rig() -> Rig:
+    T1 = look_at(np.array([0.0, 0.2, 5.0]), np.array([0.0, 0.0, 2.5]))
+    return Rig("k0", {
+        "k0": SensorCalib("k0", 0, np.eye(4), "k0.yaml"),
+        "k1": SensorCalib("k1", 1, T1, "k1.yaml", time_offset=-0.021, source="icp",
+                          icp={"fitness": 0.83, "inlier_rmse": 0.004, "correction_deg": 0.6,
+                               "correction_mm": 9.1}, address=("192.0.2.7",)),
+    }, dmax={"k0": np.full(25, 0.03), "k1": np.linspace(0.01, 0.2, 25)})
+
+
+def test_rig_round_trip(tmp_path):
+    rig = _rig()
+    write_rig(tmp_path / "rig.yaml", rig)
+    back = read_rig(tmp_path / "rig.yaml")
+    assert back.world == "k0" and list(back.sensors) == ["k0", "k1"]
+    assert np.allclose(back.sensors["k1"].T_world_from_sensor, rig.sensors["k1"].T_world_from_sensor)
+    assert back.sensors["k1"].icp == rig.sensors["k1"].icp
+    assert back.sensors["k1"].address == ("192.0.2.7",) and back.sensors["k1"].time_offset == -0.021
+    assert np.allclose(back.dmax["k1"], rig.dmax["k1"], atol=1e-6) and back.by_id[1].name == "k1"
+
+
+def _bad_rig(tmp_path, mutate) -> str:
+    d = _rig().to_dict()
+    mutate(d)
+    (tmp_path / "rig.yaml").write_text(yaml.safe_dump(d))
+    with pytest.raises(FormatError) as e:
+        read_rig(tmp_path / "rig.yaml")
+    return str(e.value)
+
+
+def test_rig_validation_messages(tmp_path):
+    msg = _bad_rig(tmp_path, lambda d: d["sensors"]["k1"].update(
+        T_world_from_sensor=d["sensors"]["k1"]["T_world_from_sensor"][:3]))
+    assert msg == "rig.yaml: sensors.k1.T_world_from_sensor: expected a 4x4 matrix, got 3x4"
+
+    def skew(d):
+        d["sensors"]["k1"]["T_world_from_sensor"][0][0] = 2.0
+    assert "sensors.k1.T_world_from_sensor: rotation part is not orthonormal" in _bad_rig(tmp_path, skew)
+
+    def bottom(d):
+        d["sensors"]["k1"]["T_world_from_sensor"][3] = [0, 0, 1, 1]
+    assert "sensors.k1.T_world_from_sensor: bottom row must be 0 0 0 1" in _bad_rig(tmp_path, bottom)
+    assert "duplicate sensor_id" in _bad_rig(tmp_path, lambda d: d["sensors"]["k1"].update(sensor_id=0))
+    assert "rig.yaml: world: 'k9' names no sensor" in _bad_rig(tmp_path, lambda d: d.update(world="k9"))
+    assert "sensors.k0: unknown key(s) colour" in _bad_rig(tmp_path, lambda d: d["sensors"]["k0"].update(
+        colour="red"))
+    assert "fusion.dmax.k0: expected 25 numbers" in _bad_rig(
+        tmp_path, lambda d: d["fusion"]["dmax"].update(k0=[0.1] * 24))
+
+
+def test_failed_write_leaves_old_file(tmp_path):
+    write_rig(tmp_path / "rig.yaml", _rig())
+    before = (tmp_path / "rig.yaml").read_bytes()
+    bad = _rig().replace_sensor("k1", T_world_from_sensor=object())
+    with pytest.raises(TypeError):
+        write_rig(tmp_path / "rig.yaml", bad)
+    assert (tmp_path / "rig.yaml").read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["rig.yaml"]  # no temporary left behind
+
+
+def test_fused_jsonl_round_trip_no_nan(tmp_path):
+    rng = np.random.default_rng(0)
+    joints = rng.normal(size=(25, 3))
+    joints[7] = np.nan
+    state = np.full(25, 2, np.uint8)
+    state[7] = 0
+    state[3] = 1
+    conf = np.linspace(0, 1, 25)
+    frames = [FusedFrame(i, 41.133 + i / 30, [FusedBody(1, joints, state, conf, (1, 0))]) for i in range(3)]
+    write_fused(tmp_path / "f.jsonl", frames)
+    lines = (tmp_path / "f.jsonl").read_text().splitlines()
+    assert len(lines) == 3 and "NaN" not in lines[0]
+    d = json.loads(lines[0])
+    assert d["bodies"][0]["joints"][7] is None and d["bodies"][0]["confidence"][7] == 0
+    assert d["bodies"][0]["sources"] == [0, 1] and d["bodies"][0]["state"][3] == 1
+    back = list(read_fused(tmp_path / "f.jsonl"))
+    assert back[2].frame == 2 and math.isclose(back[2].t, frames[2].t, abs_tol=1e-6)
+    assert np.allclose(back[0].bodies[0].joints, joints, atol=1e-5, equal_nan=True)
+    t, j, s = to_arrays(back)
+    assert j.shape == (3, 25, 3) and s[0, 7] == 0
+    (tmp_path / "g.jsonl").write_text('{"frame": 1}\n')
+    with pytest.raises(FormatError, match="g.jsonl:1: expected an object"):
+        list(read_fused(tmp_path / "g.jsonl"))
+
+
+def test_recording_round_trip_and_truncation(tmp_path):
+    records = [(1000 * i, bytes([i]) * (i * 7)) for i in range(20)]
+    write_recording(tmp_path / "r.kcrec", records)
+    assert list(read_recording(tmp_path / "r.kcrec")) == records
+    with RecordingWriter(tmp_path / "w.kcrec") as w:
+        for a, d in records:
+            w.write(a, d)
+    assert (tmp_path / "w.kcrec").read_bytes() == (tmp_path / "r.kcrec").read_bytes()
+    (tmp_path / "t.kcrec").write_bytes((tmp_path / "r.kcrec").read_bytes()[:-3])
+    with pytest.raises(FormatError, match="t.kcrec: record 19 is truncated"):
+        list(read_recording(tmp_path / "t.kcrec"))
+    (tmp_path / "x.kcrec").write_bytes(b"hello")
+    with pytest.raises(FormatError, match="not a kcapture recording"):
+        list(read_recording(tmp_path / "x.kcrec"))
+
+
+def test_session_round_trip(tmp_path):
+    s = Session(tmp_path, "k0", "board.yaml",
+                (SessionSensor("k0", 0), SessionSensor("k1", 1, np.eye(4))), 30.0)
+    write_session(s)
+    back = read_session(tmp_path)
+    assert back.sensor_names == ["k0", "k1"] and back.main == "k0"
+    assert np.array_equal(back.sensor("k1").coarse_T_world_from_sensor, np.eye(4))
+    assert back.recording("k1").name == "take.kcrec"
+    with pytest.raises(FormatError, match="no sensor 'k5'"):
+        back.sensor("k5")
