@@ -6,7 +6,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from kcapture.protocol import (
-    BODY_SIZE, HEADER_SIZE, MAX_DATAGRAM, Frame, Kind, ProtocolError, decode, encode, heartbeat,
+    BODY_SIZE,
+    HEADER_SIZE,
+    MAX_DATAGRAM,
+    Frame,
+    Kind,
+    ProtocolError,
+    decode,
+    encode,
+    heartbeat,
     seq_delta,
 )
 

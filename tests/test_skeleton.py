@@ -2,8 +2,17 @@ import numpy as np
 import pytest
 
 from kcapture.skeleton import (
-    BONES, JOINT_NAMES, MIDLINE, MIRROR_INDEX, MIRROR_PAIRS, N_JOINTS, PARENT, Joint, bone_lengths,
-    facing_direction, swap_left_right,
+    BONES,
+    JOINT_NAMES,
+    MIDLINE,
+    MIRROR_INDEX,
+    MIRROR_PAIRS,
+    N_JOINTS,
+    PARENT,
+    Joint,
+    bone_lengths,
+    facing_direction,
+    swap_left_right,
 )
 
 

@@ -3,8 +3,19 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from kcapture.transforms import (
-    T_cv_from_sensor, T_sensor_from_cv, apply, check_shape, check_transform, compose, invert, look_at,
-    make_transform, rigid_fit, rotation_angle_deg, rotation_from_axis_angle, transform_difference,
+    T_cv_from_sensor,
+    T_sensor_from_cv,
+    apply,
+    check_shape,
+    check_transform,
+    compose,
+    invert,
+    look_at,
+    make_transform,
+    rigid_fit,
+    rotation_angle_deg,
+    rotation_from_axis_angle,
+    transform_difference,
 )
 
 
