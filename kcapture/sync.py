@@ -1,0 +1,297 @@
+"""Time synchronisation from a calibration motion: the paper's eq. 3 (time offsets) and eq. 7 (dmax).
+
+Eq. 3: for each main-sensor frame, the frame of sensor n within +-F_max frames whose skeleton, mapped to
+world, lies closest to the main sensor's. Here the cost of each whole-frame shift k is the mean squared
+joint distance over all main frames (Tracked joints of both skeletons, squared distances clipped against
+outliers, and the smaller of the plain and the left/right-swapped labelling, so that a sensor behind the
+person, whose skeleton comes out mirrored, does not spoil the estimate). Near the best shift the cost is a
+parabola in the time error (|v e + noise|^2 for a joint moving at velocity v), so the vertex of the
+parabola through the best shift and its two neighbours gives the offset below one frame.
+
+Eq. 7: dmax per joint = the largest one-frame displacement of a Tracked joint over the calibration motion.
+
+All times in seconds; world time = sensor time + time_offset; joints in metres.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from kcapture.errors import CalibrationError
+from kcapture.protocol import Frame, Kind
+from kcapture.skeleton import MIRROR_INDEX, MIRROR_PAIRS, N_JOINTS, TrackingState
+from kcapture.transforms import apply, check_shape, check_transform
+
+DEFAULT_F_MAX_S: Final = 1.0  # search window of eq. 3, seconds either side of the prior
+CLIP_M: Final = 0.3  # a joint farther than this from its partner counts as this far (outliers)
+MIN_JOINTS: Final = 5  # Tracked joints both skeletons must share for a frame pair to count
+_LATERAL: Final = np.array([j for pair in MIRROR_PAIRS for j in pair])
+
+
+@dataclass(frozen=True, eq=False)
+class Track:
+    """One sensor's body frames in time order.
+
+    t (N,) seconds on the sensor's clock; joints (N, B, 25, 3) metres, NaN where a frame has fewer
+    than B bodies; states (N, B, 25) uint8; ids (N, B) uint64 tracking ids (0 where no body);
+    arrival (N,) receive time of each frame in seconds on the recorder's clock, NaN if unknown.
+    """
+
+    t: np.ndarray
+    joints: np.ndarray
+    states: np.ndarray
+    ids: np.ndarray
+    arrival: np.ndarray
+
+    def __post_init__(self):
+        n = len(self.t)
+        check_shape(self.joints, (n, None, N_JOINTS, 3), "joints")
+        check_shape(self.states, self.joints.shape[:3], "states")
+        check_shape(self.ids, self.joints.shape[:2], "ids")
+        check_shape(self.arrival, (n,), "arrival")
+        if n > 1 and np.any(np.diff(self.t) <= 0):
+            raise ValueError("t: frame times must increase strictly")
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def mapped(self, T_world_from_sensor: np.ndarray) -> Track:
+        """The same track with joints mapped into the world frame."""
+        T = check_transform(T_world_from_sensor, "T_world_from_sensor", tol=1e-4)
+        return Track(self.t, apply(T, self.joints), self.states, self.ids, self.arrival)
+
+
+def track_from_frames(frames: Iterable[Frame], arrival_s: Iterable[float] | None = None) -> Track:
+    """Stack decoded body frames of one sensor into a Track (sorted by timestamp; heartbeats and
+    repeated timestamps dropped). `arrival_s`, if given, is each frame's receive time in seconds."""
+    frames = list(frames)
+    arrivals = [np.nan] * len(frames) if arrival_s is None else [float(a) for a in arrival_s]
+    if len(arrivals) != len(frames):
+        raise ValueError(f"arrival_s: {len(arrivals)} values for {len(frames)} frames")
+    by_time: dict[int, tuple[Frame, float]] = {}
+    for f, a in zip(frames, arrivals):
+        if f.kind == Kind.BODY_FRAME and f.timestamp_us not in by_time:
+            by_time[f.timestamp_us] = (f, a)
+    keys = sorted(by_time)
+    n = len(keys)
+    b_max = max((by_time[k][0].body_count for k in keys), default=0)
+    b_max = max(b_max, 1)
+    joints = np.full((n, b_max, N_JOINTS, 3), np.nan)
+    states = np.zeros((n, b_max, N_JOINTS), np.uint8)
+    ids = np.zeros((n, b_max), np.uint64)
+    for i, k in enumerate(keys):
+        f = by_time[k][0]
+        joints[i, :f.body_count] = f.positions
+        states[i, :f.body_count] = f.states
+        ids[i, :f.body_count] = f.tracking_ids
+    t = np.array(keys, dtype=np.float64) * 1e-6
+    return Track(t, joints, states, ids, np.array([by_time[k][1] for k in keys], np.float64))
+
+
+@dataclass(frozen=True, eq=False)
+class OffsetResult:
+    """time_offset (s) of a sensor such that world time = sensor time + time_offset.
+
+    shift_frames: the best whole-frame shift of eq. 3 relative to the prior; subframe: the parabola's
+    correction in frames (within +-1); shifts (K,) and costs (K,) m^2: the cost curve of eq. 3 over the
+    search window; pairs: frame pairs in the refined estimate; swapped: how many of them matched
+    better with left/right swapped; rms_m: root of the cost at the best shift; agreement: fraction of
+    main frames whose own eq. 3 minimum lies within one frame of the global one.
+    """
+
+    time_offset: float
+    prior: float
+    shift_frames: int
+    subframe: float
+    shifts: np.ndarray
+    costs: np.ndarray
+    pairs: int
+    swapped: int
+    rms_m: float
+    agreement: float
+
+
+def best_bodies(track: Track, min_joints: int = MIN_JOINTS) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame the body with the most Tracked joints: joints (N, 25, 3) and tracked (N, 25) bool;
+    frames with fewer than `min_joints` Tracked joints are all False."""
+    tracked = track.states == TrackingState.Tracked  # (N, B, 25)
+    best = tracked.sum(-1).argmax(-1)  # (N,)
+    rows = np.arange(len(track))
+    joints, mask = track.joints[rows, best], tracked[rows, best]
+    mask &= (mask.sum(-1) >= min_joints)[:, None]
+    return joints, mask
+
+
+def _pair_costs(j0: np.ndarray, m0: np.ndarray, jn: np.ndarray, mn: np.ndarray, clip_m: float):
+    """Cost of matching each main skeleton to each body of its partner frame, in both labellings.
+
+    j0 (P, 25, 3), m0 (P, 25); jn (P, B, 25, 3), mn (P, B, 25). Returns cost (P,) m^2 (NaN when no
+    body shares MIN_JOINTS Tracked joints) and swapped (P,) bool, the labelling that won.
+    """
+    best = np.full(len(j0), np.inf)
+    swapped = np.zeros(len(j0), bool)
+    for swap in (False, True):
+        jb = jn[..., MIRROR_INDEX, :] if swap else jn
+        mb = mn[..., MIRROR_INDEX] if swap else mn
+        common = m0[:, None, :] & mb  # (P, B, 25)
+        d2 = np.minimum(np.sum((jb - j0[:, None]) ** 2, axis=-1), clip_m ** 2)
+        count = common.sum(-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cost = np.where(common, d2, 0.0).sum(-1) / count
+        cost = np.where(count >= MIN_JOINTS, cost, np.inf).min(-1)  # best body
+        better = cost < best
+        best = np.where(better, cost, best)
+        swapped = np.where(better, swap, swapped)
+    return np.where(np.isfinite(best), best, np.nan), swapped
+
+
+def _partners(t_world0: np.ndarray, t_other: np.ndarray, tau: float, period: float) -> np.ndarray:
+    """For each main frame at world time t_world0 (M,), the index of the other sensor's frame nearest
+    to sensor time t_world0 - tau, or -1 when none lies within half a frame (a dropped frame)."""
+    target = t_world0 - tau
+    i = np.clip(np.searchsorted(t_other, target), 1, len(t_other) - 1)
+    i = np.where(np.abs(t_other[i - 1] - target) <= np.abs(t_other[i] - target), i - 1, i)
+    return np.where(np.abs(t_other[i] - target) <= 0.5 * period, i, -1)
+
+
+def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
+                    T_world_from_other: np.ndarray, main_offset: float = 0.0, prior: float = 0.0,
+                    f_max_s: float = DEFAULT_F_MAX_S, fps: float = 30.0,
+                    clip_m: float = CLIP_M) -> OffsetResult:
+    """Eq. 3 with sub-frame refinement: the time_offset of `other` against the main sensor.
+
+    main, other: the two sensors' tracks of the same calibration motion, each in its own camera space
+    and on its own clock; main_offset: the main sensor's own time_offset (s); prior: the offset (s)
+    the search is centred on; f_max_s: the half-width of the search window (s).
+    Raises CalibrationError when too few frames overlap or the minimum lies on the window's edge.
+    """
+    if not (f_max_s > 0 and fps > 0):
+        raise ValueError(f"f_max_s and fps must be positive, got {f_max_s} and {fps}")
+    if len(main) < 3 or len(other) < 3:
+        raise CalibrationError(f"too few frames to synchronise: main {len(main)}, other {len(other)}")
+    period = 1.0 / fps
+    k_max = max(1, int(round(f_max_s * fps)))
+    shifts = np.arange(-k_max, k_max + 1)
+    j0, m0 = best_bodies(main.mapped(T_world_from_main))
+    on = other.mapped(T_world_from_other)
+    jn, mn = on.joints, on.states == TrackingState.Tracked
+    w0 = main.t + main_offset
+
+    def costs_at(k: int):
+        idx = _partners(w0, on.t, prior + k * period, period)
+        ok = idx >= 0
+        cost = np.full(len(w0), np.nan)
+        swapped = np.zeros(len(w0), bool)
+        if ok.any():
+            cost[ok], swapped[ok] = _pair_costs(j0[ok], m0[ok], jn[idx[ok]], mn[idx[ok]], clip_m)
+        return cost, swapped, np.where(ok, w0 - on.t[np.maximum(idx, 0)], np.nan)
+
+    per_frame = np.stack([costs_at(int(k))[0] for k in shifts])  # (K, M)
+    counts = np.isfinite(per_frame).sum(1)
+    with np.errstate(invalid="ignore"):
+        curve = np.nansum(per_frame, 1) / counts
+    curve = np.where(counts >= 10, curve, np.nan)
+    if not np.isfinite(curve).any():
+        raise CalibrationError(f"no shift within +-{f_max_s:g} s gives 10 frame pairs sharing "
+                               f"{MIN_JOINTS} Tracked joints ({len(main)} main, {len(other)} other frames)")
+    best = int(np.nanargmin(curve))
+    if best in (0, len(shifts) - 1):
+        raise CalibrationError(f"the best shift lies on the edge of the +-{f_max_s:g} s search window "
+                               f"({shifts[best] * period + prior:+.3f} s); widen the window or fix the prior")
+    # Refine on the main frames that have partners at all three shifts around the best one.
+    trio = [costs_at(int(shifts[best + d])) for d in (-1, 0, 1)]
+    both = np.all([np.isfinite(c) for c, _, _ in trio], axis=0)
+    if both.sum() < 10:
+        raise CalibrationError(f"only {int(both.sum())} main frames have partners at the three shifts "
+                               "around the best one (need 10)")
+    x = np.array([taus[both].mean() for _, _, taus in trio])  # effective offsets (s)
+    y = np.array([c[both].mean() for c, _, _ in trio])
+    offset, subframe = _parabola_vertex(x, y, period)
+    finite = np.isfinite(per_frame)
+    own_best = np.nanargmin(np.where(finite, per_frame, np.inf), 0)
+    has = finite.any(0)
+    agreement = float(np.mean(np.abs(own_best[has] - best) <= 1)) if has.any() else 0.0
+    return OffsetResult(time_offset=offset, prior=prior, shift_frames=int(shifts[best]),
+                        subframe=subframe, shifts=shifts, costs=curve, pairs=int(both.sum()),
+                        swapped=int(trio[1][1][both].sum()), rms_m=float(np.sqrt(y[1])),
+                        agreement=agreement)
+
+
+def _parabola_vertex(x: np.ndarray, y: np.ndarray, period: float) -> tuple[float, float]:
+    """Vertex of the parabola through (x, y) (3 points, middle lowest), clamped to [x0, x2];
+    returns (x_vertex, its distance from x1 in frames)."""
+    a = np.polyfit(x - x[1], y, 2)
+    if a[0] <= 0:
+        return float(x[1]), 0.0
+    dx = float(np.clip(-a[1] / (2 * a[0]), x[0] - x[1], x[2] - x[1]))
+    return float(x[1] + dx), dx / period
+
+
+def prior_from_arrivals(main: Track, other: Track, main_offset: float = 0.0) -> float:
+    """A first guess of the other sensor's offset from receive times on one recorder clock (s):
+    the median of arrival - timestamp of each sensor, differenced. NaN when arrivals are unknown."""
+    a0, a1 = main.arrival - main.t, other.arrival - other.t
+    if not (np.isfinite(a0).any() and np.isfinite(a1).any()):
+        return float("nan")
+    return float(np.nanmedian(a1) - np.nanmedian(a0) + main_offset)
+
+
+@dataclass(frozen=True, eq=False)
+class DmaxResult:
+    """dmax (25,) metres per frame, the paper's eq. 7 (Table 1); pairs (25,): consecutive-frame pairs
+    in which the joint was Tracked in both; filled (25,) bool: joints never Tracked, given the largest
+    dmax of the others."""
+
+    dmax: np.ndarray
+    pairs: np.ndarray
+    filled: np.ndarray
+
+
+def estimate_dmax(track: Track, fps: float = 30.0) -> DmaxResult:
+    """Eq. 7: per joint, the largest displacement between consecutive frames (one frame period apart,
+    within a tolerance of half a frame) of the same body (tracking id) with the joint Tracked in both.
+
+    A frame whose left/right labels flipped against the previous one (a mirrored back view) is compared
+    in the labelling that moves its lateral joints least. Raises CalibrationError when no joint pair
+    is found at all.
+    """
+    period = 1.0 / fps
+    dt = np.diff(track.t)
+    consecutive = np.abs(dt - period) <= 0.5 * period  # (N-1,)
+    dmax = np.full(N_JOINTS, -np.inf)
+    pairs = np.zeros(N_JOINTS, np.int64)
+    tracked = track.states == TrackingState.Tracked
+    for i in np.nonzero(consecutive)[0]:
+        for b in range(track.ids.shape[1]):
+            if not tracked[i + 1, b].any():
+                continue
+            same = np.nonzero((track.ids[i] == track.ids[i + 1, b]) & tracked[i].any(-1))[0]
+            if not len(same):
+                continue
+            prev, prev_m = track.joints[i, same[0]], tracked[i, same[0]]
+            cur, cur_m = track.joints[i + 1, b], tracked[i + 1, b]
+            if _lateral_motion(prev, prev_m, cur[MIRROR_INDEX], cur_m[MIRROR_INDEX]) < \
+                    _lateral_motion(prev, prev_m, cur, cur_m):
+                cur, cur_m = cur[MIRROR_INDEX], cur_m[MIRROR_INDEX]
+            both = prev_m & cur_m
+            d = np.linalg.norm(cur - prev, axis=-1)
+            dmax = np.where(both, np.maximum(dmax, np.where(both, d, -np.inf)), dmax)
+            pairs += both
+    if not pairs.any():
+        raise CalibrationError(f"no Tracked joint in two consecutive frames of the same body "
+                               f"({len(track)} frames, {int(consecutive.sum())} consecutive pairs)")
+    filled = pairs == 0
+    dmax[filled] = dmax[~filled].max()
+    return DmaxResult(dmax, pairs, filled)
+
+
+def _lateral_motion(prev: np.ndarray, prev_m: np.ndarray, cur: np.ndarray, cur_m: np.ndarray) -> float:
+    both = (prev_m & cur_m)[_LATERAL]
+    if not both.any():
+        return 0.0
+    d = np.linalg.norm(cur[_LATERAL] - prev[_LATERAL], axis=-1)
+    return float(d[both].mean())

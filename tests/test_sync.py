@@ -1,0 +1,151 @@
+"""Eq. 3 time offsets and eq. 7 dmax on synthetic skeleton tracks with a known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kcapture.errors import CalibrationError
+from kcapture.protocol import Frame
+from kcapture.skeleton import MIRROR_INDEX, N_JOINTS
+from kcapture.sync import Track, estimate_dmax, estimate_offset, prior_from_arrivals, track_from_frames
+from kcapture.transforms import apply, invert, look_at
+
+FPS = 30.0
+# A standing skeleton in its own frame (x = the person's left, y up, z forward), metres, SDK order.
+TEMPLATE = np.array([
+    [0, 0.95, 0], [0, 1.2, 0], [0, 1.48, 0], [0, 1.62, 0.02],
+    [0.18, 1.42, 0], [0.22, 1.15, 0], [0.24, 0.9, 0.05], [0.25, 0.82, 0.07],
+    [-0.18, 1.42, 0], [-0.22, 1.15, 0], [-0.24, 0.9, 0.05], [-0.25, 0.82, 0.07],
+    [0.09, 0.92, 0], [0.1, 0.5, 0.02], [0.1, 0.08, 0], [0.1, 0.03, 0.12],
+    [-0.09, 0.92, 0], [-0.1, 0.5, 0.02], [-0.1, 0.08, 0], [-0.1, 0.03, 0.12],
+    [0, 1.4, 0], [0.26, 0.75, 0.08], [0.22, 0.82, 0.1], [-0.26, 0.75, 0.08], [-0.22, 0.82, 0.1],
+])
+
+
+def motion(t: np.ndarray) -> np.ndarray:
+    """World joints (F, 25, 3) of a person facing the main sensor (at the origin, looking along +z),
+    moving along X, Y and Z with swinging arms: the calibration motion of the paper's sec. 6.1."""
+    t = np.asarray(t)[:, None]
+    centre = np.hstack([0.6 * np.sin(2 * np.pi * 0.25 * t), 0.15 * np.sin(2 * np.pi * 0.4 * t + 1.0),
+                        2.6 + 0.5 * np.sin(2 * np.pi * 0.17 * t + 2.0)])
+    body = np.broadcast_to(TEMPLATE * [-1, 1, -1], (len(t), N_JOINTS, 3)).copy()  # face -z (the main)
+    swing = 0.25 * np.sin(2 * np.pi * 0.9 * t)
+    for arm, sign in (((5, 6, 7, 21, 22), 1), ((9, 10, 11, 23, 24), -1)):
+        body[:, list(arm), 2] += sign * swing
+    return body + centre[:, None, :]
+
+
+def sensor_track(T_world_from_sensor, offset_s, rng, duration=12.0, phase=0.0, drop=0.0, noise_m=0.01,
+                 mirrored=False, inferred=0.05, latency_s=0.02):
+    """What one sensor reports: frames at its own capture times, in its own camera space and clock
+    (world = sensor + offset_s), noisy, with dropped frames, labels swapped when seen from behind."""
+    t_world = phase + np.arange(0, duration, 1 / FPS)
+    keep = rng.random(len(t_world)) >= drop
+    t_world = t_world[keep]
+    joints = apply(invert(T_world_from_sensor), motion(t_world))
+    joints = joints + rng.normal(0, noise_m, joints.shape)
+    states = np.where(rng.random(joints.shape[:2]) < inferred, 1, 2).astype(np.uint8)
+    joints[states == 1] += rng.normal(0, 0.1, ((states == 1).sum(), 3))
+    if mirrored:
+        joints, states = joints[:, MIRROR_INDEX], states[:, MIRROR_INDEX]
+    n = len(t_world)
+    arrival = t_world + latency_s + rng.uniform(0, 0.004, n)
+    return Track(t_world - offset_s, joints[:, None], states[:, None], np.ones((n, 1), np.uint64), arrival)
+
+
+MAIN = np.eye(4)
+BEHIND = look_at(np.array([0.3, 0.4, 5.4]), np.array([0.0, 0.9, 2.6]))  # T_world_from_sensor
+SIDE = look_at(np.array([3.0, 0.6, 2.0]), np.array([0.0, 0.9, 2.6]))
+
+
+def test_look_at_gives_sensor_looking_along_its_z():
+    # The factory relies on look_at returning T_world_from_sensor whose +z points at the target.
+    z = BEHIND[:3, 2]
+    assert np.dot(z, np.array([0.0, 0.9, 2.6]) - BEHIND[:3, 3]) > 0
+
+
+@pytest.mark.parametrize("offset", [0.0123, -0.0456, 0.3717, -0.8012])
+def test_offset_recovered_within_3ms_front_back_mirrored(offset):
+    rng = np.random.default_rng(int(abs(offset) * 1e4))
+    main = sensor_track(MAIN, 0.0, rng)
+    other = sensor_track(BEHIND, offset, rng, phase=0.0137, drop=0.1, mirrored=True)
+    r = estimate_offset(main, other, MAIN, BEHIND)
+    assert abs(r.time_offset - offset) < 0.003, r
+    assert r.swapped > 0.9 * r.pairs  # the back view matched in the swapped labelling
+    assert r.agreement > 0.5
+
+
+def test_offset_with_main_offset_and_prior_from_arrivals():
+    rng = np.random.default_rng(7)
+    main_offset, offset = 2.5, 40.2049  # a sensor clock far from the main one's
+    main = sensor_track(MAIN, main_offset, rng)
+    other = sensor_track(SIDE, offset, rng, phase=0.021, drop=0.05)
+    prior = prior_from_arrivals(main, other, main_offset)
+    assert abs(prior - offset) < 0.01
+    r = estimate_offset(main, other, MAIN, SIDE, main_offset=main_offset, prior=prior, f_max_s=0.5)
+    assert abs(r.time_offset - offset) < 0.003
+    assert r.swapped < 0.1 * r.pairs
+
+
+def test_offsets_never_off_by_a_whole_frame_over_many_seeds():
+    errors = []
+    for seed in range(12):
+        rng = np.random.default_rng(100 + seed)
+        offset = rng.uniform(-0.9, 0.9)
+        main = sensor_track(MAIN, 0.0, rng, duration=8.0, drop=0.1)
+        other = sensor_track(BEHIND, offset, rng, duration=8.0, phase=rng.uniform(0, 1 / FPS),
+                             drop=0.15, mirrored=True, noise_m=0.015)
+        errors.append(estimate_offset(main, other, MAIN, BEHIND).time_offset - offset)
+    assert np.max(np.abs(errors)) < 0.003, errors
+
+
+def test_wrong_rig_or_window_raises():
+    rng = np.random.default_rng(3)
+    main = sensor_track(MAIN, 0.0, rng, duration=6.0)
+    other = sensor_track(SIDE, 0.9, rng, duration=6.0)
+    with pytest.raises(CalibrationError, match="edge"):
+        estimate_offset(main, other, MAIN, SIDE, f_max_s=0.3)
+
+
+def test_dmax_equals_hand_computed_maximum():
+    # Three frames of one body: joint 0 moves 0.02 then 0.05 m; joint 7 is Tracked only in frames 0, 1
+    # and moves 0.03 m; a 4th frame after a gap (dropped frame) with a 1 m jump must not count.
+    t = np.array([0.0, 1, 2, 4]) / FPS
+    joints = np.zeros((4, 1, N_JOINTS, 3))
+    joints[:, 0, :, 0] = np.arange(N_JOINTS) * 0.1  # distinct joints, so the swap is not ambiguous
+    joints[1, 0, 0, 1] = 0.02
+    joints[2, 0, 0, 1] = 0.07
+    joints[1, 0, 7, 2] = 0.03
+    joints[3, 0, :, 1] += 1.0
+    states = np.full((4, 1, N_JOINTS), 2, np.uint8)
+    states[2, 0, 7] = 1
+    track = Track(t, joints, states, np.ones((4, 1), np.uint64), np.full(4, np.nan))
+    r = estimate_dmax(track, FPS)
+    assert r.dmax[0] == pytest.approx(0.05)
+    assert r.dmax[7] == pytest.approx(0.03)
+    assert r.dmax[3] == pytest.approx(0.0)
+    assert r.pairs[0] == 2 and r.pairs[7] == 1
+
+
+def test_dmax_ignores_a_left_right_flip_and_matches_bruteforce():
+    rng = np.random.default_rng(5)
+    track = sensor_track(MAIN, 0.0, rng, duration=5.0, noise_m=0.0, inferred=0.0)
+    ref = estimate_dmax(track, FPS).dmax
+    # Brute force: max over consecutive frames of the displacement of each joint.
+    expected = np.linalg.norm(np.diff(track.joints[:, 0], axis=0), axis=-1).max(0)
+    np.testing.assert_allclose(ref, expected, atol=1e-12)
+    flipped = track.joints.copy()
+    flipped[40:80] = flipped[40:80][:, :, MIRROR_INDEX]  # the tracker flips labels for 40 frames
+    r = estimate_dmax(Track(track.t, flipped, track.states, track.ids, track.arrival), FPS)
+    np.testing.assert_allclose(r.dmax, ref, atol=1e-12)
+
+
+def test_track_from_frames_sorts_and_drops_duplicates():
+    rng = np.random.default_rng(1)
+    frames = [Frame(1, s, 1000 + 33333 * s, tracking_ids=np.array([5], np.uint64),
+                    positions=rng.normal(size=(1, N_JOINTS, 3)),
+                    states=np.full((1, N_JOINTS), 2, np.uint8)) for s in range(5)]
+    track = track_from_frames([frames[3], frames[0], frames[1], frames[1], frames[4], frames[2]])
+    np.testing.assert_allclose(track.t, (1000 + 33333 * np.arange(5)) * 1e-6)
+    np.testing.assert_array_equal(track.joints[2, 0], frames[2].positions[0])
