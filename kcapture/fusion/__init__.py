@@ -46,7 +46,13 @@ def _mean(rig: Rig) -> Fuser:
     return MeanFuser(rig)
 
 
-FUSERS: dict[str, Callable[[Rig], Fuser]] = {"mean": _mean}
+def _paper(rig: Rig) -> Fuser:
+    from kcapture.fusion.paper import PaperFuser
+
+    return PaperFuser(rig)
+
+
+FUSERS: dict[str, Callable[[Rig], Fuser]] = {"mean": _mean, "paper": _paper}
 
 
 def make_fuser(name: str, rig: Rig) -> Fuser:
