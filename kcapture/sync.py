@@ -196,8 +196,9 @@ def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
         curve = np.nansum(per_frame, 1) / counts
     curve = np.where(counts >= 10, curve, np.nan)
     if not np.isfinite(curve).any():
-        raise CalibrationError(f"no shift within +-{f_max_s:g} s gives 10 frame pairs sharing "
-                               f"{MIN_JOINTS} Tracked joints ({len(main)} main, {len(other)} other frames)")
+        raise CalibrationError(f"no shift within +-{f_max_s:g} s of the prior {prior:+.3f} s gives 10 frame "
+                               f"pairs sharing {MIN_JOINTS} Tracked joints ({len(main)} main, "
+                               f"{len(other)} other frames)")
     best = int(np.nanargmin(curve))
     if best in (0, len(shifts) - 1):
         raise CalibrationError(f"the best shift lies on the edge of the +-{f_max_s:g} s search window "

@@ -149,3 +149,53 @@ def test_track_from_frames_sorts_and_drops_duplicates():
     track = track_from_frames([frames[3], frames[0], frames[1], frames[1], frames[4], frames[2]])
     np.testing.assert_allclose(track.t, (1000 + 33333 * np.arange(5)) * 1e-6)
     np.testing.assert_array_equal(track.joints[2, 0], frames[2].positions[0])
+
+
+def write_synthetic_session(root, offsets, rng):
+    """A session folder with calib_motion recordings of the synthetic motion (main, behind, side),
+    a malformed datagram in each; returns the rig with true extrinsics and zero time offsets."""
+    from kcapture.protocol import encode
+    from kcapture.recording import write_recording
+    from kcapture.rig import Rig, SensorCalib, write_rig
+    from kcapture.session import Session, SessionSensor, write_session
+
+    poses = {"k0": MAIN, "k1": BEHIND, "k2": SIDE}
+    sensors = {}
+    for i, (name, T) in enumerate(poses.items()):
+        track = sensor_track(T, offsets[name], rng, duration=8.0, phase=0.011 * i, drop=0.05,
+                             mirrored=name == "k1")
+        records = [(int(round(a * 1e6)), encode(Frame(i, s, int(round(t * 1e6)), tracking_ids=ids,
+                                                      positions=j, states=st)))
+                   for s, (t, a, j, st, ids) in enumerate(zip(track.t, track.arrival, track.joints,
+                                                              track.states, track.ids))]
+        records.insert(5, (records[5][0], b"KCAP\x01junk"))
+        write_recording(root / name / "calib_motion.kcrec", records)
+        sensors[name] = SensorCalib(name, i, T, source="truth")
+    write_session(Session(root, "k0", "board.yaml",
+                          tuple(SessionSensor(n, i) for i, n in enumerate(poses)), 30.0))
+    rig = Rig("k0", sensors)
+    write_rig(root / "rig.yaml", rig)
+    return rig
+
+
+def test_calibrate_sync_command_writes_offsets_and_dmax(tmp_path, capsys):
+    from kcapture.cli import main
+    from kcapture.rig import read_rig, write_rig
+
+    offsets = {"k0": -100.0, "k1": -100.0 + 0.0412, "k2": -50.3561}
+    rig = write_synthetic_session(tmp_path, offsets, np.random.default_rng(11))
+    write_rig(tmp_path / "rig.yaml", rig.replace_sensor("k0", time_offset=-100.0))
+    assert main(["calibrate-sync", "--session", str(tmp_path), "--rig", str(tmp_path / "rig.yaml"),
+                 "--prior", "rig"]) == 1  # k2's clock is 50 s from the prior: the window misses it
+    assert "of the prior" in capsys.readouterr().err
+    out = tmp_path / "out" / "rig.yaml"
+    assert main(["calibrate-sync", "--session", str(tmp_path), "--rig", str(tmp_path / "rig.yaml"),
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr()
+    assert "bad_length 1" in printed.err and "HandTipLeft" in printed.out
+    rig = read_rig(out)
+    for name in ("k1", "k2"):
+        assert abs(rig.sensors[name].time_offset - offsets[name]) < 0.003
+    assert rig.sensors["k0"].time_offset == -100.0
+    assert set(rig.dmax) == {"k0", "k1", "k2"}
+    assert np.all((rig.dmax["k1"] > 0.005) & (rig.dmax["k1"] < 0.5))

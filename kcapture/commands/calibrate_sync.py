@@ -1,0 +1,105 @@
+"""`kcapture calibrate-sync`: time offsets (eq. 3) and dmax (eq. 7) from the calibration motion."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "calibrate-sync", help="time offsets and per-joint dmax from the calibration motion",
+        description="From each sensor's <sensor>/calib_motion.kcrec, estimate its time_offset to the "
+                    "main sensor (the paper's eq. 3, refined below one frame) and the per-joint dmax "
+                    "of eq. 7; write both into rig.yaml and print them like the paper's Table 1.")
+    p.add_argument("--session", type=Path, required=True, help="session folder")
+    p.add_argument("--rig", type=Path, required=True, help="rig.yaml with the sensors' extrinsics")
+    p.add_argument("--f-max-s", type=float, default=1.0,
+                   help="search window of eq. 3, seconds either side of the prior (default 1.0)")
+    p.add_argument("--prior", choices=("arrival", "rig"), default="arrival",
+                   help="centre of the search: the offset implied by the recordings' receive times "
+                        "(one recorder clock; the default) or rig.yaml's current time_offset")
+    p.add_argument("--take", default="calib_motion", help="recording name (default calib_motion)")
+    p.add_argument("--out", type=Path, help="where to write the rig (default: --rig, in place)")
+    p.set_defaults(func=run)
+
+
+def read_track(path: Path):
+    """Decode a recording into a sync.Track; returns (track, counts of datagrams by outcome)."""
+    from kcapture.protocol import ProtocolError, decode
+    from kcapture.recording import read_recording
+    from kcapture.sync import track_from_frames
+
+    frames, arrivals, counts = [], [], {"ok": 0}
+    for arrival_us, data in read_recording(path):
+        try:
+            frames.append(decode(data))
+        except ProtocolError as e:
+            counts[e.reason] = counts.get(e.reason, 0) + 1
+            continue
+        arrivals.append(arrival_us * 1e-6)
+        counts["ok"] += 1
+    return track_from_frames(frames, arrivals), counts
+
+
+def run(args: argparse.Namespace) -> int:
+    import math
+
+    from kcapture.rig import read_rig, write_rig
+    from kcapture.session import read_session
+    from kcapture.skeleton import JOINT_NAMES
+    from kcapture.sync import estimate_dmax, estimate_offset, prior_from_arrivals
+
+    session = read_session(args.session)
+    rig = read_rig(args.rig)
+    main = rig.world if rig.world in rig.sensors else session.main
+    missing = [n for n in rig.names if not session.recording(n, args.take).is_file()]
+    if missing:
+        raise ValueError(f"no {args.take} recording for {', '.join(missing)} in {session.root}")
+    tracks = {}
+    for name in rig.names:
+        track, counts = read_track(session.recording(name, args.take))
+        bad = {k: v for k, v in counts.items() if k != "ok"}
+        if bad:
+            print(f"{name}: skipped malformed datagrams: "
+                  f"{', '.join(f'{k} {v}' for k, v in bad.items())}", file=sys.stderr)
+        tracks[name] = track
+    fps = session.fps
+    main_offset = rig.sensors[main].time_offset
+    results, dmax = {}, {}
+    for name in rig.names:
+        dmax[name] = estimate_dmax(tracks[name], fps)
+        if name == main:
+            continue
+        prior = rig.sensors[name].time_offset
+        if args.prior == "arrival":
+            guess = prior_from_arrivals(tracks[main], tracks[name], main_offset)
+            prior = guess if math.isfinite(guess) else prior
+        results[name] = estimate_offset(
+            tracks[main], tracks[name], rig.sensors[main].T_world_from_sensor,
+            rig.sensors[name].T_world_from_sensor, main_offset=main_offset, prior=prior,
+            f_max_s=args.f_max_s, fps=fps)
+    for name, r in results.items():
+        rig = rig.replace_sensor(name, time_offset=r.time_offset)
+    rig = rig.with_dmax({name: d.dmax for name, d in dmax.items()})
+    out = args.out or args.rig
+    write_rig(out, rig)
+
+    print("time offsets (world time = sensor time + time_offset)")
+    print(f"{'sensor':<8}{'offset ms':>11}{'shift':>7}{'subframe':>10}{'pairs':>7}{'swapped':>9}"
+          f"{'rms mm':>8}{'agree':>7}")
+    print(f"{main:<8}{main_offset * 1e3:>11.2f}   (main sensor, {len(tracks[main])} frames)")
+    for name, r in results.items():
+        print(f"{name:<8}{r.time_offset * 1e3:>11.2f}{r.shift_frames:>7d}{r.subframe:>+10.2f}"
+              f"{r.pairs:>7d}{r.swapped:>9d}{r.rms_m * 1e3:>8.1f}{r.agreement:>7.2f}")
+    print()
+    print("dmax, metres per frame (the paper's Table 1)")
+    print(f"{'joint':<15}" + "".join(f"{n:>9}" for n in rig.names))
+    for j, joint in enumerate(JOINT_NAMES):
+        print(f"{joint:<15}" + "".join(
+            f"{dmax[n].dmax[j]:>8.3f}{'*' if dmax[n].filled[j] else ' '}" for n in rig.names))
+    if any(d.filled.any() for d in dmax.values()):
+        print("* never Tracked in two consecutive frames: the sensor's largest dmax is used")
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
