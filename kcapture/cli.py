@@ -19,6 +19,7 @@ from kcapture.errors import KcaptureError
 # Subcommand modules, in the order `kcapture --help` lists them.
 COMMAND_MODULES = (
     "kcapture.commands.validate",
+    "kcapture.commands.calibrate_sync",
 )
 
 
