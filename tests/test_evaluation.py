@@ -1,0 +1,140 @@
+"""Evaluation metrics on hand-made arrays whose values are known by construction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_sync import TEMPLATE
+
+from kcapture.evaluation import (
+    bone_length_std,
+    evaluate,
+    interpolate_truth,
+    jitter,
+    match_bodies,
+    mpjpe,
+    swapped_frames,
+    tracking_count,
+)
+from kcapture.skeleton import BONES, END_JOINTS, MIRROR_INDEX, N_JOINTS
+
+FPS = 30.0
+SHAPE = TEMPLATE + [0.0, 0.0, 2.5]  # a standing person 2.5 m in front of the world origin
+
+
+def linear_truth(n=60, persons=1, speed=(0.5, 0.0, 0.2)):
+    """Truth of persons moving in straight lines at constant speed: t (n,), (n, P, 25, 3), present."""
+    t = np.arange(n) / FPS
+    joints = np.stack([SHAPE + [2.0 * p, 0, 0] + np.outer(t, speed)[:, None, :] for p in range(persons)],
+                      axis=1)
+    return t, joints, np.ones((n, persons), bool)
+
+
+def test_interpolation_is_exact_for_linear_motion_and_absent_outside():
+    t, joints, present = linear_truth()
+    tq = np.array([-0.01, 0.5 / FPS, 10.3 / FPS, t[-1], t[-1] + 0.01])
+    ij, ip = interpolate_truth(t, joints, present, tq)
+    np.testing.assert_array_equal(ip[:, 0], [False, True, True, True, False])
+    expected = SHAPE + np.outer(tq, [0.5, 0.0, 0.2])[:, None, :]
+    np.testing.assert_allclose(ij[1:4, 0], expected[1:4], atol=1e-12)
+    assert np.isnan(ij[0]).all()
+
+
+def test_mpjpe_of_known_offsets():
+    t, truth, _ = linear_truth()
+    est = truth[:, 0].copy()
+    est[:, :, 0] += 0.03
+    est[:, list(END_JOINTS), 1] += 0.04  # end joints: 0.03 in x and 0.04 in y -> 0.05 m
+    est[10, 3] = np.nan  # one missing joint is skipped, not counted as zero
+    r = mpjpe(est, truth[:, 0])
+    n_end = len(END_JOINTS)
+    n = 60 * N_JOINTS - 1
+    assert r.overall == pytest.approx((0.03 * (60 * (N_JOINTS - n_end) - 1) + 0.05 * 60 * n_end) / n)
+    assert r.end_joints == pytest.approx(0.05)
+    assert r.per_joint[0] == pytest.approx(0.03) and r.per_joint[7] == pytest.approx(0.05)
+    assert r.count == n
+
+
+def test_a_swapped_frame_is_counted():
+    t, truth, _ = linear_truth()
+    est = truth[:, 0].copy()
+    est[[5, 17, 40]] = est[[5, 17, 40]][:, MIRROR_INDEX]
+    est[50, :4] = np.nan  # midline joints missing: still judged on the lateral pairs
+    est[51, 4:] = np.nan  # no lateral pair: not judged
+    swapped, judged = swapped_frames(est, truth[:, 0])
+    assert np.flatnonzero(swapped).tolist() == [5, 17, 40]
+    assert judged.sum() == 59
+
+
+def test_jitter_of_alternating_noise_and_of_constant_acceleration():
+    t = np.arange(40) / FPS
+    still = np.broadcast_to(SHAPE, (40, N_JOINTS, 3)).copy()
+    e = 0.002
+    still[:, :, 0] += e * (-1.0) ** np.arange(40)[:, None]
+    # Second difference of +-e alternation is 4 e, divided by dt^2.
+    assert jitter(t, still) == pytest.approx(4 * e * FPS ** 2)
+    accel = SHAPE + 0.5 * 3.0 * (t ** 2)[:, None, None] * np.array([0.0, 0.0, 1.0])
+    assert jitter(t, accel) == pytest.approx(3.0)
+
+
+def test_bone_length_std_known():
+    joints = np.broadcast_to(SHAPE, (10, N_JOINTS, 3)).copy()
+    parent, child = BONES[5]  # (4, 5): ShoulderLeft -> ElbowLeft
+    direction = (SHAPE[child] - SHAPE[parent]) / np.linalg.norm(SHAPE[child] - SHAPE[parent])
+    joints[:, child] += 0.01 * ((-1.0) ** np.arange(10))[:, None] * direction
+    # Moving the elbow also changes the elbow->wrist bone; everything else stays rigid.
+    std = bone_length_std(joints)
+    assert std[5] == pytest.approx(0.01)
+    others = [i for i, (p, c) in enumerate(BONES) if child not in (p, c)]
+    np.testing.assert_allclose(std[others], 0.0, atol=1e-12)
+
+
+def test_tracking_count_table2_row():
+    states = np.zeros((4, N_JOINTS), np.uint8)
+    states[0] = 2
+    states[1, :20] = 2
+    states[1, 20:] = 1
+    states[3] = 2  # the person is absent in frame 3: not counted
+    r = tracking_count(states, np.array([True, True, True, False]))
+    assert (r.tracked, r.lost) == (45, 30)
+    assert r.rate == pytest.approx(45 / 75)
+
+
+def test_matching_counts_an_id_switch_and_gates_strangers():
+    t, truth, present = linear_truth(n=30, persons=2)
+    ids = np.tile([7, 8, 9], (30, 1))
+    joints = np.stack([truth[:, 0], truth[:, 1], truth[:, 1] + 5.0], axis=1)
+    joints[15:, [0, 1]] = joints[15:, [1, 0]]  # from frame 15 the two fused bodies trade places
+    m = match_bodies(ids, joints, truth, present)
+    np.testing.assert_array_equal(m.body_id[:15], np.tile([7, 8], (15, 1)))
+    np.testing.assert_array_equal(m.body_id[15:], np.tile([8, 7], (15, 1)))
+    np.testing.assert_array_equal(m.id_switches, [1, 1])
+    assert not (m.body == 2).any()  # the body 5 m away is nobody
+
+
+def test_evaluate_pools_persons_and_reports_every_metric():
+    t, truth, present = linear_truth(n=90, persons=2)
+    rng = np.random.default_rng(1)
+    tf = t[1:-1] + 0.4 / FPS  # the fused clock is offset from the truth samples
+    tj, _ = interpolate_truth(t, truth, present, tf)
+    est = tj + rng.normal(0, 0.01, tj.shape)
+    states = np.full(est.shape[:3], 2, np.uint8)
+    states[:, 0, list(END_JOINTS)] = 1
+    est[::2, 1, 11] = np.nan  # every other frame person 1 loses a hand
+    states[::2, 1, 11] = 0
+    ids = np.tile([1, 2], (len(tf), 1))
+    r = evaluate("fused", tf, ids, est, states, t, truth, present)
+    n = len(tf)
+    assert r.tracking.tracked == 2 * n * N_JOINTS - n * len(END_JOINTS) - (n + 1) // 2
+    # Noise N(0, 1 cm) per axis: mean distance sigma * sqrt(8 / pi).
+    assert r.mpjpe.overall == pytest.approx(0.01 * np.sqrt(8 / np.pi), rel=0.1)
+    assert r.swaps == 0 and r.id_switches == 0
+    assert r.truth_jitter == pytest.approx(0.0, abs=1e-9)
+    # White noise: the second difference has sqrt(6) sigma per axis; the mean norm of a 3-d normal
+    # vector is 2 sqrt(2 / pi) times its per-axis sigma.
+    assert r.jitter == pytest.approx(np.sqrt(6) * 0.01 * FPS ** 2 * 2 * np.sqrt(2 / np.pi), rel=0.05)
+    # A bone's length varies by the noise of its two ends along it: sqrt(2) sigma.
+    assert r.bone_std == pytest.approx(np.sqrt(2) * 0.01, rel=0.1)
+    est[20, 0] = est[20, 0][MIRROR_INDEX]
+    r = evaluate("fused", tf, ids, est, states, t, truth, present)
+    assert r.swaps == 1 and r.swap_rate == pytest.approx(1 / (2 * n))
