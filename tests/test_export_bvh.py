@@ -1,0 +1,184 @@
+"""BVH export: re-read the file with an independent forward-kinematics reader and recover the joints."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from kcapture.cli import main
+from kcapture.export import load_track
+from kcapture.export.bvh import write_bvh
+from kcapture.fused import FusedBody, FusedFrame, write_fused
+from kcapture.skeleton import BONES, JOINT_NAMES, N_JOINTS, PARENT
+from kcapture.transforms import rotation_from_axis_angle
+
+# A standing person facing +z, y up, arms hanging at 30 degrees, metres (not the exporter's T-pose).
+REST = np.array([
+    [0.0, 0.95, 0.0], [0.0, 1.20, -0.01], [0.0, 1.50, 0.0], [0.0, 1.62, 0.02],     # spine, neck, head
+    [0.18, 1.42, -0.01], [0.26, 1.17, -0.02], [0.33, 0.95, 0.0], [0.35, 0.88, 0.01],  # left arm
+    [-0.18, 1.42, -0.01], [-0.26, 1.17, -0.02], [-0.33, 0.95, 0.0], [-0.35, 0.88, 0.01],
+    [0.09, 0.88, 0.0], [0.10, 0.48, 0.01], [0.10, 0.08, -0.02], [0.11, 0.02, 0.12],  # left leg
+    [-0.09, 0.88, 0.0], [-0.10, 0.48, 0.01], [-0.10, 0.08, -0.02], [-0.11, 0.02, 0.12],
+    [0.0, 1.44, -0.01],                                                             # spine shoulder
+    [0.37, 0.80, 0.02], [0.33, 0.90, 0.05], [-0.37, 0.80, 0.02], [-0.33, 0.90, 0.05],  # tips, thumbs
+])
+
+
+def _tree_order():
+    children = {j: [c for p, c in BONES if p == j] for j in range(N_JOINTS)}
+    order, stack = [], [0]
+    while stack:
+        j = stack.pop()
+        order.append(j)
+        stack.extend(reversed(children[j]))
+    return order
+
+
+def walking_person(n_frames: int, fps: float = 30.0, seed: int = 0) -> np.ndarray:
+    """(F, 25, 3) joints of a rigid-boned person turning and swinging every joint smoothly."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(N_JOINTS, 3))
+    amp = rng.uniform(0.2, 0.8, N_JOINTS)
+    freq = rng.uniform(0.3, 1.2, N_JOINTS)
+    t = np.arange(n_frames) / fps
+    out = np.zeros((n_frames, N_JOINTS, 3))
+    for f in range(n_frames):
+        glob = {}
+        for j in _tree_order():
+            local = rotation_from_axis_angle(axes[j], amp[j] * np.sin(2 * np.pi * freq[j] * t[f]))
+            p = PARENT[j]
+            if p < 0:
+                glob[j] = rotation_from_axis_angle(np.array([0, 1.0, 0]), 1.5 * t[f]) @ local
+                out[f, j] = [0.4 * np.sin(t[f]), 0.95, 2.0 + 0.5 * t[f]]
+            else:
+                glob[j] = glob[p] @ local
+                out[f, j] = out[f, p] + glob[p] @ (REST[j] - REST[p])
+    return out
+
+
+def fused_frames(joints: np.ndarray, fps: float = 30.0, body_id: int = 3, missing=None):
+    """Fused frames of one body; `missing` (F, 25) bool marks joints to drop (state 0)."""
+    frames = []
+    for f, J in enumerate(joints):
+        state = np.full(N_JOINTS, 2, np.uint8)
+        if missing is not None:
+            state[missing[f]] = 0
+        frames.append(FusedFrame(f, 10.0 + f / fps, [FusedBody(body_id, J, state, np.ones(N_JOINTS))]))
+    return frames
+
+
+def _axis_rotation(axis: str, deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(deg)), np.sin(np.radians(deg))
+    return {"X": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+            "Y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+            "Z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])}[axis]
+
+
+def read_bvh_positions(text: str, unit_m: float = 0.01):
+    """An independent BVH reader: parse the hierarchy and motion, run forward kinematics.
+
+    Returns names (J,), positions (F, J, 3) metres, frame time seconds."""
+    tokens = text.split()
+    i = 0
+    names, parents, offsets, channels = [], [], [], []
+    stack: list[int] = []
+    end_site = False
+    while tokens[i] != "MOTION":
+        tok = tokens[i]
+        if tok in ("ROOT", "JOINT"):
+            names.append(tokens[i + 1])
+            parents.append(stack[-1] if stack else -1)
+            i += 2
+        elif tok == "End":
+            end_site = True
+            i += 2
+        elif tok == "{":
+            stack.append(-2 if end_site else len(names) - 1)
+            i += 1
+        elif tok == "}":
+            end_site = stack.pop() == -2 and False
+            i += 1
+        elif tok == "OFFSET":
+            if stack[-1] != -2:
+                offsets.append([float(v) for v in tokens[i + 1:i + 4]])
+            i += 4
+        elif tok == "CHANNELS":
+            n = int(tokens[i + 1])
+            channels.append(tokens[i + 2:i + 2 + n])
+            i += 2 + n
+        else:
+            i += 1
+    n_frames = int(tokens[i + 2])
+    frame_time = float(tokens[i + 5])
+    values = np.array(tokens[i + 6:], float).reshape(n_frames, -1)
+    offsets = np.array(offsets) * unit_m
+    pos = np.zeros((n_frames, len(names), 3))
+    for f in range(n_frames):
+        k = 0
+        glob = {}
+        for j, chans in enumerate(channels):
+            R = np.eye(3)
+            translation = np.zeros(3)
+            for ch in chans:
+                if ch.endswith("position"):
+                    translation["XYZ".index(ch[0])] = values[f, k] * unit_m
+                else:
+                    R = R @ _axis_rotation(ch[0], values[f, k])
+                k += 1
+            p = parents[j]
+            if p < 0:
+                pos[f, j] = translation + offsets[j]
+                glob[j] = R
+            else:
+                pos[f, j] = pos[f, p] + glob[p] @ offsets[j]
+                glob[j] = glob[p] @ R
+    return names, pos, frame_time
+
+
+def test_bvh_round_trip_recovers_joints_within_1cm(tmp_path):
+    joints = walking_person(90)
+    write_fused(tmp_path / "fused.jsonl", fused_frames(joints))
+    motion = write_bvh(tmp_path / "take.bvh", load_track(tmp_path / "fused.jsonl"), fps=30.0)
+    names, pos, frame_time = read_bvh_positions((tmp_path / "take.bvh").read_text())
+    assert frame_time == pytest.approx(1 / 30, abs=1e-7)
+    assert sorted(names) == sorted(JOINT_NAMES)
+    order = [names.index(n) for n in JOINT_NAMES]
+    err = np.linalg.norm(pos[:, order] - joints, axis=-1)
+    assert pos.shape[0] == 90
+    assert err.max() < 0.01, f"max FK error {err.max():.4f} m"
+    assert motion.fk_error_max_m == pytest.approx(err.max(), abs=1e-4)
+
+
+def test_bvh_fills_gaps_by_interpolation_and_logs_them(tmp_path, caplog):
+    joints = walking_person(60, seed=1)
+    missing = np.zeros((60, N_JOINTS), bool)
+    missing[20:26, 7] = True  # HandLeft lost for 6 frames
+    write_fused(tmp_path / "fused.jsonl", fused_frames(joints, missing=missing))
+    with caplog.at_level(logging.INFO, logger="kcapture.export.bvh"):
+        motion = write_bvh(tmp_path / "take.bvh", load_track(tmp_path / "fused.jsonl"))
+    assert "HandLeft: filled 6 frame(s) in 1 gap(s)" in caplog.text
+    assert motion.filled.sum() == 6
+    names, pos, _ = read_bvh_positions((tmp_path / "take.bvh").read_text())
+    order = [names.index(n) for n in JOINT_NAMES]
+    err = np.linalg.norm(pos[:, order] - joints, axis=-1)
+    # Outside the gap every joint is recovered (inside it the hand's neighbours follow the filled hand).
+    outside = np.r_[0:20, 26:60]
+    assert err[outside].max() < 0.01
+    # In the gap the hand is interpolated (3.7 cm from the truth at worst here) and then fitted with
+    # the observed thumb and hand tip, which brings it within 3 cm.
+    assert err[20:26, 7].max() < 0.03
+
+
+def test_bvh_resamples_to_the_requested_rate(tmp_path):
+    joints = walking_person(61)
+    write_fused(tmp_path / "fused.jsonl", fused_frames(joints))
+    assert main(["export", "--fused", str(tmp_path / "fused.jsonl"), "--format", "bvh",
+                 "--out", str(tmp_path / "half.bvh"), "--fps", "15"]) == 0
+    _, pos, frame_time = read_bvh_positions((tmp_path / "half.bvh").read_text())
+    assert frame_time == pytest.approx(1 / 15, abs=1e-7)
+    assert pos.shape[0] == 31  # 2 s at 15 fps, both ends included
+    names, _, _ = read_bvh_positions((tmp_path / "half.bvh").read_text())
+    order = [names.index(n) for n in JOINT_NAMES]
+    assert np.linalg.norm(pos[:, order] - joints[::2], axis=-1).max() < 0.01
