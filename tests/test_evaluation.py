@@ -138,3 +138,42 @@ def test_evaluate_pools_persons_and_reports_every_metric():
     est[20, 0] = est[20, 0][MIRROR_INDEX]
     r = evaluate("fused", tf, ids, est, states, t, truth, present)
     assert r.swaps == 1 and r.swap_rate == pytest.approx(1 / (2 * n))
+
+
+def test_eval_command_on_a_perturbed_fused_file(tmp_path, capsys):
+    import json
+
+    from test_sync import motion, write_synthetic_session
+
+    from kcapture.cli import main
+    from kcapture.fused import FusedBody, FusedFrame, write_fused
+
+    write_synthetic_session(tmp_path, {"k0": 0.0, "k1": 0.0321, "k2": -0.2}, np.random.default_rng(2))
+    # A fused stream built from the truth at its own times: shifted 2 cm in x, frame 30 swapped,
+    # the head missing in every frame.
+    tf = 0.5 + np.arange(200) / FPS
+    joints = motion(tf) + [0.02, 0.0, 0.0]
+    joints[30] = joints[30][MIRROR_INDEX]
+    state = np.full(N_JOINTS, 2, np.uint8)
+    state[3] = 0
+    frames = [FusedFrame(i, float(t), [FusedBody(1, j, state, np.ones(N_JOINTS), (0, 1, 2))])
+              for i, (t, j) in enumerate(zip(tf, joints))]
+    write_fused(tmp_path / "fused.jsonl", frames)
+    out = tmp_path / "eval.json"
+    assert main(["eval", "--fused", str(tmp_path / "fused.jsonl"), "--truth", str(tmp_path),
+                 "--take", "calib_motion", "--per-joint", "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "Tracked" in printed and "HandTipRight" in printed
+    rows = {r["source"]: r for r in json.loads(out.read_text())}
+    assert set(rows) == {"k0", "k1", "k2", "fused"}
+    fused = rows["fused"]
+    assert (fused["tracked"], fused["lost"]) == (200 * 24, 200)
+    assert fused["swap_rate"] == pytest.approx(1 / 200)
+    # MPJPE: 2 cm on the midline; the swapped frame adds to the lateral joints.
+    assert fused["mpjpe_per_joint_m"][0] == pytest.approx(0.02, abs=1e-4)  # JSON lines keep 0.01 mm
+    assert fused["mpjpe_per_joint_m"][4] > 0.02
+    assert fused["mpjpe_per_joint_m"][3] is None
+    # The sensors: noise of 1 cm per axis, Inferred joints 10 cm off, k1 behind the person (mirrored).
+    assert rows["k1"]["swap_rate"] > 0.95 and rows["k0"]["swap_rate"] < 0.02
+    assert 0.9 < rows["k0"]["rate"] < 0.99
+    assert rows["k0"]["mpjpe_m"] < 0.03

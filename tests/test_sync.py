@@ -175,6 +175,12 @@ def write_synthetic_session(root, offsets, rng):
                           tuple(SessionSensor(n, i) for i, n in enumerate(poses)), 30.0))
     rig = Rig("k0", sensors)
     write_rig(root / "rig.yaml", rig)
+    truth_rig = Rig("k0", {n: SensorCalib(n, s.sensor_id, s.T_world_from_sensor, time_offset=offsets[n],
+                                         source="truth") for n, s in sensors.items()})
+    write_rig(root / "truth" / "rig.yaml", truth_rig)
+    t = np.arange(0, 8.2, 1 / FPS)
+    np.savez(root / "truth" / "calib_joints.npz", t=t, joints=motion(t)[:, None],
+             present=np.ones((len(t), 1), bool))
     return rig
 
 

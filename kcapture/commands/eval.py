@@ -1,0 +1,152 @@
+"""`kcapture eval`: fused output and each single sensor against a simulated session's ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "eval", help="tracking rate, MPJPE, swaps, jitter, bone lengths against ground truth",
+        description="Print the paper's Table 2 layout (Tracked, lost, rate) for each single sensor and "
+                    "the fused output, with MPJPE (overall, end joints), the left/right swap rate, "
+                    "jitter (mean acceleration), bone-length variation and id switches, against "
+                    "SESSION/truth. --compare fuses the session's recordings with each mode named.")
+    p.add_argument("--fused", type=Path, help="fused JSON lines to evaluate")
+    p.add_argument("--truth", type=Path, required=True, metavar="SESSION",
+                   help="simulated session folder with truth/")
+    p.add_argument("--take", default="take", help="take name (default take; calib_motion also works)")
+    p.add_argument("--rig", type=Path, help="rig.yaml for the sensors and --compare "
+                                            "(default SESSION/truth/rig.yaml)")
+    p.add_argument("--per-joint", action="store_true", help="also print MPJPE per joint")
+    p.add_argument("--compare", help="comma-separated fusion modes to run on the recordings, "
+                                     "e.g. paper,robust")
+    p.add_argument("--no-sensors", action="store_true", help="skip the single-sensor rows")
+    p.add_argument("--json", type=Path, help="also write the figures as JSON to this file")
+    p.set_defaults(func=run)
+
+
+def truth_path(session, take: str) -> Path:
+    """truth/joints.npz for the take, truth/calib_joints.npz for calib_motion, else <take>_joints.npz."""
+    name = {"take": "joints.npz", "calib_motion": "calib_joints.npz"}.get(take, f"{take}_joints.npz")
+    return session.truth_dir / name
+
+
+def read_truth(path: Path):
+    """t (T,), joints (T, P, 25, 3), present (T, P) from a truth npz (formats.md section 6)."""
+    import numpy as np
+
+    from kcapture.errors import FormatError
+
+    if not path.is_file():
+        raise FormatError(f"{path}: no ground truth (eval needs a simulated session)")
+    with np.load(path) as z:
+        missing = {"t", "joints", "present"} - set(z.files)
+        if missing:
+            raise FormatError(f"{path}: missing array(s) {', '.join(sorted(missing))}")
+        t, joints, present = z["t"].astype(np.float64), z["joints"].astype(np.float64), z["present"]
+    if joints.ndim != 4 or joints.shape[0] != len(t) or joints.shape[2:] != (25, 3) \
+            or present.shape != joints.shape[:2]:
+        raise FormatError(f"{path}: expected t (T,), joints (T, P, 25, 3), present (T, P); got "
+                          f"{t.shape}, {joints.shape}, {present.shape}")
+    return t, joints, present.astype(bool)
+
+
+def sensor_arrays(track, calib):
+    """A sensor's track as evaluation arrays in the world frame and on world time."""
+    import numpy as np
+
+    world = track.mapped(calib.T_world_from_sensor)
+    has = (track.states > 0).any(-1)
+    ids = np.where(has, track.ids.astype(np.int64), -1)
+    joints = np.where((track.states > 0)[..., None], world.joints, np.nan)
+    return track.t + calib.time_offset, ids, joints, track.states
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.commands.calibrate_sync import read_track
+    from kcapture.errors import KcaptureError
+    from kcapture.evaluation import evaluate, fused_arrays
+    from kcapture.fused import read_fused
+    from kcapture.rig import read_rig
+    from kcapture.session import read_session
+
+    modes = [m.strip() for m in (args.compare or "").split(",") if m.strip()]
+    if args.fused is None and not modes:
+        raise ValueError("nothing to evaluate: give --fused FILE or --compare MODES")
+    session = read_session(args.truth)
+    truth = read_truth(truth_path(session, args.take))
+    need_rig = modes or not args.no_sensors
+    rig = read_rig(args.rig or session.truth_dir / "rig.yaml") if need_rig else None
+    reports = []
+    if not args.no_sensors:
+        for name, calib in rig.sensors.items():
+            path = session.recording(name, args.take)
+            if not path.is_file():
+                print(f"{name}: no recording {path}, skipped", file=sys.stderr)
+                continue
+            track, _ = read_track(path)
+            reports.append(evaluate(name, *sensor_arrays(track, calib), *truth))
+    if args.fused is not None:
+        reports.append(evaluate(args.fused.stem, *fused_arrays(list(read_fused(args.fused))), *truth))
+    if modes:
+        try:
+            from kcapture.offline import fuse_session
+        except ImportError as e:
+            raise KcaptureError(f"--compare needs the offline fuser ({e})") from e
+        for mode in modes:
+            print(f"fusing {args.take} with {mode} ...", file=sys.stderr)
+            frames = fuse_session(session, rig, take=args.take, fusion=mode)
+            reports.append(evaluate(mode, *fused_arrays(frames), *truth))
+    print(format_table(reports))
+    if args.per_joint:
+        print()
+        print(format_per_joint(reports))
+    if args.json:
+        import json
+
+        from kcapture.fileio import atomic_write_text
+
+        atomic_write_text(args.json, json.dumps([report_to_dict(r) for r in reports], indent=1) + "\n")
+    return 0
+
+
+def format_table(reports) -> str:
+    """The paper's Table 2 layout, widened with the other metrics (mm, %, m/s^2)."""
+    head = (f"{'source':<12}{'frames':>7}{'Tracked':>9}{'lost':>8}{'rate %':>8}{'MPJPE mm':>10}"
+            f"{'end mm':>8}{'swaps %':>9}{'jitter':>8}{'bone sd mm':>11}{'id sw':>6}")
+    lines = [head]
+    for r in reports:
+        lines.append(f"{r.name:<12}{r.frames:>7d}{r.tracking.tracked:>9d}{r.tracking.lost:>8d}"
+                     f"{100 * r.tracking.rate:>8.1f}{1e3 * r.mpjpe.overall:>10.1f}"
+                     f"{1e3 * r.mpjpe.end_joints:>8.1f}{100 * r.swap_rate:>9.2f}{r.jitter:>8.2f}"
+                     f"{1e3 * r.bone_std:>11.1f}{r.id_switches:>6d}")
+    if reports:
+        lines.append(f"jitter in m/s^2 (mean acceleration); the truth's own at the fused times: "
+                     f"{reports[-1].truth_jitter:.2f}")
+    return "\n".join(lines)
+
+
+def format_per_joint(reports) -> str:
+    from kcapture.skeleton import JOINT_NAMES
+
+    lines = ["MPJPE per joint, mm", f"{'joint':<15}" + "".join(f"{r.name:>12}" for r in reports)]
+    for j, joint in enumerate(JOINT_NAMES):
+        lines.append(f"{joint:<15}" + "".join(f"{1e3 * r.mpjpe.per_joint[j]:>12.1f}" for r in reports))
+    return "\n".join(lines)
+
+
+def report_to_dict(r) -> dict:
+    import math
+
+    def num(v):
+        return None if not math.isfinite(v) else round(float(v), 6)
+
+    return {"source": r.name, "frames": r.frames, "tracked": r.tracking.tracked, "lost": r.tracking.lost,
+            "rate": num(r.tracking.rate), "mpjpe_m": num(r.mpjpe.overall),
+            "mpjpe_end_m": num(r.mpjpe.end_joints),
+            "mpjpe_per_joint_m": [num(v) for v in r.mpjpe.per_joint], "swap_rate": num(r.swap_rate),
+            "jitter_m_s2": num(r.jitter), "truth_jitter_m_s2": num(r.truth_jitter),
+            "bone_std_m": num(r.bone_std), "id_switches": r.id_switches}
