@@ -20,6 +20,7 @@ from kcapture.errors import KcaptureError
 COMMAND_MODULES = (
     "kcapture.commands.validate",
     "kcapture.commands.calibrate_sync",
+    "kcapture.commands.eval",
 )
 
 
