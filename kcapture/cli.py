@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "kcapture.commands.validate",
     "kcapture.commands.calibrate_sync",
     "kcapture.commands.eval",
+    "kcapture.commands.render",
+    "kcapture.commands.export",
 )
 
 
