@@ -52,7 +52,13 @@ def _paper(rig: Rig) -> Fuser:
     return PaperFuser(rig)
 
 
-FUSERS: dict[str, Callable[[Rig], Fuser]] = {"mean": _mean, "paper": _paper}
+def _robust(rig: Rig) -> Fuser:
+    from kcapture.fusion.robust import RobustFuser
+
+    return RobustFuser(rig)
+
+
+FUSERS: dict[str, Callable[[Rig], Fuser]] = {"mean": _mean, "paper": _paper, "robust": _robust}
 
 
 def make_fuser(name: str, rig: Rig) -> Fuser:

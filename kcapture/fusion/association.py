@@ -89,6 +89,11 @@ class Associator:
         self._tracks: dict[int, _Track] = {}
         self._next_id = 1
 
+    @property
+    def track_ids(self) -> set[int]:
+        """The fused ids currently remembered (seen within `keep_s`)."""
+        return set(self._tracks)
+
     def update(self, t: float, views: list) -> list[Group]:
         """Assign the bodies of `views` (SensorView list, world frame) at world time `t` (s)."""
         if not views:

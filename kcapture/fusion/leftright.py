@@ -1,0 +1,140 @@
+"""Left/right correction: which sensors see a person from behind (and so report the skeleton with
+left and right swapped), decided per person and sensor, with hysteresis, across all sensors.
+
+The Kinect tracker assumes the person faces it, so a skeleton seen from behind comes with the
+labels swapped, and its torso normal (`skeleton.facing_direction`, from shoulders and hips) then
+points back at the sensor: one sensor alone cannot tell. kcapture keeps one facing direction per
+person in the floor plane and calls sensor n a back view when its raw torso normal points against
+it (dot below -hysteresis to switch to back, above +hysteresis to switch to front). After the swap
+every sensor's normal agrees with the facing, which is updated from them, so the decision follows a
+person turning. The one label-free cue, the feet (each foot joint lies ahead of its ankle, whatever
+the labels), sets the facing of a new person and flips it back when it persistently disagrees; a
+new person without usable feet is taken as facing the sensor that tracks most of its joints.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from kcapture.fusion.association import planar
+from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState, facing_direction
+
+HYSTERESIS: Final = 0.3  # |cos| band around side-on in which a sensor keeps its last decision
+FACING_GAIN: Final = 0.5  # weight of this tick's normals in the facing update
+FEET_MIN_M: Final = 0.04  # mean foot-ahead-of-ankle length (floor plane) that counts as a cue
+FEET_FLIP_SCORE: Final = 4.0  # accumulated disagreement with the feet that flips the facing
+FEET_DECAY: Final = 0.9
+_TORSO_LR: Final = (Joint.ShoulderLeft, Joint.ShoulderRight, Joint.HipLeft, Joint.HipRight)
+_FEET: Final = ((Joint.AnkleLeft, Joint.FootLeft), (Joint.AnkleRight, Joint.FootRight))
+
+
+@dataclass(eq=False)
+class _Person:
+    facing: np.ndarray  # (3,) unit, floor plane
+    back: dict[int, bool] = field(default_factory=dict)  # sensor id -> seen from behind
+    feet_score: float = 0.0
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 1e-9, v / n, np.nan)
+
+
+def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Label-free forward cue: sum over sensors of (foot - ankle), both sides, floor plane.
+
+    joints (S, 25, 3), states (S, 25) -> (3,), the mean per contributing foot (m); NaN if none."""
+    total, n = np.zeros(3), 0
+    for ankle, foot in _FEET:
+        ok = (states[:, ankle] == TrackingState.Tracked) & (states[:, foot] == TrackingState.Tracked)
+        if ok.any():
+            total += planar(joints[ok, foot] - joints[ok, ankle], up).sum(0)
+            n += int(ok.sum())
+    return total / n if n else np.full(3, np.nan)
+
+
+class LeftRight:
+    """Per-person facing and per-sensor front/back decision; `correct` swaps back views."""
+
+    def __init__(self, hysteresis: float = HYSTERESIS, use_feet: bool = True):
+        self.hysteresis = hysteresis
+        self.use_feet = use_feet
+        self._people: dict[int, _Person] = {}
+
+    def facing(self, person: int) -> np.ndarray | None:
+        """The person's facing direction (3,) in the floor plane, or None if unknown."""
+        p = self._people.get(person)
+        return None if p is None else p.facing
+
+    def forget(self, keep: set[int]) -> None:
+        """Drop the people not in `keep`."""
+        self._people = {k: p for k, p in self._people.items() if k in keep}
+
+    def correct(self, person: int, sensor_ids: list[int], joints: np.ndarray, states: np.ndarray,
+                up: np.ndarray):
+        """Swap the labels of the sensors that see `person` from behind.
+
+        joints (S, 25, 3) world metres, NaN rows for sensors that do not see the person;
+        states (S, 25). Returns joints, states (swapped copies) and back (S,) bool.
+        """
+        S = len(sensor_ids)
+        seen = np.isfinite(joints).all(-1).all(-1)
+        torso_ok = (states[:, _TORSO_LR] > 0).all(-1) & seen
+        normals = _unit(planar(facing_direction(joints), up))
+        normals[~torso_ok] = np.nan
+        feet = feet_direction(joints[seen], states[seen], up) if self.use_feet else np.full(3, np.nan)
+        feet_ok = bool(np.linalg.norm(feet) > FEET_MIN_M) if np.isfinite(feet).all() else False
+        p = self._people.get(person)
+        if p is None:
+            p = self._new_person(normals, states, feet if feet_ok else None)
+            if p is None:
+                return joints, states, np.zeros(S, bool)
+            self._people[person] = p
+        dots = normals @ p.facing
+        back = np.zeros(S, bool)
+        for s, sid in enumerate(sensor_ids):
+            if not seen[s]:
+                continue
+            last = p.back.get(sid)
+            d = dots[s]
+            if not np.isfinite(d):
+                back[s] = bool(last)
+            elif last is None:
+                back[s] = d < 0
+            else:
+                back[s] = (d < self.hysteresis) if last else (d < -self.hysteresis)
+            p.back[sid] = bool(back[s])
+        corrected = np.where(back[:, None], -normals, normals)
+        weight = np.isfinite(corrected).all(-1)
+        if weight.any():
+            mean = _unit(corrected[weight].sum(0))
+            if np.isfinite(mean).all():
+                p.facing = _unit((1 - FACING_GAIN) * p.facing + FACING_GAIN * mean)
+        if feet_ok:
+            agree = float(p.facing @ _unit(feet))
+            p.feet_score = FEET_DECAY * p.feet_score - agree
+            if p.feet_score > FEET_FLIP_SCORE:
+                p.facing = -p.facing
+                p.back = {sid: not b for sid, b in p.back.items()}
+                p.feet_score = 0.0
+        joints = np.where(back[:, None, None], joints[:, MIRROR_INDEX], joints)
+        states = np.where(back[:, None], states[:, MIRROR_INDEX], states)
+        return joints, states, back
+
+    @staticmethod
+    def _new_person(normals: np.ndarray, states: np.ndarray, feet: np.ndarray | None) -> _Person | None:
+        ok = np.isfinite(normals).all(-1)
+        if not ok.any():
+            return None
+        if feet is not None:
+            ref = _unit(feet)
+        else:
+            tracked = np.where(ok, (states == TrackingState.Tracked).sum(-1), -1)
+            ref = normals[int(np.argmax(tracked))]
+        signs = np.where(normals[ok] @ ref >= 0, 1.0, -1.0)
+        facing = _unit((normals[ok] * signs[:, None]).sum(0))
+        return _Person(facing if np.isfinite(facing).all() else ref)

@@ -1,0 +1,211 @@
+"""The robust fusion: each part against a known truth from a small synthetic rig (no simulator)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kcapture.camera import Intrinsics
+from kcapture.fusion import SensorView, make_fuser
+from kcapture.fusion.bodymodel import BoneModel
+from kcapture.fusion.filters import JointKalman, KalmanParams
+from kcapture.fusion.paper import PaperFuser
+from kcapture.fusion.robust import RobustFuser, RobustOptions, border_weight, weighted_median
+from kcapture.rig import Rig, SensorCalib
+from kcapture.skeleton import BONES, MIRROR_INDEX, N_JOINTS, Joint, bone_lengths
+from kcapture.transforms import invert, look_at, rotation_from_axis_angle
+
+# A standing 1.75 m person in its own frame: +X its left, +Y up, +Z forward (feet point forward).
+_LEFT = {
+    Joint.ShoulderLeft: (0.18, 1.44, 0.0), Joint.ElbowLeft: (0.24, 1.15, 0.0),
+    Joint.WristLeft: (0.27, 0.90, 0.03), Joint.HandLeft: (0.28, 0.83, 0.04),
+    Joint.HandTipLeft: (0.28, 0.73, 0.05), Joint.ThumbLeft: (0.25, 0.84, 0.09),
+    Joint.HipLeft: (0.09, 0.95, 0.0), Joint.KneeLeft: (0.10, 0.52, 0.03),
+    Joint.AnkleLeft: (0.10, 0.09, 0.0), Joint.FootLeft: (0.11, 0.03, 0.15),
+}
+_MID = {Joint.SpineBase: (0.0, 0.97, 0.0), Joint.SpineMid: (0.0, 1.18, 0.0),
+        Joint.SpineShoulder: (0.0, 1.44, 0.0), Joint.Neck: (0.0, 1.52, 0.01),
+        Joint.Head: (0.0, 1.63, 0.02)}
+
+
+def standing_body() -> np.ndarray:
+    body = np.zeros((N_JOINTS, 3))
+    for j, p in _MID.items():
+        body[j] = p
+    for j, p in _LEFT.items():
+        body[j] = p
+        body[MIRROR_INDEX[j]] = (-p[0], p[1], p[2])
+    return body
+
+
+def place(body: np.ndarray, x: float, z: float, yaw: float) -> np.ndarray:
+    """Body joints (25, 3) turned by yaw about +Y (0 faces +Z) and moved to (x, 0, z)."""
+    R = rotation_from_axis_angle(np.array([0.0, 1.0, 0.0]), yaw)
+    return body @ R.T + [x, 0.0, z]
+
+
+def front_back_rig(n: int = 2, radius: float = 2.5) -> Rig:
+    sensors = {}
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        eye = np.array([radius * np.sin(a), 1.0, 3.0 - radius * np.cos(a)])
+        sensors[f"k{i}"] = SensorCalib(f"k{i}", i, look_at(eye, np.array([0.0, 1.0, 3.0])))
+    return Rig("k0", sensors)
+
+
+def observe(rig: Rig, truth: np.ndarray, t: float, rng, noise_m: float = 0.0, mirror: bool = True,
+            tracking_id: int = 5) -> list[SensorView]:
+    """Each sensor's view of one person (world frame), labels swapped for a sensor behind it."""
+    facing = np.cross(truth[Joint.ShoulderLeft] - truth[Joint.ShoulderRight], [0.0, 1.0, 0.0])
+    views = []
+    for s in rig.sensors.values():
+        seen = truth + rng.normal(0.0, noise_m, truth.shape)
+        to_sensor = s.T_world_from_sensor[:3, 3] - truth[Joint.SpineMid]
+        if mirror and facing @ to_sensor < 0:
+            seen = seen[MIRROR_INDEX]
+        views.append(SensorView(s.sensor_id, s.name, t, np.array([tracking_id + s.sensor_id], np.uint64),
+                                seen[None], np.full((1, N_JOINTS), 2, np.uint8), s.T_world_from_sensor))
+    return views
+
+
+def _errors(frames, truths) -> np.ndarray:
+    return np.array([np.linalg.norm(f.bodies[0].joints - tr, axis=-1) for f, tr in zip(frames, truths)])
+
+
+def test_identical_views_return_the_input():
+    rig = front_back_rig(3)
+    fuser = make_fuser("robust", rig)
+    truth = place(standing_body(), 0.0, 3.0, 0.3)
+    rng = np.random.default_rng(0)
+    for k in range(40):
+        out = fuser.step(k, k / 30, observe(rig, truth, k / 30, rng, mirror=False))
+    np.testing.assert_allclose(out.bodies[0].joints, truth, atol=1e-9)
+    assert (out.bodies[0].state == 2).all()
+
+
+def test_leftright_corrects_back_views_while_turning():
+    rig = front_back_rig(2)
+    rng = np.random.default_rng(1)
+    body = standing_body()
+    cases = {"all": RobustOptions(), "leftright only": RobustOptions(outliers=False, weight_prediction=False),
+             "none": RobustOptions(leftright=False, outliers=False, weight_prediction=False)}
+    results = {}
+    for name, opts in cases.items():
+        for start in (0.0, np.pi):  # facing away from sensor 0, then towards it
+            fuser = RobustFuser(rig, opts)
+            tr_s = [place(body, 0.0, 3.0, start + 2 * np.pi * k / 120) for k in range(240)]
+            frames = [fuser.step(k, k / 30, observe(rig, tr, k / 30, rng, 0.01)) for k, tr in enumerate(tr_s)]
+            err = _errors(frames, tr_s)
+            ends = err[:, [Joint.HandLeft, Joint.HandRight, Joint.FootLeft, Joint.FootRight]].mean(1)
+            results[name, start] = (ends > 0.1).mean()
+    for start in (0.0, np.pi):
+        assert results["all", start] < 0.02  # hands and feet on the right side nearly always
+        assert results["leftright only", start] < 0.02
+        assert results["none", start] > 0.8  # a front and a back view averaged: hands in the middle
+
+
+def test_outlier_sensor_is_dropped():
+    rig = front_back_rig(3)
+    rng = np.random.default_rng(2)
+    truth = place(standing_body(), 0.0, 3.0, 0.0)
+    robust, paper = RobustFuser(rig, RobustOptions(leftright=False)), PaperFuser(rig)
+    err_r, err_p = [], []
+    for k in range(60):
+        views = observe(rig, truth, k / 30, rng, 0.005, mirror=False)
+        bad = views[1].joints.copy()
+        bad[0, Joint.HandLeft] += [0.0, 0.0, 0.5]  # one sensor half a metre off on one hand
+        views[1] = SensorView(1, "k1", k / 30, views[1].tracking_ids, bad, views[1].states,
+                              views[1].T_world_from_sensor)
+        err_r.append(np.linalg.norm(robust.step(k, k / 30, views).bodies[0].joints[Joint.HandLeft]
+                                    - truth[Joint.HandLeft]))
+        err_p.append(np.linalg.norm(paper.step(k, k / 30, views).bodies[0].joints[Joint.HandLeft]
+                                    - truth[Joint.HandLeft]))
+    assert np.mean(err_r[5:]) < 0.02
+    assert np.mean(err_p[5:]) > 0.15
+
+
+def test_filter_reduces_noise_without_lag():
+    rig = front_back_rig(1)
+    rng = np.random.default_rng(3)
+    body = standing_body()
+    truths = [place(body, -0.6 + 0.015 * k, 3.0, 0.0) for k in range(80)]  # 0.45 m/s sideways
+    off = RobustFuser(rig, RobustOptions(filter=False, bodymodel=False))
+    on = RobustFuser(rig, RobustOptions(bodymodel=False))
+    e_off, e_on = [], []
+    for k, tr in enumerate(truths):
+        views = observe(rig, tr, k / 30, rng, 0.02, mirror=False)
+        e_off.append(_errors([off.step(k, k / 30, views)], [tr]))
+        e_on.append(_errors([on.step(k, k / 30, views)], [tr]))
+    e_off, e_on = np.concatenate(e_off[30:]), np.concatenate(e_on[30:])
+    assert e_on.mean() < 0.7 * e_off.mean()
+    # no lag: the mean signed error along the motion is well under a frame's travel (1.5 cm)
+    fuser = RobustFuser(rig, RobustOptions(bodymodel=False))
+    signed = [fuser.step(k, k / 30, observe(rig, tr, k / 30, rng, 0.0, mirror=False)).bodies[0].joints[:, 0]
+              - tr[:, 0] for k, tr in enumerate(truths)]
+    assert abs(np.mean(signed[30:])) < 0.002
+
+
+def test_kalman_constant_velocity_converges():
+    kf = JointKalman(2, KalmanParams(accel_psd=1.0))
+    v = np.array([[1.0, 0.0, -0.5], [0.0, 0.2, 0.0]])
+    for k in range(60):
+        out = kf.update(k / 30, v * k / 30, np.full(2, 1e-4))
+    np.testing.assert_allclose(out, v * 59 / 30, atol=1e-3)
+    np.testing.assert_allclose(kf.predict(60 / 30), v * 2.0, atol=2e-3)
+    # a joint without measurements coasts for max_coast_s, then is unknown
+    z = np.full((2, 3), np.nan)
+    assert np.isfinite(kf.update(61 / 30, z, np.full(2, np.nan))).all()
+    assert np.isnan(kf.update(70 / 30, z, np.full(2, np.nan))).all()
+
+
+def test_bodymodel_learns_and_enforces_bone_length():
+    rng = np.random.default_rng(4)
+    body = standing_body()
+    true_len = bone_lengths(body)
+    model = BoneModel()
+    for _ in range(50):
+        model.observe(1, body + rng.normal(0, 0.005, body.shape), np.ones(N_JOINTS, bool))
+    np.testing.assert_allclose(model.lengths[1], true_len, atol=0.01)
+    stretched = body.copy()
+    hand = list(BONES).index((Joint.WristLeft, Joint.HandLeft))
+    direction = (body[Joint.HandLeft] - body[Joint.WristLeft]) / true_len[hand]
+    stretched[Joint.HandLeft] += 0.1 * direction
+    stiffness = np.full(N_JOINTS, 0.9)
+    fixed = model.enforce(1, stretched, stiffness)
+    new_len = bone_lengths(fixed)[hand]
+    assert abs(new_len - true_len[hand]) == pytest.approx(0.1 * 0.1, abs=0.003)
+
+
+def test_inferred_only_joint_has_state_1():
+    rig = front_back_rig(2)
+    rng = np.random.default_rng(5)
+    truth = place(standing_body(), 0.0, 3.0, 0.0)
+    fuser = RobustFuser(rig, RobustOptions(leftright=False))
+    views = observe(rig, truth, 0.0, rng, mirror=False)
+    for v in views:
+        v.states[0, Joint.HandRight] = 1
+        v.states[0, Joint.FootRight] = 0
+    body = fuser.step(0, 0.0, views).bodies[0]
+    assert body.state[Joint.HandRight] == 1 and body.state[Joint.SpineMid] == 2
+    assert body.state[Joint.FootRight] == 0 and np.isnan(body.joints[Joint.FootRight]).all()
+
+
+def test_border_weight_falls_to_zero_at_the_edge():
+    intr = Intrinsics.kinect_default()
+    T_world_from_sensor = np.eye(4)
+    # Kinect camera space: +X is the sensor's left, which is the image's left (u decreasing).
+    z = 2.0
+    x_edge = (intr.cx) / intr.fx * z  # the column u = 0
+    pts = np.array([[0.0, 0.0, z], [x_edge - 0.5 * 30 / intr.fx * z, 0.0, z], [x_edge + 0.1, 0.0, z],
+                    [0.0, 0.0, -1.0]])
+    w = border_weight(pts[None, None], invert(T_world_from_sensor)[None], [intr], 30.0)[0, 0]
+    np.testing.assert_allclose(w, [1.0, 0.5, 0.0, 0.0], atol=0.02)
+
+
+def test_weighted_median():
+    values = np.array([[0.0], [1.0], [10.0]])[:, None, :].repeat(3, -1)  # (3, 1, 3)
+    w = np.array([[1.0], [1.0], [1.0]])
+    np.testing.assert_allclose(weighted_median(values, w)[0], 1.0)
+    two = weighted_median(values[:2], np.array([[1.0], [3.0]]))
+    np.testing.assert_allclose(two[0], 0.75)  # two points: their weighted mean
+    assert np.isnan(weighted_median(values, np.zeros((3, 1)))).all()
