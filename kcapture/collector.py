@@ -1,0 +1,267 @@
+"""The collector: datagrams in, fused frames out (paper sec. 3 and 4.2).
+
+`Collector` is the socket-free pipeline shared by `kcapture run` (live) and `kcapture fuse`
+(offline): checks and decodes each datagram, drops and counts the bad ones by reason, aligns the
+frames in time (`kcapture.alignment`), maps them into the world frame, fuses and writes to the sinks.
+`serve` is the thin UDP loop around it: one socket, arrival times from the monotonic clock.
+
+Drop reasons: every `ProtocolError.reason` (malformed), `unknown_sensor`, `address` (source outside
+`sensors.<id>.address`), `duplicate` (a seq seen before), and from the aligner `late` and `clock`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kcapture.alignment import RESTART_S, Aligner, AlignerConfig, Tick
+from kcapture.fusion import Fuser, SensorView
+from kcapture.protocol import MAX_DATAGRAM, ProtocolError, decode, seq_delta
+from kcapture.rig import Rig
+from kcapture.skeleton import TrackingState
+from kcapture.transforms import apply
+
+log = logging.getLogger(__name__)
+
+DUP_WINDOW = 1024  # seq numbers remembered per sensor for duplicate detection
+RCVBUF_BYTES = 8 * 1024 * 1024  # asked of the kernel; absorbs bursts while a tick is being fused
+
+
+def tick_views(tick: Tick, rig: Rig) -> list[SensorView]:
+    """The tick's frames as SensorViews in the world frame, in rig order; NotTracked joints are NaN."""
+    views = []
+    for name, frame in tick.frames.items():
+        s = rig.sensors[name]
+        joints = apply(s.T_world_from_sensor, frame.positions)
+        joints[frame.states == TrackingState.NotTracked] = np.nan
+        views.append(SensorView(s.sensor_id, name, tick.frame_t[name], frame.tracking_ids, joints,
+                                frame.states, s.T_world_from_sensor))
+    return views
+
+
+@dataclass(frozen=True)
+class SensorReport:
+    """What happened to one sensor's datagrams."""
+
+    received: int  # decoded frames with this sensor id (duplicates and late ones included)
+    dropped: dict[str, int]  # reason -> count: address, duplicate, late, clock
+    used: int  # frames that went into a fused tick
+    resyncs: int
+    active: bool
+
+
+@dataclass(frozen=True)
+class CollectorStats:
+    """A snapshot of the collector's counters; latencies in seconds (NaN when none)."""
+
+    datagrams: int
+    malformed: dict[str, int]  # ProtocolError.reason -> count
+    unknown_sensor: dict[int, int]  # sensor id -> count
+    address: dict[str, int]  # source address -> count (dropped by the allowlist)
+    sensors: dict[str, SensorReport]
+    fused: int
+    ticks_by_reason: dict[str, int]
+    latency_p50_s: float
+    latency_p99_s: float
+    processing_p50_s: float  # from the moment a tick was due to its output (beyond the alignment wait)
+    processing_p99_s: float
+
+    @property
+    def dropped_total(self) -> int:
+        return (sum(self.malformed.values()) + sum(self.unknown_sensor.values()) + sum(self.address.values())
+                + sum(sum(r.dropped.values()) for r in self.sensors.values()))
+
+    def report(self) -> str:
+        """A few lines for stderr."""
+        lines = [f"datagrams {self.datagrams}, fused frames {self.fused} "
+                 f"({', '.join(f'{k} {v}' for k, v in sorted(self.ticks_by_reason.items())) or 'none'})"]
+        for name, r in self.sensors.items():
+            drops = ", ".join(f"{k} {v}" for k, v in sorted(r.dropped.items()) if v) or "none"
+            lines.append(f"  {name}: received {r.received}, used {r.used}, dropped: {drops}"
+                         + (f", clock re-syncs {r.resyncs}" if r.resyncs else ""))
+        if self.malformed:
+            lines.append("  malformed: " + ", ".join(f"{k} {v}" for k, v in sorted(self.malformed.items())))
+        if self.unknown_sensor:
+            lines.append("  unknown sensor ids: " + ", ".join(
+                f"{k} ({v})" for k, v in sorted(self.unknown_sensor.items())))
+        if self.address:
+            lines.append("  outside the address allowlist: " + ", ".join(
+                f"{k} ({v})" for k, v in sorted(self.address.items())))
+        lines.append(f"  latency p50 {self.latency_p50_s * 1e3:.1f} ms, "
+                     f"p99 {self.latency_p99_s * 1e3:.1f} ms "
+                     f"(from the last packet a tick needed); beyond the alignment wait p50 "
+                     f"{self.processing_p50_s * 1e3:.2f} ms, p99 {self.processing_p99_s * 1e3:.2f} ms")
+        return "\n".join(lines)
+
+
+class _SeqWindow:
+    """The seq numbers seen recently by one sensor, to tell duplicates from new frames."""
+
+    def __init__(self):
+        self.newest: int | None = None
+        self.seen: set[int] = set()
+
+    def is_duplicate(self, seq: int, restart_frames: int) -> bool:
+        if self.newest is None or abs(seq_delta(seq, self.newest)) > restart_frames:
+            self.newest, self.seen = seq, {seq}
+            return False
+        if seq in self.seen:
+            return True
+        self.seen.add(seq)
+        if seq_delta(seq, self.newest) > 0:
+            self.newest = seq
+            if len(self.seen) > 2 * DUP_WINDOW:
+                self.seen = {s for s in self.seen if seq_delta(self.newest, s) < DUP_WINDOW}
+        return False
+
+
+@dataclass
+class Collector:
+    """Datagrams -> checks -> alignment -> world frame -> fusion -> sinks.
+
+    clock: seconds on the same clock as the arrival times, read when a fused frame has been written
+    (for latency); None offline, where latencies are not measured. recorder: called with
+    (arrival_us, datagram) for every datagram from an allowed address (malformed ones included).
+    """
+
+    rig: Rig
+    fuser: Fuser
+    sinks: Sequence = ()
+    config: AlignerConfig = field(default_factory=AlignerConfig)
+    clock: Callable[[], float] | None = None
+    recorder: Callable[[int, bytes], None] | None = None
+
+    def __post_init__(self):
+        self.aligner = Aligner(self.rig, self.config)
+        self._by_id = {s.sensor_id: s for s in self.rig.sensors.values()}
+        self._allowed_any = (set().union(*(s.address for s in self.rig.sensors.values()))
+                             if all(s.address for s in self.rig.sensors.values()) else None)
+        self._seq = {name: _SeqWindow() for name in self.rig.sensors}
+        self._restart_frames = int(RESTART_S * self.config.fps)
+        self.datagrams = 0
+        self.malformed: Counter = Counter()
+        self.unknown: Counter = Counter()
+        self.address: Counter = Counter()
+        self.received: Counter = Counter()
+        self.dropped: dict[str, Counter] = {name: Counter() for name in self.rig.sensors}
+        self.ticks_by_reason: Counter = Counter()
+        self.fused = 0
+        self.latencies: list[float] = []
+        self.processing: list[float] = []
+
+    def feed(self, data: bytes, arrival_us: int, source: str | None = None) -> int:
+        """One datagram that arrived at `arrival_us` (collector clock, microseconds) from address
+        `source` (None: no address check, as offline). Returns the number of fused frames written."""
+        self.datagrams += 1
+        if source is not None and self._allowed_any is not None and source not in self._allowed_any:
+            self.address[source] += 1
+            return self._handle(self.aligner.advance(arrival_us * 1e-6))
+        try:
+            frame = decode(data)
+        except ProtocolError as e:
+            self.malformed[e.reason] += 1
+            frame = None
+        sensor = self._by_id.get(frame.sensor_id) if frame is not None else None
+        if frame is not None and sensor is None:
+            self.unknown[frame.sensor_id] += 1
+        if sensor is not None and source is not None and sensor.address and source not in sensor.address:
+            self.address[source] += 1
+            self.dropped[sensor.name]["address"] += 1
+            return self._handle(self.aligner.advance(arrival_us * 1e-6))
+        if self.recorder is not None:
+            self.recorder(arrival_us, bytes(data))
+        if sensor is None:
+            return self._handle(self.aligner.advance(arrival_us * 1e-6))
+        self.received[sensor.name] += 1
+        if self._seq[sensor.name].is_duplicate(frame.seq, self._restart_frames):
+            self.dropped[sensor.name]["duplicate"] += 1
+            return self._handle(self.aligner.advance(arrival_us * 1e-6))
+        return self._handle(self.aligner.push(sensor.name, frame, arrival_us * 1e-6))
+
+    def poll(self, now_s: float) -> int:
+        """Emit the ticks whose deadline has passed by `now_s` (no packet came)."""
+        return self._handle(self.aligner.advance(now_s))
+
+    def flush(self) -> int:
+        """End of input: emit every tick still pending."""
+        return self._handle(self.aligner.flush())
+
+    def _handle(self, ticks: list[Tick]) -> int:
+        for tick in ticks:
+            fused = self.fuser.step(tick.index, tick.t, tick_views(tick, self.rig))
+            for sink in self.sinks:
+                sink.write(fused)
+            self.fused += 1
+            self.ticks_by_reason[tick.reason] += 1
+            if self.clock is not None and tick.reason in ("complete", "deadline"):
+                out = self.clock()
+                needed = tick.ready_s if tick.reason == "complete" else tick.last_arrival_s
+                if math.isfinite(needed):
+                    self.latencies.append(out - needed)
+                self.processing.append(out - tick.ready_s)
+        return len(ticks)
+
+    def stats(self) -> CollectorStats:
+        track = self.aligner.stats()
+        sensors = {}
+        for name in self.rig.sensors:
+            tr = track[name]
+            dropped = dict(self.dropped[name])
+            dropped.update(late=tr.late, clock=tr.clock_dropped)
+            sensors[name] = SensorReport(self.received[name], dropped, tr.used, tr.resyncs, tr.active)
+
+        def pct(values, q):
+            return float(np.percentile(values, q)) if values else math.nan
+
+        return CollectorStats(self.datagrams, dict(self.malformed), dict(self.unknown), dict(self.address),
+                              sensors, self.fused, dict(self.ticks_by_reason),
+                              pct(self.latencies, 50), pct(self.latencies, 99),
+                              pct(self.processing, 50), pct(self.processing, 99))
+
+
+def now_us() -> int:
+    """The collector clock: monotonic microseconds (what recordings store as arrival_us)."""
+    return time.monotonic_ns() // 1000
+
+
+def open_socket(host: str, port: int) -> socket.socket:
+    """A bound UDP socket with a large receive buffer; port 0 picks a free port."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+    sock.bind((host, port))
+    return sock
+
+
+def serve(collector: Collector, sock: socket.socket, stop: threading.Event | None = None,
+          frames: int | None = None, duration_s: float | None = None,
+          on_status: Callable[[], None] | None = None, status_every_s: float = 0.5,
+          poll_s: float = 0.002) -> None:
+    """Receive on `sock` until `stop` is set, `frames` fused frames were written or `duration_s`
+    passed. `on_status` is called about every `status_every_s` (the status line).
+    Ctrl-C propagates; the caller flushes and closes."""
+    stop = stop or threading.Event()
+    sock.settimeout(poll_s)
+    start = last_status = time.monotonic()
+    recv = sock.recvfrom
+    while not stop.is_set():
+        try:
+            data, addr = recv(MAX_DATAGRAM + 1)
+            collector.feed(data, now_us(), addr[0])
+        except TimeoutError:
+            collector.poll(time.monotonic())
+        if frames is not None and collector.fused >= frames:
+            return
+        now = time.monotonic()
+        if duration_s is not None and now - start >= duration_s:
+            return
+        if on_status is not None and now - last_status >= status_every_s:
+            last_status = now
+            on_status()

@@ -1,0 +1,105 @@
+"""Sending datagrams to a collector in real time: a recording replayed, or a simulated live sensor.
+
+The schedule functions are pure (records in, (send time s, datagram) out); `send_paced` is the thin
+socket layer that sleeps until each send time.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+
+from kcapture.protocol import HEADER_SIZE, MAGIC, Frame, encode, seq_delta
+
+_SENSOR_ID = struct.Struct("<H")  # header offset 6
+_SEQ_TS = struct.Struct("<IQ")  # header offset 8: seq u32, timestamp_us u64
+
+
+def _is_frame(data: bytes) -> bool:
+    return len(data) >= HEADER_SIZE and data[:4] == MAGIC
+
+
+def rewrite_header(data: bytes, sensor_id: int | None = None, seq_add: int = 0, ts_add_us: int = 0) -> bytes:
+    """A datagram with its sensor_id replaced and seq/timestamp shifted; non-KCAP bytes unchanged."""
+    if not _is_frame(data) or (sensor_id is None and not seq_add and not ts_add_us):
+        return data
+    out = bytearray(data)
+    if sensor_id is not None:
+        _SENSOR_ID.pack_into(out, 6, sensor_id)
+    seq, ts = _SEQ_TS.unpack_from(out, 8)
+    _SEQ_TS.pack_into(out, 8, (seq + seq_add) % 2**32, max(0, ts + ts_add_us))
+    return bytes(out)
+
+
+def replay_schedule(records: list[tuple[int, bytes]], sensor_id: int | None = None,
+                    rate: float | None = None, speed: float = 1.0, loop: bool = False,
+                    ) -> Iterator[tuple[float, bytes]]:
+    """(send time s from the start, datagram) for a recording's (arrival_us, datagram) records.
+
+    Paced by the recorded arrival times (divided by `speed`), or at a steady `rate` Hz when given.
+    With `loop`, each pass shifts seq and timestamp_us past the previous one so the collector sees a
+    continuous stream (no duplicates, no clock jump).
+    """
+    if not records:
+        return
+    if speed <= 0 or (rate is not None and rate <= 0):
+        raise ValueError(f"speed and rate must be positive, got speed {speed}, rate {rate}")
+    t0 = records[0][0]
+    if rate is None:
+        offsets = [max(0.0, (a - t0) * 1e-6) / speed for a, _ in records]
+        period = (offsets[-1] / max(1, len(records) - 1)) if len(records) > 1 else 1 / 30
+    else:
+        period = 1.0 / (rate * speed)
+        offsets = [i * period for i in range(len(records))]
+    frames = [_SEQ_TS.unpack_from(d, 8) for _, d in records if _is_frame(d)]
+    seq_span = ts_span = 0
+    if frames:
+        seqs = [s for s, _ in frames]
+        ts = [t for _, t in frames]
+        seq_span = max(seq_delta(s, seqs[0]) for s in seqs) + 1
+        step_us = (max(ts) - min(ts)) / max(1, seq_span - 1)
+        ts_span = round(max(ts) - min(ts) + step_us) if seq_span > 1 else 33333
+    lap = 0
+    while True:
+        base = lap * (offsets[-1] + period)
+        for off, (_, data) in zip(offsets, records):
+            yield base + off, rewrite_header(data, sensor_id, lap * seq_span, lap * ts_span)
+        if not loop:
+            return
+        lap += 1
+
+
+def frame_schedule(items: Iterable[tuple[float, Frame]]) -> Iterator[tuple[float, bytes]]:
+    """Encode (send time s, Frame) pairs, e.g. from the simulator's live stream."""
+    for t, frame in items:
+        yield t, encode(frame)
+
+
+def send_paced(schedule: Iterable[tuple[float, bytes]], address: tuple[str, int],
+               stop: threading.Event | None = None, sock: socket.socket | None = None,
+               clock: Callable[[], float] = time.monotonic) -> int:
+    """Send each datagram at its time (s after the first call), to `address`. Returns the count sent.
+    A send time already past is sent at once (the schedule catches up)."""
+    own = sock is None
+    sock = sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    start = clock()
+    sent = 0
+    try:
+        for t, data in schedule:
+            if stop is not None and stop.is_set():
+                break
+            wait = start + t - clock()
+            if wait > 0:
+                time.sleep(wait)
+            try:
+                sock.sendto(data, address)
+                sent += 1
+            except ConnectionRefusedError:  # an ICMP port-unreachable from an earlier datagram
+                continue
+    finally:
+        if own:
+            sock.close()
+    return sent

@@ -1,0 +1,287 @@
+"""The online aligner on synthetic streams with a known truth (pure logic, simulated clock).
+
+The factories here (`make_rig`, `make_streams`, `truth_joints`) are shared by the collector, run
+and offline tests.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+
+from kcapture.alignment import Aligner, AlignerConfig
+from kcapture.protocol import Frame
+from kcapture.rig import Rig, SensorCalib
+from kcapture.transforms import apply, invert, look_at
+
+FPS = 30.0
+PERIOD = 1 / FPS
+_OFFSETS = np.random.default_rng(7).normal(0.0, 0.15, (25, 3)) + [0.0, 1.0, 0.0]
+
+
+def make_rig(n: int = 2, time_offsets=(0.0, -0.021, 0.013), address: dict | None = None) -> Rig:
+    """k0 at the world origin (main), the others on a 3 m circle looking at (0, 1, 2.5)."""
+    sensors = {}
+    for i in range(n):
+        name = f"k{i}"
+        if i == 0:
+            T = np.eye(4)
+        else:
+            angle = np.pi * i / max(1, n - 1)
+            eye = np.array([2.5 * np.sin(angle), 1.0, 2.5 - 2.5 * np.cos(angle)])
+            # look_at gives an OpenCV-style camera; flip to Kinect camera space (+X left, +Y up).
+            T = look_at(eye, np.array([0.0, 1.0, 2.5])) @ np.diag([-1.0, -1.0, 1.0, 1.0])
+        sensors[name] = SensorCalib(name, i, T, time_offset=time_offsets[i],
+                                    address=tuple((address or {}).get(name, ())))
+    return Rig("k0", sensors)
+
+
+def truth_joints(t: np.ndarray, n_people: int = 1) -> np.ndarray:
+    """(..., P, 25, 3) world metres: people walking slowly (0.3 m/s) in front of k0."""
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    p = np.arange(n_people)
+    centre = np.stack([0.8 * np.sin(0.4 * t) + 1.2 * p - 0.6 * (n_people - 1), 0.0 * t + 0.0 * p,
+                       2.5 + 0.3 * np.cos(0.4 * t) + 0.0 * p], axis=-1)  # (..., P, 3)
+    return centre[..., None, :] + _OFFSETS
+
+
+def make_streams(rig: Rig, duration: float = 3.0, latency=0.008, jitter=0.002, seed: int = 0,
+                 n_people: int = 1, start: float = 100.0) -> dict[str, list[tuple[float, Frame, float]]]:
+    """Per sensor: (arrival s, Frame, capture world s), frames at 30 Hz with a per-sensor phase.
+
+    Timestamps are on each sensor's clock: timestamp_us = (world capture time - time_offset) * 1e6.
+    """
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k, (name, s) in enumerate(rig.sensors.items()):
+        phase = 0.0 if k == 0 else rng.uniform(-0.4, 0.4) * PERIOD
+        tc = start + phase + np.arange(int(duration * FPS)) * PERIOD
+        joints = truth_joints(tc, n_people)
+        T_sensor_from_world = invert(s.T_world_from_sensor)
+        frames = []
+        for i, t in enumerate(tc):
+            pos = apply(T_sensor_from_world, joints[i])
+            f = Frame(s.sensor_id, 1000 + i, round((t - s.time_offset) * 1e6),
+                      tracking_ids=np.arange(1, n_people + 1, dtype=np.uint64) + 100 * k,
+                      positions=pos.astype(np.float32).astype(np.float64),
+                      states=np.full((n_people, 25), 2, np.uint8))
+            frames.append((t + latency + abs(rng.normal(0, jitter)), f, t))
+        out[name] = frames
+    return out
+
+
+def merged(streams: dict, drop=None) -> list[tuple[float, str, Frame, float]]:
+    """All frames in arrival order: (arrival, name, frame, capture t)."""
+    items = [(a, name, f, t) for name, fs in streams.items() for a, f, t in fs
+             if drop is None or not drop(name, f)]
+    return sorted(items, key=lambda x: x[0])
+
+
+def run_aligner(rig, items, config=None, poll_every: float | None = None, rng=None):
+    al = Aligner(rig, config or AlignerConfig())
+    ticks = []
+    last = None
+    for a, name, f, _ in items:
+        if poll_every is not None and last is not None:
+            tp = last + rng.uniform(0, poll_every)
+            while tp < a:
+                ticks += al.advance(tp)
+                tp += rng.uniform(0, poll_every)
+        ticks += al.push(name, f, a)
+        last = a
+    ticks += al.advance(last + 5.0)
+    ticks += al.flush()
+    return al, ticks
+
+
+def check_ticks(ticks, capture_t: dict):
+    """Tick indices count up, times increase, each selected frame lies within half a frame."""
+    assert [t.index for t in ticks] == list(range(len(ticks)))
+    times = np.array([t.t for t in ticks])
+    assert np.all(np.diff(times) > PERIOD / 2)
+    for tick in ticks:
+        for name, ft in tick.frame_t.items():
+            assert abs(ft - tick.t) <= PERIOD / 2 + 1e-6
+            assert abs(ft - capture_t[(name, tick.frames[name].seq)]) < 1e-5
+
+
+def capture_times(streams):
+    return {(name, f.seq): t for name, fs in streams.items() for _, f, t in fs}
+
+
+def test_clean_streams_one_tick_per_main_frame_with_every_sensor():
+    rig = make_rig(3)
+    streams = make_streams(rig, duration=2.0)
+    al, ticks = run_aligner(rig, merged(streams))
+    check_ticks(ticks, capture_times(streams))
+    main_t = np.array([t for _, _, t in streams["k0"]])
+    inside = [t for t in ticks if t.t <= main_t[-1] + 1e-6]
+    # The first tick may come from another sensor's earlier frame (start-up); after it, the ticks
+    # are the main frames.
+    assert abs(inside[0].t - main_t[0]) < PERIOD
+    assert np.allclose([t.t for t in inside[1:]], main_t[main_t > inside[0].t + PERIOD / 2], atol=1e-6)
+    middle = inside[1:-1]
+    assert all(set(t.frames) == {"k0", "k1", "k2"} for t in middle)
+    assert all(t.reason == "complete" for t in middle)
+    # Complete ticks are emitted on the arrival of their last frame (latency 8 ms + jitter), without
+    # waiting for the frame after it.
+    last = [max(a for s in streams.values() for a, f, _ in s if f is t.frames.get(f"k{f.sensor_id}"))
+            for t in middle]
+    assert np.allclose([t.ready_s for t in middle], last)
+    assert max(t.ready_s - t.t for t in middle) < PERIOD / 2 + 0.02
+    # After the streams end, the world clock ticks on (deadline) until every sensor is inactive.
+    tail = [t for t in ticks if t.t > main_t[-1] + 1e-6]
+    assert tail and all(not t.frames for t in tail[1:])
+    assert tail[-1].t < main_t[-1] + 1.1
+
+
+def test_loss_and_reordering_keep_the_main_grid():
+    rig = make_rig(3)
+    streams = make_streams(rig, duration=3.0, jitter=0.02, seed=1)  # jitter 20 ms reorders frames
+    rng = np.random.default_rng(2)
+    lost = {(name, f.seq) for name, fs in streams.items() for _, f, _ in fs if rng.random() < 0.2}
+    items = merged(streams, drop=lambda name, f: (name, f.seq) in lost)
+    k1 = [f.seq for _, name, f, _ in items if name == "k1"]
+    assert any(b < a for a, b in zip(k1, k1[1:]))  # frames do arrive out of order
+    al, ticks = run_aligner(rig, items)
+    check_ticks(ticks, capture_times(streams))
+    main_t = np.array([t for _, _, t in streams["k0"]])
+    got = np.array([t.t for t in ticks])
+    # Every main frame time gets a tick, lost ones included (predicted on the grid within 1 us).
+    nearest = np.abs(got[:, None] - main_t[None, 1:]).min(0)  # the first may go to a start-up tick
+    assert nearest.max() < 1e-5
+    # A sensor is present in a tick exactly when its frame for that time was received.
+    for tick in ticks[2:-2]:
+        for name in rig.sensors:
+            want = [f.seq for a, f, t in streams[name] if abs(t - tick.t) <= PERIOD / 2
+                    and (name, f.seq) not in lost and a <= tick.ready_s]
+            assert (name in tick.frames) == bool(want), (tick.index, name)
+    # Late = older than the last tick already emitted when it arrived (the 20 ms jitter makes some).
+    ready = np.array([t.ready_s for t in ticks])
+    tick_t = np.maximum.accumulate([t.t for t in ticks])
+    expected = 0
+    for a, _, _, t in items:
+        k = np.searchsorted(ready, a) - 1
+        expected += bool(k >= 0 and t < tick_t[k] - 1e-6)
+    assert expected > 0
+    assert sum(s.late for s in al.stats().values()) == expected
+
+
+def test_polling_times_do_not_change_the_ticks():
+    rig = make_rig(3)
+    streams = make_streams(rig, duration=3.0, jitter=0.03, seed=3)
+    rng = np.random.default_rng(4)
+    items = merged(streams, drop=lambda name, f: rng.random() < 0.2)
+    items = [x for x in items if not (x[1] == "k1" and 101.0 < x[3] < 102.5)]  # a silent sensor
+    _, a = run_aligner(rig, items)
+    _, b = run_aligner(rig, items, poll_every=0.01, rng=np.random.default_rng(5))
+    key = [(t.index, round(t.t, 9), tuple((n, f.seq) for n, f in t.frames.items())) for t in a]
+    assert key == [(t.index, round(t.t, 9), tuple((n, f.seq) for n, f in t.frames.items())) for t in b]
+
+
+def test_sensor_silent_for_3s_goes_inactive_and_rejoins():
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=6.0)
+    gap = (101.0, 104.0)
+    items = merged(streams, drop=lambda name, f: name == "k1"
+                   and gap[0] <= f.timestamp_us * 1e-6 + rig.sensors["k1"].time_offset < gap[1])
+    al, ticks = run_aligner(rig, items)
+    check_ticks(ticks, capture_times(streams))
+    during = [t for t in ticks if gap[0] + 0.1 < t.t < gap[1] - 0.1]
+    assert during and all(set(t.frames) == {"k0"} for t in during)
+    # Waiting on k1 costs the deadline for the first second, then k1 is inactive and ticks complete.
+    waited = [t for t in during if t.t < gap[0] + 0.9]
+    assert all(t.reason == "deadline" for t in waited)
+    assert all(t.reason == "complete" for t in during if t.t > gap[0] + 1.2)
+    after = [t for t in ticks if gap[1] + 0.1 < t.t < 105.9]
+    assert after and all(set(t.frames) == {"k0", "k1"} for t in after)
+
+
+def test_main_sensor_silent_keeps_a_30hz_world_clock():
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=5.0)
+    gap = (101.0, 103.0)
+    items = merged(streams, drop=lambda name, f: name == "k0" and gap[0] <= f.timestamp_us * 1e-6 < gap[1])
+    _, ticks = run_aligner(rig, items)
+    check_ticks(ticks, capture_times(streams))
+    during = np.array([t.t for t in ticks if gap[0] < t.t < gap[1]])
+    assert len(during) == pytest.approx(2.0 * FPS, abs=2)
+    assert np.allclose(np.diff(during), PERIOD, atol=0.002)
+    assert all(set(t.frames) == {"k1"} for t in ticks if gap[0] + 0.05 < t.t < gap[1] - 0.05)
+
+
+def _jump(streams, name, after_seq, jump_us):
+    out = []
+    for a, f, t in streams[name]:
+        if f.seq >= after_seq:
+            f = Frame(f.sensor_id, f.seq, f.timestamp_us + jump_us, f.kind, f.tracking_ids, f.positions,
+                      f.states)
+        out.append((a, f, t))
+    return {**streams, name: out}
+
+
+def test_clock_jump_is_resynchronised_from_seq(caplog):
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=4.0, jitter=0.01)
+    streams = _jump(streams, "k1", 1050, 5_000_000)
+    with caplog.at_level(logging.WARNING, logger="kcapture.alignment"):
+        al, ticks = run_aligner(rig, merged(streams))
+    assert "clock jumped +5.000 s" in caplog.text
+    check_ticks(ticks, capture_times(streams))  # the frames still land at their true capture times
+    assert al.stats()["k1"].resyncs == 1
+    inside = [t for t in ticks if t.t < 100 + 119 * PERIOD]
+    assert all(set(t.frames) == {"k0", "k1"} for t in inside[1:])
+
+
+def test_repeated_clock_jumps_drop_the_sensor(caplog):
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=4.0)
+    for k, seq in enumerate((1010, 1020, 1030, 1040)):
+        streams = _jump(streams, "k1", seq, (-1) ** k * 2_000_000)
+    with caplog.at_level(logging.WARNING, logger="kcapture.alignment"):
+        al, ticks = run_aligner(rig, merged(streams), AlignerConfig(max_resyncs=3))
+    assert "sensor dropped" in caplog.text
+    st = al.stats()["k1"]
+    assert st.resyncs == 4 and st.clock_dropped == 120 - 40
+    after = [t for t in ticks if 100 + 41 * PERIOD < t.t < 100 + 119 * PERIOD]
+    assert len(after) == 119 - 41 and all(set(t.frames) == {"k0"} for t in after)
+    assert all(t.reason == "complete" for t in after)  # nobody waits for a dropped sensor
+
+
+def test_sender_restart_resyncs_by_arrival_time():
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=4.0)
+    out = []
+    for a, f, t in streams["k1"]:
+        if f.seq >= 1060:  # restarted: seq from 0, clock from a new origin
+            f = Frame(f.sensor_id, f.seq - 1060, f.timestamp_us - 90_000_000, f.kind, f.tracking_ids,
+                      f.positions, f.states)
+        out.append((a, f, t))
+    streams["k1"] = out
+    al, ticks = run_aligner(rig, merged(streams))
+    assert al.stats()["k1"].restarts == 1
+    late = [t for t in ticks if 102.2 < t.t < 100 + 119 * PERIOD]
+    assert late and all("k1" in t.frames for t in late)
+    # Re-synchronised from arrival times: within the arrival jitter of the truth, not a frame off.
+    err = [abs(t.frame_t["k1"] - capture_times(streams)[("k1", t.frames["k1"].seq)]) for t in late
+           if "k1" in t.frames and t.frames["k1"].seq < 1000]
+    assert err and max(err) < 0.01
+
+
+def test_late_frames_are_counted_and_not_used():
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=2.0)
+    delayed = {1020, 1021, 1022}
+    items = [(a + (0.5 if name == "k1" and f.seq in delayed else 0.0), name, f, t)
+             for a, name, f, t in merged(streams)]
+    items.sort(key=lambda x: x[0])
+    al, ticks = run_aligner(rig, items)
+    assert al.stats()["k1"].late == 3
+    assert not any(t.frames.get("k1") is not None and t.frames["k1"].seq in delayed for t in ticks)
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="latency_s"):
+        AlignerConfig(latency_s=0)
