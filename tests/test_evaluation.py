@@ -177,3 +177,48 @@ def test_eval_command_on_a_perturbed_fused_file(tmp_path, capsys):
     assert rows["k1"]["swap_rate"] > 0.95 and rows["k0"]["swap_rate"] < 0.02
     assert 0.9 < rows["k0"]["rate"] < 0.99
     assert rows["k0"]["mpjpe_m"] < 0.03
+
+
+def test_multitrack_reader_maps_alphabetical_columns_to_sdk_order(tmp_path):
+    from kcapture.kinectmultitrack import read_multitrack
+    from kcapture.skeleton import JOINT_NAMES
+
+    names = sorted(JOINT_NAMES)
+    header = ["Study_Id", "Kinect_Config", "Scenario_Id", "Tracker_Time", "Person_Id", "Skeleton_Id",
+              "Kinect_Id"] + [f"{n}_{a}" for n in names for a in "XYZ"]
+    rows = []
+    for tick, ip, offset in ((100, "10.0.0.2", 0.0), (100, "10.0.0.1", 1.0), (133, "10.0.0.2", 2.0)):
+        values = [JOINT_NAMES.index(n) + offset + 0.1 * k for n in names for k in range(3)]
+        if ip == "10.0.0.1":
+            values[0] = -9999  # AnkleLeft_X of the second view missing
+        rows.append(["1", "0", "3", str(tick), "0", "0", ip] + [repr(v) for v in values])
+    (tmp_path / "log.csv").write_text("\n".join(", ".join(r) for r in [header] + rows) + "\n")
+    m = read_multitrack(tmp_path / "log.csv")
+    assert m.sensors == ("10.0.0.2", "10.0.0.1")
+    np.testing.assert_allclose(m.t, [0.1, 0.133])
+    np.testing.assert_allclose(m.joints[0, 0, :, 0], np.arange(N_JOINTS))  # SDK order restored
+    np.testing.assert_allclose(m.joints[0, 1, 3], [4.0, 4.1, 4.2])  # Head = 3
+    assert np.isnan(m.joints[0, 1, 14, 0]) and not np.isnan(m.joints[0, 1, 14, 1])  # AnkleLeft = 14
+    assert np.isnan(m.joints[1, 1]).all()  # no row of the second view at tick 133
+
+
+# The README's mean per-joint distance between the two real views (cm): standing, stepping, walking.
+MULTITRACK_DISTANCES = {"Study_10_Kinect_0": (3.6, 6.1, 10.9), "Study_10_Kinect_1": (6.9, 12.5, 15.7)}
+
+
+@pytest.mark.parametrize("study", sorted(MULTITRACK_DISTANCES))
+def test_real_two_kinect_views_agree_as_documented_and_fusing_steadies_bones(shared_data, study):
+    from kcapture.kinectmultitrack import mean_fusion, read_multitrack, view_distance
+
+    (path,) = (shared_data / "kinect2x_kinectmultitrack").glob(f"{study}_*.csv")
+    m = read_multitrack(path)
+    assert m.joints.shape[1:] == (2, N_JOINTS, 3) and np.isfinite(m.joints).all()
+    for scenario, expected_cm in zip((1, 2, 3), MULTITRACK_DISTANCES[study]):
+        s = m.select(scenario)
+        assert view_distance(s.joints) * 100 == pytest.approx(expected_cm, abs=0.1)
+        fused = mean_fusion(s.joints)
+        view_bone = [np.nanmean(bone_length_std(s.joints[:, v])) for v in (0, 1)]
+        # The mean of two real views: bone lengths at least as steady as the steadier view, less jitter.
+        assert np.nanmean(bone_length_std(fused)) <= min(view_bone) + 1e-4
+        if scenario > 1:  # moving: the fused skeleton is smoother than either view
+            assert jitter(s.t, fused) < min(jitter(s.t, s.joints[:, v]) for v in (0, 1))
