@@ -96,6 +96,7 @@ class Associator:
 
     def update(self, t: float, views: list) -> list[Group]:
         """Assign the bodies of `views` (SensorView list, world frame) at world time `t` (s)."""
+        self._tracks = {i: tr for i, tr in self._tracks.items() if t - tr.last_t <= self.keep_s}
         if not views:
             return []
         up = rig_up([v.T_world_from_sensor for v in views])
@@ -118,7 +119,6 @@ class Associator:
             members[track.id] = new_group
         groups = self._update_tracks(t, views, centres, members)
         self._merge_duplicates(groups)
-        self._tracks = {i: tr for i, tr in self._tracks.items() if t - tr.last_t <= self.keep_s}
         return groups
 
     def _predict(self, track: _Track, t: float, up: np.ndarray) -> np.ndarray:
