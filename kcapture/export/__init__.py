@@ -73,9 +73,9 @@ def check_fps(fps: float) -> float:
 
 
 def uniform_times(t: np.ndarray, fps: float) -> np.ndarray:
-    """Times t[0] + k / fps covering [t[0], t[-1]] (within half a frame): (G,) seconds."""
+    """Times t[0] + k / fps up to t[-1] (1 % of a frame of slack): (G,) seconds."""
     fps = check_fps(fps)
-    n = int(np.floor((t[-1] - t[0]) * fps + 0.5)) + 1
+    n = int(np.floor((t[-1] - t[0]) * fps + 0.01)) + 1
     return t[0] + np.arange(n) / fps
 
 
