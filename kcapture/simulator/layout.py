@@ -1,0 +1,74 @@
+"""Sensor poses of the simulated studio and per-unit intrinsics.
+
+Room frame (the floor frame): metres, +Y up, floor at y = 0, the capture area centred on the origin,
+the person's starting heading is +Z (facing the main sensor in every layout).
+"""
+
+from __future__ import annotations
+
+from typing import Final
+
+import numpy as np
+
+from kcapture.camera import KINECT_DEPTH_FACTORY, KINECT_DEPTH_SIZE, Intrinsics
+from kcapture.transforms import look_at, make_transform, rotation_from_axis_angle
+
+LAYOUTS: Final = ("front-back", "ring", "arc")
+SENSOR_DISTANCE_M: Final = 2.6  # sensor to capture-area centre, within the 0.5-4.5 m depth range
+AIM_POINT: Final = np.array([0.0, 0.9, 0.0])  # sensors aim at a standing person's middle
+# Spread of one unit's factory calibration around the typical values (design.md).
+_INTRINSIC_SPREAD: Final = dict(f=2.0, c=2.5, k1=0.006, k2=0.015, k3=0.015, p=2e-4)
+
+
+def _placements(layout: str, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(eye, target) in the room frame for each of n sensors; sensor 0 in front at +Z."""
+    d = SENSOR_DISTANCE_M
+    out = []
+    if layout == "front-back":
+        # The paper's Fig. 2: one sensor in front, one behind; more units alternate, side by side.
+        for i in range(n):
+            side = 1.0 if i % 2 == 0 else -1.0
+            pair = i // 2
+            lateral = 0.8 * ((pair + 1) // 2) * (1.0 if pair % 2 else -1.0)
+            out.append((np.array([lateral, 1.0, side * d]), AIM_POINT + [lateral * 0.5, 0, 0]))
+    elif layout == "ring":
+        for i in range(n):
+            a = 2 * np.pi * i / n
+            out.append((np.array([d * np.sin(a), 1.7, d * np.cos(a)]), AIM_POINT))
+    elif layout == "arc":
+        spread = np.radians(60.0) if n > 1 else 0.0
+        for i in range(n):
+            a = 0.0 if n == 1 else -spread + 2 * spread * i / (n - 1)
+            out.append((np.array([d * np.sin(a), 1.2, d * np.cos(a)]), AIM_POINT))
+    else:
+        raise ValueError(f"unknown layout {layout!r} (known: {', '.join(LAYOUTS)})")
+    return out
+
+
+def sensor_poses(layout: str, n: int, rng: np.random.Generator, jitter: bool = True) -> list[np.ndarray]:
+    """`T_room_from_sensor` (4, 4) of each of n Kinects of `layout`, with a few cm and degrees of
+    placement jitter (a tripod is never exactly where the plan says)."""
+    poses = []
+    for eye, target in _placements(layout, n):
+        if jitter:
+            eye = eye + rng.normal(0.0, 0.04, 3)
+            target = target + rng.normal(0.0, 0.05, 3)
+        T = look_at(eye, target)
+        if jitter:  # a small roll: tripod heads are not levelled
+            roll = make_transform(rotation_from_axis_angle(np.array([0.0, 0, 1]), rng.normal(0, 0.02)),
+                                  np.zeros(3))
+            T = T @ roll
+        poses.append(T)
+    return poses
+
+
+def unit_intrinsics(rng: np.random.Generator, camera_name: str) -> Intrinsics:
+    """One Kinect v2 unit's depth/IR intrinsics, drawn around the factory values (plumb_bob)."""
+    f0, s = KINECT_DEPTH_FACTORY, _INTRINSIC_SPREAD
+    fx = f0["fx"] + rng.normal(0, s["f"])
+    fy = fx * (1 + rng.normal(0, 5e-4))
+    k1, k2, _, _, k3 = f0["dist"]
+    dist = (k1 + rng.normal(0, s["k1"]), k2 + rng.normal(0, s["k2"]), rng.normal(0, s["p"]),
+            rng.normal(0, s["p"]), k3 + rng.normal(0, s["k3"]))
+    return Intrinsics(KINECT_DEPTH_SIZE, float(fx), float(fy), float(f0["cx"] + rng.normal(0, s["c"])),
+                      float(f0["cy"] + rng.normal(0, s["c"])), tuple(float(v) for v in dist), camera_name)
