@@ -86,11 +86,21 @@ def occluded_joints(joints_sensor: np.ndarray, heights) -> np.ndarray:
     pts = joints_sensor.reshape(N, P * 25, 3)
     dist = np.linalg.norm(pts, axis=-1, keepdims=True)
     stop = pts * np.clip(1.0 - OCCLUSION_MARGIN_M / np.maximum(dist, 1e-9), 0.0, 1.0)
-    origin = np.zeros_like(stop)
-    # A capsule that contains the joint is the joint's own flesh, not an occluder.
-    own = _point_segment_distance(pts[:, :, None], a[:, None], b[:, None]) < radius + 0.01
-    near = _segment_distance(origin[:, :, None], stop[:, :, None], a[:, None], b[:, None]) < radius
-    return (near & ~own).any(axis=-1).reshape(N, P, 25)
+    # Pre-filter with each capsule's bounding sphere, on scalars: |c - t stop| < half length + r.
+    centre = 0.5 * (a + b)
+    bound = 0.5 * np.linalg.norm(b - a, axis=-1) + radius
+    cs = stop @ np.swapaxes(centre, 1, 2)  # (N, R, M)
+    ss = np.einsum("nri,nri->nr", stop, stop)[..., None]
+    tt = np.clip(cs / np.maximum(ss, 1e-12), 0.0, 1.0)
+    d2 = np.einsum("nmi,nmi->nm", centre, centre)[:, None, :] - 2 * tt * cs + tt * tt * ss
+    n, r, m = np.nonzero(d2 < (bound * bound)[:, None, :])
+    # Exact test on the candidates; a capsule that contains the joint is its own flesh.
+    near = _segment_distance(np.zeros((len(n), 3)), stop[n, r], a[n, m], b[n, m]) < radius[m]
+    own = _point_segment_distance(pts[n, r], a[n, m], b[n, m]) < radius[m] + 0.01
+    out = np.zeros((N, P * 25), dtype=bool)
+    hit = near & ~own
+    out[n[hit], r[hit]] = True
+    return out.reshape(N, P, 25)
 
 
 def _capsule_mesh(p0: np.ndarray, p1: np.ndarray, radius: float, resolution: int):
