@@ -3,6 +3,7 @@
 session.yaml:
     main: k0                    # the main sensor
     board: board.yaml           # relative to the session folder
+    world_board: world_board.yaml   # optional: the world-origin board of extrinsics/, if not `board`
     fps: 30
     sensors:
       - {id: k0, sensor_id: 0}
@@ -36,6 +37,7 @@ class Session:
     board_file: str
     sensors: tuple[SessionSensor, ...]
     fps: float = 30.0
+    world_board_file: str | None = None  # the extrinsics board when it differs from board_file
 
     @property
     def sensor_names(self) -> list[str]:
@@ -51,6 +53,11 @@ class Session:
     @property
     def board_path(self) -> Path:
         return self.root / self.board_file
+
+    @property
+    def world_board_path(self) -> Path:
+        """The board seen in `<sensor>/extrinsics/`: `world_board` if given, else `board`."""
+        return self.root / (self.world_board_file or self.board_file)
 
     def intrinsics_dir(self, name: str) -> Path:
         return self.root / name / "intrinsics"
@@ -73,8 +80,11 @@ class Session:
             if s.coarse_T_world_from_sensor is not None:
                 d["coarse_T_world_from_sensor"] = np.asarray(s.coarse_T_world_from_sensor).tolist()
             sensors.append(d)
-        return {"main": self.main, "board": self.board_file, "fps": float(self.fps),
-                "sensors": sensors}
+        d: dict = {"main": self.main, "board": self.board_file}
+        if self.world_board_file is not None:
+            d["world_board"] = self.world_board_file
+        d.update({"fps": float(self.fps), "sensors": sensors})
+        return d
 
 
 def read_session(root: str | os.PathLike) -> Session:
@@ -83,7 +93,8 @@ def read_session(root: str | os.PathLike) -> Session:
     if not root.is_dir():
         raise FormatError(f"{root}: session folder not found")
     path = root / "session.yaml"
-    k = Keys(load_yaml_mapping(path), f"{path}:", allowed={"main", "board", "fps", "sensors"})
+    k = Keys(load_yaml_mapping(path), f"{path}:", allowed={"main", "board", "world_board", "fps",
+                                                        "sensors"})
     raw = k.require("sensors")
     if not isinstance(raw, list) or not raw:
         raise k.error("sensors", "expected a non-empty list")
@@ -104,7 +115,8 @@ def read_session(root: str | os.PathLike) -> Session:
     if main not in names:
         raise k.error("main", f"{main!r} names no sensor")
     return Session(root, main, k.string("board", default="board.yaml"), tuple(sensors),
-                   k.number("fps", default=30.0, positive=True))
+                   k.number("fps", default=30.0, positive=True),
+                   k.string("world_board") if k.has("world_board") else None)
 
 
 def write_session(session: Session) -> None:
