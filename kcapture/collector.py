@@ -161,30 +161,32 @@ class Collector:
         """One datagram that arrived at `arrival_us` (collector clock, microseconds) from address
         `source` (None: no address check, as offline). Returns the number of fused frames written."""
         self.datagrams += 1
-        if source is not None and self._allowed_any is not None and source not in self._allowed_any:
-            self.address[source] += 1
-            return self._handle(self.aligner.advance(arrival_us * 1e-6))
+        arrival_s = arrival_us * 1e-6
         try:
             frame = decode(data)
         except ProtocolError as e:
-            self.malformed[e.reason] += 1
-            frame = None
+            frame, reason = None, e.reason
         sensor = self._by_id.get(frame.sensor_id) if frame is not None else None
-        if frame is not None and sensor is None:
-            self.unknown[frame.sensor_id] += 1
-        if sensor is not None and source is not None and sensor.address and source not in sensor.address:
-            self.address[source] += 1
-            self.dropped[sensor.name]["address"] += 1
-            return self._handle(self.aligner.advance(arrival_us * 1e-6))
+        if source is not None:
+            allowed = sensor.address if sensor is not None else self._allowed_any
+            if allowed and source not in allowed:
+                self.address[source] += 1
+                if sensor is not None:
+                    self.dropped[sensor.name]["address"] += 1
+                return self._handle(self.aligner.advance(arrival_s))
         if self.recorder is not None:
             self.recorder(arrival_us, bytes(data))
+        if frame is None:
+            self.malformed[reason] += 1
+            return self._handle(self.aligner.advance(arrival_s))
         if sensor is None:
-            return self._handle(self.aligner.advance(arrival_us * 1e-6))
+            self.unknown[frame.sensor_id] += 1
+            return self._handle(self.aligner.advance(arrival_s))
         self.received[sensor.name] += 1
         if self._seq[sensor.name].is_duplicate(frame.seq, self._restart_frames):
             self.dropped[sensor.name]["duplicate"] += 1
-            return self._handle(self.aligner.advance(arrival_us * 1e-6))
-        return self._handle(self.aligner.push(sensor.name, frame, arrival_us * 1e-6))
+            return self._handle(self.aligner.advance(arrival_s))
+        return self._handle(self.aligner.push(sensor.name, frame, arrival_s))
 
     def poll(self, now_s: float) -> int:
         """Emit the ticks whose deadline has passed by `now_s` (no packet came)."""
@@ -214,8 +216,8 @@ class Collector:
         sensors = {}
         for name in self.rig.sensors:
             tr = track[name]
-            dropped = dict(self.dropped[name])
-            dropped.update(late=tr.late, clock=tr.clock_dropped)
+            dropped = {"address": self.dropped[name]["address"], "duplicate": self.dropped[name]["duplicate"],
+                       "late": tr.late, "clock": tr.clock_dropped}
             sensors[name] = SensorReport(self.received[name], dropped, tr.used, tr.resyncs, tr.active)
 
         def pct(values, q):

@@ -31,8 +31,7 @@ def make_rig(n: int = 2, time_offsets=(0.0, -0.021, 0.013), address: dict | None
         else:
             angle = np.pi * i / max(1, n - 1)
             eye = np.array([2.5 * np.sin(angle), 1.0, 2.5 - 2.5 * np.cos(angle)])
-            # look_at gives an OpenCV-style camera; flip to Kinect camera space (+X left, +Y up).
-            T = look_at(eye, np.array([0.0, 1.0, 2.5])) @ np.diag([-1.0, -1.0, 1.0, 1.0])
+            T = look_at(eye, np.array([0.0, 1.0, 2.5]))
         sensors[name] = SensorCalib(name, i, T, time_offset=time_offsets[i],
                                     address=tuple((address or {}).get(name, ())))
     return Rig("k0", sensors)
@@ -48,16 +47,17 @@ def truth_joints(t: np.ndarray, n_people: int = 1) -> np.ndarray:
 
 
 def make_streams(rig: Rig, duration: float = 3.0, latency=0.008, jitter=0.002, seed: int = 0,
-                 n_people: int = 1, start: float = 100.0) -> dict[str, list[tuple[float, Frame, float]]]:
-    """Per sensor: (arrival s, Frame, capture world s), frames at 30 Hz with a per-sensor phase.
+                 n_people: int = 1, start: float = 100.0, fps: float = FPS,
+                 ) -> dict[str, list[tuple[float, Frame, float]]]:
+    """Per sensor: (arrival s, Frame, capture world s), frames at `fps` with a per-sensor phase.
 
     Timestamps are on each sensor's clock: timestamp_us = (world capture time - time_offset) * 1e6.
     """
     rng = np.random.default_rng(seed)
     out = {}
     for k, (name, s) in enumerate(rig.sensors.items()):
-        phase = 0.0 if k == 0 else rng.uniform(-0.4, 0.4) * PERIOD
-        tc = start + phase + np.arange(int(duration * FPS)) * PERIOD
+        phase = 0.0 if k == 0 else rng.uniform(-0.4, 0.4) / fps
+        tc = start + phase + np.arange(round(duration * fps)) / fps
         joints = truth_joints(tc, n_people)
         T_sensor_from_world = invert(s.T_world_from_sensor)
         frames = []
