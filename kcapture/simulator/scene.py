@@ -32,6 +32,11 @@ NOISE_QUAD_M_PER_M2: Final = 0.00025
 EDGE_JUMP_RATIO: Final = 0.04  # a neighbour more than 4 % nearer/farther: a flying pixel, dropped
 MIN_INCIDENCE_COS: Final = 0.12  # grazing surfaces return no depth
 DROPOUT_RATE: Final = 0.002  # isolated invalid pixels
+WALL_ALBEDO: Final = 0.35  # IR reflectance of walls, floor and furniture
+# The world-origin board: a floor mat, large enough that its markers decode from 2.6 m at a shallow
+# angle (a 1.0 m high sensor sees the floor at the centre about 20 degrees from grazing).
+WORLD_BOARD: Final = Board(squares_x=6, squares_y=4, square_length=0.40, marker_length=0.30,
+                           dictionary="DICT_4X4_50")
 
 
 def _box(size: tuple[float, float, float], T_room_from_box: np.ndarray) -> o3d.geometry.TriangleMesh:
@@ -49,17 +54,32 @@ def _translation(x: float, y: float, z: float, yaw_rad: float = 0.0) -> np.ndarr
     return T
 
 
+def board_extent(board: Board) -> tuple[np.ndarray, np.ndarray]:
+    """Lower and upper (3,) corners of the board's plate in the board frame, paper margin included."""
+    from kcapture.simulator.boards import PAPER_MARGIN_SQUARES
+
+    m = PAPER_MARGIN_SQUARES * board.square_length
+    w, h = board.size_m
+    return np.array([-m, -m, 0.0]), np.array([w + m, h + m, BOARD_THICKNESS_M])
+
+
 def board_mesh(board: Board, T_room_from_board: np.ndarray) -> o3d.geometry.TriangleMesh:
     """The board as a thin box: its printed face is the board's z = 0 plane, the plate behind (+z)."""
-    w, h = board.size_m
-    return _box((w, h, BOARD_THICKNESS_M), check_transform(T_room_from_board, "T_room_from_board"))
+    lo, hi = board_extent(board)
+    T_board_from_box = np.eye(4)
+    T_board_from_box[:3, 3] = lo
+    return _box(tuple(hi - lo), check_transform(T_room_from_board, "T_room_from_board") @ T_board_from_box)
 
 
 def make_room(rng: np.random.Generator, board: Board | None = None,
-              T_room_from_board: np.ndarray | None = None, n_boxes: int = 7) -> o3d.geometry.TriangleMesh:
-    """Floor, four walls, `n_boxes` furniture boxes near the walls and optionally the world board.
+              T_room_from_board: np.ndarray | None = None, n_boxes: int = 6,
+              sensors_T_room_from_sensor: list | None = None) -> o3d.geometry.TriangleMesh:
+    """Floor, four walls, `n_boxes` furniture boxes and optionally the world board (a thin box).
 
-    The capture area (radius 1.6 m around the room origin) stays free of furniture.
+    With the sensors' poses given (list of (4, 4)), the boxes stand where most sensors see them, at
+    1.3-2.2 m from the room origin, clear of the board and of the sensors' view of it, at least 1.2 m
+    from every sensor, so that
+    overlapping depth views have structure for ICP; without them the boxes stand near the walls.
     """
     half_x, half_z = ROOM_SIZE_M[0] / 2, ROOM_SIZE_M[1] / 2
     t = WALL_THICKNESS_M
@@ -70,22 +90,61 @@ def make_room(rng: np.random.Generator, board: Board | None = None,
         _box((2 * half_x, ROOM_HEIGHT_M, t), _translation(-half_x, 0, -half_z - t)),
         _box((2 * half_x, ROOM_HEIGHT_M, t), _translation(-half_x, 0, half_z)),
     ]
-    for i in range(n_boxes):
-        size = rng.uniform([0.4, 0.3, 0.4], [1.2, 1.6, 0.9])
-        angle = 2 * np.pi * (i + rng.uniform(0.1, 0.9)) / n_boxes
-        radius = rng.uniform(1.9, 2.6)
-        yaw = rng.uniform(-np.pi, np.pi)
-        centre = np.array([radius * np.cos(angle), 0.0, radius * np.sin(angle)])
-        T = _translation(*centre, yaw) @ _translation(-size[0] / 2, 0, -size[2] / 2)
-        parts.append(_box(tuple(size), T))
     if board is not None:
         if T_room_from_board is None:
             raise ValueError("make_room: a board needs its T_room_from_board")
         parts.append(board_mesh(board, T_room_from_board))
+    for centre, size, yaw in _furniture(rng, n_boxes, sensors_T_room_from_sensor, board, T_room_from_board):
+        T = _translation(centre[0], 0.0, centre[1], yaw) @ _translation(-size[0] / 2, 0, -size[2] / 2)
+        parts.append(_box(tuple(size), T))
     room = o3d.geometry.TriangleMesh()
     for part in parts:
         room += part
     return room
+
+
+def _furniture(rng: np.random.Generator, n_boxes: int, sensor_poses: list | None, board: Board | None,
+               T_room_from_board: np.ndarray | None) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """(centre (x, z), size (3,), yaw) of each furniture box, in the room frame."""
+    sizes = rng.uniform([0.4, 0.5, 0.4], [0.9, 1.3, 0.8], size=(n_boxes, 3))
+    yaws = rng.uniform(-np.pi, np.pi, n_boxes)
+    if not sensor_poses:
+        angles = 2 * np.pi * (np.arange(n_boxes) + rng.uniform(0.1, 0.9, n_boxes)) / max(n_boxes, 1)
+        radii = rng.uniform(2.4, 2.9, n_boxes)
+        centres = np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)
+        return list(zip(centres, sizes, yaws))
+    poses = [check_transform(T, "T_room_from_sensor") for T in sensor_poses]
+    n_cand = 400
+    angles, radii = rng.uniform(-np.pi, np.pi, n_cand), np.sqrt(rng.uniform(1.3 ** 2, 2.2 ** 2, n_cand))
+    cand = np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)
+    score = np.zeros(n_cand)
+    keep = np.ones(n_cand, dtype=bool)
+    for T in poses:
+        offset = np.column_stack([cand[:, 0], np.full(n_cand, 0.5), cand[:, 1]]) - T[:3, 3]
+        local = offset @ T[:3, :3]  # sensor frame: +Z forward, +X left
+        dist = np.linalg.norm(local, axis=1)
+        seen = (local[:, 2] > 0) & (np.abs(local[:, 0]) < 0.55 * local[:, 2]) & (dist < 4.0)
+        score += seen
+        keep &= np.hypot(offset[:, 0], offset[:, 2]) > 1.2
+        if T_room_from_board is not None:  # not between the sensor and the board
+            to_board = T_room_from_board[:3, 3] - T[:3, 3]
+            to_board, offset_xz = to_board[[0, 2]], offset[:, [0, 2]]
+            along = offset_xz @ to_board / np.linalg.norm(to_board)
+            across = np.abs(offset_xz @ [-to_board[1], to_board[0]]) / np.linalg.norm(to_board)
+            keep &= (along > np.linalg.norm(to_board)) | (across > 1.8)
+    if board is not None and T_room_from_board is not None:
+        lo, hi = board_extent(board)
+        local = (np.column_stack([cand[:, 0], np.zeros(n_cand), cand[:, 1]]) - T_room_from_board[:3, 3]) \
+            @ T_room_from_board[:3, :3]
+        gap = np.maximum(np.maximum(lo[:2] - local[:, :2], local[:, :2] - hi[:2]), 0)
+        keep &= np.linalg.norm(gap, axis=1) > 0.7
+    chosen: list[np.ndarray] = []
+    for i in np.argsort(-(score + rng.uniform(0, 0.5, n_cand))):
+        if len(chosen) == n_boxes:
+            break
+        if keep[i] and all(np.linalg.norm(cand[i] - c) > 1.1 for c in chosen):
+            chosen.append(cand[i])
+    return list(zip(chosen, sizes, yaws))
 
 
 def world_board_pose(sensors_T_room_from_sensor: list, board: Board | None = None) -> np.ndarray:
@@ -93,14 +152,14 @@ def world_board_pose(sensors_T_room_from_sensor: list, board: Board | None = Non
 
     sensors_T_room_from_sensor : list of (4, 4). The board's x runs along room X, its y along room Z
     and its z points down into the floor, so its printed face looks up at every sensor. `board`
-    (default the project board) gives the size used to centre it.
+    (default WORLD_BOARD) gives the size used to centre it.
     """
     if not sensors_T_room_from_sensor:
         raise ValueError("world_board_pose: needs at least one sensor pose")
     positions = np.array([check_transform(T, "T_room_from_sensor")[:3, 3]
                           for T in sensors_T_room_from_sensor])
     centre = positions.mean(axis=0)
-    w, h = (board or Board()).size_m
+    w, h = (board or WORLD_BOARD).size_m
     T = np.eye(4)
     T[:3, :3] = np.column_stack([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
     T[:3, 3] = [centre[0] - w / 2, BOARD_THICKNESS_M, centre[2] - h / 2]
@@ -165,24 +224,30 @@ def render_depth(mesh_or_scene, intr: Intrinsics, T_room_from_sensor: np.ndarray
 
 
 def board_in_view(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarray) -> bool:
-    """True when all four board corners are in front of the camera and inside the image."""
+    """True when some of the board's printed area is in front of the camera and inside the image."""
     w, h = board.size_m
-    corners = np.array([[0, 0, 0], [w, 0, 0], [w, h, 0], [0, h, 0]], dtype=np.float64)
-    corners_cv = corners @ T_cv_from_board[:3, :3].T + T_cv_from_board[:3, 3]
-    if np.any(corners_cv[:, 2] <= DEPTH_MIN_M / 2):
+    gx, gy = np.meshgrid(np.linspace(0, w, 9), np.linspace(0, h, 9))
+    pts = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    pts_cv = pts @ T_cv_from_board[:3, :3].T + T_cv_from_board[:3, 3]
+    front = pts_cv[:, 2] > DEPTH_MIN_M / 2
+    if not front.any():
         return False
-    px = project(intr, corners_cv)
+    px = project(intr, pts_cv[front])
     width, height = intr.image_size
-    return bool(np.all((px >= 0) & (px <= [width - 1, height - 1])))
+    return bool(np.any(np.all((px >= 0) & (px <= [width - 1, height - 1]), axis=1)))
 
 
-def ir_background(depth_mm: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """An IR-like (height, width) float image in [0, 1] of the room: active light falling off with
-    distance squared, a little texture, black where there is no return."""
-    depth_m = depth_mm.astype(np.float64) / 1000.0
-    with np.errstate(divide="ignore"):
-        level = np.where(depth_m > 0, 0.35 / np.maximum(depth_m, 0.5) ** 2, 0.0)
-    return np.clip(level * rng.uniform(0.85, 1.15, depth_m.shape), 0.0, 1.0)
+def ir_background(scene: o3d.t.geometry.RaycastingScene, intr: Intrinsics, T_room_from_sensor: np.ndarray,
+                  rng: np.random.Generator) -> np.ndarray:
+    """IR-like (height, width) linear 16-bit counts of the room: the sensor's active light on matt
+    (Lambertian) surfaces, falling off with distance squared, a little texture."""
+    from kcapture.simulator.boards import WHITE_AT_1M_COUNTS
+
+    depth, cos = cast_depth(scene, intr, T_room_from_sensor)
+    hit = np.isfinite(depth)
+    level = WALL_ALBEDO * WHITE_AT_1M_COUNTS * cos / np.maximum(np.where(hit, depth, 1.0), DEPTH_MIN_M) ** 2
+    level = np.where(hit, level, 0.0)
+    return level * rng.uniform(0.85, 1.15, depth.shape)
 
 
 def _write_png(path: Path, image: np.ndarray) -> None:
@@ -221,9 +286,8 @@ def write_extrinsic_views(sensor_dir: str | os.PathLike, board: Board, intr: Int
     for name in depth_file_names(n_depth):
         depth_mm = render_depth(scene, intr, T_room_from_sensor, rng)
         _write_png(out / name, depth_mm)
-        if name == "depth.png":
-            background = ir_background(depth_mm, rng)
         poses[name] = pose
+    background = ir_background(scene, intr, T_room_from_sensor, rng)
     ir = render_board_image(board, intr, T_cv_from_board, rng, background=background)
     _write_png(out / "ir.png", ir)
     poses["ir.png"] = pose
@@ -231,4 +295,5 @@ def write_extrinsic_views(sensor_dir: str | os.PathLike, board: Board, intr: Int
 
 
 __all__ = ["make_room", "world_board_pose", "render_depth", "write_extrinsic_views", "raycasting_scene",
-           "cast_depth", "board_mesh", "board_in_view", "depth_file_names", "DEPTH_MAX_M", "DEPTH_MIN_M"]
+           "cast_depth", "board_mesh", "board_extent", "board_in_view", "ir_background", "depth_file_names",
+           "WORLD_BOARD", "DEPTH_MAX_M", "DEPTH_MIN_M"]
