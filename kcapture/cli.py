@@ -19,10 +19,12 @@ from kcapture.errors import KcaptureError
 # Subcommand modules, in the order `kcapture --help` lists them.
 COMMAND_MODULES = (
     "kcapture.commands.validate",
+    "kcapture.commands.simulate",
     "kcapture.commands.calibrate_sync",
     "kcapture.commands.eval",
     "kcapture.commands.render",
     "kcapture.commands.export",
+    "kcapture.commands.export_calibration",
 )
 
 

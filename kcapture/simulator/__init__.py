@@ -228,11 +228,14 @@ def live_stream(config: SimConfig, sim_rig: SimRig, duration: float | None = Non
         yield send_t, name, frame
 
 
-def write_session(out_dir, config: SimConfig, images: bool = True, progress: bool = True):
-    """Write a whole simulated session folder (formats.md section 6); see `session_writer`."""
+def write_session(out_dir, config: SimConfig, images: bool = True, progress: bool = True, **options):
+    """Write a whole simulated session folder (formats.md section 6); returns its Session.
+
+    options: force, n_views, calib_duration (see `session_writer.write_simulated_session`).
+    """
     from kcapture.simulator.session_writer import write_simulated_session
 
-    return write_simulated_session(out_dir, config, images=images, progress=progress)
+    return write_simulated_session(out_dir, config, images=images, progress=progress, **options)
 
 
 __all__ = ["SimConfig", "SimSensor", "SimRig", "SimTake", "build_rig", "simulate_take", "live_stream",

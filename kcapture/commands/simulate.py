@@ -1,0 +1,51 @@
+"""`kcapture simulate --out DIR`: a simulated multi-Kinect session with ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "simulate", help="write a simulated session (board views, depth, skeletons, ground truth)",
+        description="Simulate a rig of Kinect v2 sensors and people moving in front of them, and write a "
+                    "session folder (formats.md section 6) with the ground truth in truth/. "
+                    "Deterministic for a seed.")
+    p.add_argument("--out", type=Path, required=True, metavar="DIR", help="session folder to write")
+    p.add_argument("--layout", default="front-back", help="front-back | ring | arc (default front-back)")
+    p.add_argument("--sensors", type=int, default=2, metavar="N", help="number of sensors (default 2)")
+    p.add_argument("--people", type=int, default=1, metavar="K", help="people, 1 to 3 (default 1)")
+    p.add_argument("--motion", default="calib,walk,turn", metavar="NAME,...",
+                   help="motions of the take, in order: calib, walk, turn, arms, squat, pass "
+                        "(default calib,walk,turn)")
+    p.add_argument("--duration", type=float, default=20.0, metavar="S", help="take length (default 20 s)")
+    p.add_argument("--calib-duration", type=float, default=15.0, metavar="S",
+                   help="length of the calibration motion (default 15 s)")
+    p.add_argument("--views", type=int, default=28, metavar="N",
+                   help="intrinsic board views per sensor (default 28)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--loss", type=float, default=0.0, metavar="P",
+                   help="probability that a datagram is lost (default 0)")
+    p.add_argument("--no-images", action="store_true", help="skip board views and depth frames")
+    p.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.simulator import SimConfig, write_session
+
+    motions = tuple(m.strip() for m in args.motion.split(",") if m.strip())
+    config = SimConfig(layout=args.layout, n_sensors=args.sensors, n_people=args.people, motions=motions,
+                       duration=args.duration, seed=args.seed, loss=args.loss)
+    started = time.perf_counter()
+    session = write_session(args.out, config, images=not args.no_images, progress=not args.quiet,
+                            force=args.force, n_views=args.views, calib_duration=args.calib_duration)
+    elapsed = time.perf_counter() - started
+    print(f"{session.root}: {len(session.sensors)} sensors ({config.layout}), {config.n_people} people, "
+          f"{config.duration:g} s take ({', '.join(config.motions)}), seed {config.seed}, "
+          f"{elapsed:.1f} s", file=sys.stderr)
+    return 0
