@@ -1,0 +1,174 @@
+"""Board detection in one image: ChArUco (OpenCV's CharucoDetector) or chessboard (findChessboardCornersSB).
+
+Images are read with `load_gray` (8- or 16-bit PNG, JPEG) and normalised robustly, because Kinect IR
+frames are 16-bit, dark and of high dynamic range. A mirrored image (as the Kinect SDK delivers them)
+is noticed: its markers decode only after a horizontal flip; the detection then says `mirrored=True`
+and gives its corners in the un-mirrored image's pixel coordinates.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+
+from kcapture.board import Board
+from kcapture.errors import FormatError, KcaptureError
+
+MIN_CORNERS: Final = 6          # fewest corners for a view to constrain a homography robustly
+CLIP_PERCENTILES: Final = (0.5, 99.5)  # contrast stretch that ignores glints and dead pixels
+IR_GAMMA: Final = 0.5           # brightens dark IR; square root also evens out shot noise
+IMAGE_SUFFIXES: Final = (".png", ".jpg", ".jpeg")
+
+
+class BoardNotFound(KcaptureError):
+    """No usable board in an image. `reason` is a short phrase ("no board", "5 corners, need 6")."""
+
+    def __init__(self, reason: str, n_corners: int = 0):
+        super().__init__(reason)
+        self.reason = reason
+        self.n_corners = n_corners
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Board corners found in one image.
+
+    ids : (N,) int corner ids (ChArUco ids, or chessboard corner index in OpenCV's order).
+    image_points : (N, 2) float64 pixels, un-mirrored image coordinates.
+    object_points : (N, 3) float64 metres in the board frame.
+    mirrored : the image was mirrored left to right (decoded only after a flip).
+    n_markers : ArUco markers decoded (0 for a chessboard).
+    """
+
+    ids: np.ndarray
+    image_points: np.ndarray
+    object_points: np.ndarray
+    mirrored: bool = False
+    n_markers: int = 0
+
+    @property
+    def n_corners(self) -> int:
+        return len(self.ids)
+
+
+def normalize_contrast(image: np.ndarray) -> np.ndarray:
+    """(h, w) uint8 from any (h, w) gray image: percentile clip, then gamma for dark high-range images.
+
+    8-bit images with a normal range pass unchanged; dark or 16-bit ones are stretched between the
+    0.5th and 99.5th percentiles (so saturated glints do not squash the board) and brightened.
+    """
+    img = np.asarray(image)
+    if img.dtype == np.uint8:
+        lo, hi = np.percentile(img, CLIP_PERCENTILES)
+        if hi - lo >= 128:
+            return img
+        gamma = 1.0
+    else:
+        lo, hi = np.percentile(img, CLIP_PERCENTILES)
+        gamma = IR_GAMMA
+    if hi <= lo:
+        return np.zeros(img.shape, dtype=np.uint8)
+    x = np.clip((img.astype(np.float64) - lo) / (hi - lo), 0.0, 1.0) ** gamma
+    return np.round(255.0 * x).astype(np.uint8)
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """The raw image as stored (uint8 or uint16, gray or colour); FormatError naming an unreadable file."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: file not found")
+    data = np.fromfile(path, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise FormatError(f"{path}: cannot read the image (not a PNG or JPEG, or damaged)")
+    return img
+
+
+def load_gray(path: str | os.PathLike) -> np.ndarray:
+    """Read an 8/16-bit PNG or a JPEG as (h, w) uint8 gray with robust contrast normalisation."""
+    import cv2
+
+    img = read_image(path)
+    if img.ndim == 3:
+        code = cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY
+        img = cv2.cvtColor(img, code)
+    return normalize_contrast(img)
+
+
+def detect_board(gray: np.ndarray, board: Board, min_corners: int = MIN_CORNERS) -> Detection:
+    """Find `board` in a (h, w) uint8 image; BoardNotFound with the reason when it is not usable.
+
+    A view is usable with at least `min_corners` corners that are not all on one line.
+    """
+    gray = np.ascontiguousarray(gray)
+    if gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError(f"gray: expected a (h, w) uint8 image, got {gray.dtype} {gray.shape}")
+    if board.type == "chessboard":
+        det = _detect_chessboard(gray, board)
+    else:
+        det = _detect_charuco(gray, board)
+        if det.n_corners < board.n_corners:
+            flipped = _detect_charuco(gray[:, ::-1].copy(), board)
+            if flipped.n_markers > det.n_markers and flipped.n_corners > det.n_corners:
+                # the flipped image is the un-mirrored one, so its pixel coordinates are the ones we give
+                det = Detection(flipped.ids, flipped.image_points, flipped.object_points, True,
+                                flipped.n_markers)
+    mirror_note = " (mirrored image)" if det.mirrored else ""
+    if det.n_corners == 0:
+        found = f"{det.n_markers} markers but no corners" if det.n_markers else "no board"
+        raise BoardNotFound(found + mirror_note)
+    if det.n_corners < min_corners:
+        raise BoardNotFound(f"{det.n_corners} corners, need {min_corners}{mirror_note}", det.n_corners)
+    if _collinear(det.object_points):
+        raise BoardNotFound(f"{det.n_corners} corners all on one line{mirror_note}", det.n_corners)
+    return det
+
+
+def _collinear(points: np.ndarray) -> bool:
+    centred = points[:, :2] - points[:, :2].mean(axis=0)
+    s = np.linalg.svd(centred, compute_uv=False)
+    return bool(s[1] < 1e-3 * max(s[0], 1e-12))
+
+
+@lru_cache(maxsize=8)
+def _charuco_detector(board: Board):
+    import cv2
+
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    charuco_params = cv2.aruco.CharucoParameters()
+    charuco_params.tryRefineMarkers = True
+    return cv2.aruco.CharucoDetector(board.cv_board(), charuco_params, params), board.cv_board()
+
+
+def _detect_charuco(gray: np.ndarray, board: Board) -> Detection:
+    detector, cv_board = _charuco_detector(board)
+    corners, ids, _, marker_ids = detector.detectBoard(gray)
+    n_markers = 0 if marker_ids is None else len(marker_ids)
+    if ids is None or len(ids) == 0:
+        return Detection(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)), False, n_markers)
+    obj, img = cv_board.matchImagePoints(corners, ids)
+    return Detection(ids.ravel().astype(int), img.reshape(-1, 2).astype(np.float64),
+                     obj.reshape(-1, 3).astype(np.float64), False, n_markers)
+
+
+def _detect_chessboard(gray: np.ndarray, board: Board) -> Detection:
+    import cv2
+
+    nx, ny = board.inner_corners
+    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    found, corners = cv2.findChessboardCornersSB(gray, (nx, ny), flags=flags)
+    if not found:
+        return Detection(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)))
+    return Detection(np.arange(nx * ny), corners.reshape(-1, 2).astype(np.float64), board.corner_points())
+
+
+__all__ = ["BoardNotFound", "Detection", "load_gray", "read_image", "detect_board", "normalize_contrast",
+           "MIN_CORNERS", "IMAGE_SUFFIXES"]

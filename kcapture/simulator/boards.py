@@ -1,0 +1,289 @@
+"""Board images for the simulator: IR-like renders of a ChArUco board or chessboard through true intrinsics.
+
+Rendering is exact ray casting, not a warp: every output pixel is split into `supersample` x
+`supersample` sub-pixels; each sub-pixel centre goes through the true distortion to an undistorted ray
+(`camera.pixel_rays`), the ray meets the board plane, and the board texture is looked up there
+(bilinear). The sub-pixels are averaged, so edges are anti-aliased and the detected corners agree with
+`camera.project` of the true corners.
+
+Frames: OpenCV camera (X right, Y down, Z forward) and the board frame as OpenCV defines it (origin at
+the board's outer top-left corner, x along `squares_x`, y along `squares_y`, z into the board), metres.
+Pixel centres are at integer coordinates (OpenCV's convention).
+"""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+
+from kcapture.board import Board
+from kcapture.camera import Intrinsics, pixel_rays, project
+from kcapture.fileio import atomic_write_bytes
+from kcapture.transforms import check_transform, make_transform, rotation_from_axis_angle
+
+TEXELS_PER_SQUARE: Final = 200     # board texture resolution; far finer than any sub-pixel footprint
+PAPER_MARGIN_SQUARES: Final = 0.5  # white paper around the printed pattern
+WHITE_ALBEDO: Final = 0.85         # IR reflectance of paper and of the ink (laser toner is dark in IR)
+BLACK_ALBEDO: Final = 0.06
+WHITE_AT_1M_COUNTS: Final = 4000.0  # 16-bit IR counts of white paper face-on at 1 m (Kinect-like, dark)
+LENS_PSF_PX: Final = 0.5            # Gaussian sigma of the optics, always applied
+RAY_GRID_PX: Final = 8              # exact rays on this grid, interpolated between (error < 0.01 px)
+MAX_CHUNK_SAMPLES: Final = 2_000_000
+
+
+@lru_cache(maxsize=8)
+def _texture(board: Board) -> tuple[np.ndarray, float]:
+    """(H, W) float32 albedo of the board with its paper margin, and the margin in metres."""
+    import cv2
+
+    n = TEXELS_PER_SQUARE
+    w, h = board.squares_x * n, board.squares_y * n
+    if board.type == "charuco":
+        pattern = board.cv_board().generateImage((w, h), marginSize=0, borderBits=1)
+    else:
+        ix, iy = np.meshgrid(np.arange(w) // n, np.arange(h) // n)
+        pattern = np.where((ix + iy) % 2 == 0, 0, 255).astype(np.uint8)
+    m = int(round(PAPER_MARGIN_SQUARES * n))
+    pattern = cv2.copyMakeBorder(pattern, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
+    albedo = BLACK_ALBEDO + (WHITE_ALBEDO - BLACK_ALBEDO) * (pattern.astype(np.float32) / 255.0)
+    return albedo.astype(np.float32), m * board.square_length / n
+
+
+def _ray_grid(intr: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact undistorted rays (gh, gw, 2) on a grid every RAY_GRID_PX pixels, from -g to past the edge."""
+    w, h = intr.image_size
+    g = RAY_GRID_PX
+    gu = np.arange(-g, w + 2 * g, g, dtype=np.float64)
+    gv = np.arange(-g, h + 2 * g, g, dtype=np.float64)
+    uu, vv = np.meshgrid(gu, gv)
+    rays = pixel_rays(intr, np.stack([uu, vv], axis=-1))[..., :2]
+    return gu, gv, rays
+
+
+def _interp_index(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    f = (x - grid[0]) / (grid[1] - grid[0])
+    i = np.clip(np.floor(f).astype(np.int64), 0, len(grid) - 2)
+    return i, f - i
+
+
+def _background(intr: Intrinsics, rng: np.random.Generator) -> np.ndarray:
+    """(h, w) float64 IR counts of a dim room: smooth low-frequency shading plus a few saturated glints."""
+    import cv2
+
+    w, h = intr.image_size
+    coarse = rng.uniform(60.0, 600.0, size=(6, 8)).astype(np.float32)
+    img = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC).astype(np.float64)
+    img = np.clip(img, 20.0, None)
+    for _ in range(int(rng.integers(1, 4))):  # specular glints: high dynamic range, as on a Kinect
+        cx, cy = rng.uniform(0, w), rng.uniform(0, h)
+        r = rng.uniform(2.0, 0.012 * w + 2.0)
+        uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+        img[(uu - cx) ** 2 + (vv - cy) ** 2 < r * r] = 65535.0
+    return img
+
+
+def render_board_image(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarray | None,
+                       rng: np.random.Generator, supersample: int = 4, bit_depth: int = 16,
+                       mirrored: bool = False, blur_px: float = 0.0,
+                       background: np.ndarray | None = None) -> np.ndarray:
+    """Render an IR-like image `(h, w)` (uint16 when bit_depth is 16, else uint8) of `board` seen at
+    `T_cv_from_board` (4, 4) through `intr` with its distortion; `None` renders the background only.
+
+    16-bit images are dark with a high dynamic range (paper about 4000 counts at 1 m, glints saturate);
+    8-bit images are exposed like a camera photo. Noise is shot plus read noise. `background` is an
+    optional `(h, w)` linear intensity in 16-bit counts. `blur_px` is an extra Gaussian sigma in pixels
+    (defocus, motion) on top of the lens blur.
+    `mirrored` flips the result left to right, as the Kinect SDK delivers its images.
+    """
+    import cv2
+
+    if bit_depth not in (8, 16):
+        raise ValueError(f"bit_depth: expected 8 or 16, got {bit_depth}")
+    if supersample < 1:
+        raise ValueError(f"supersample: expected >= 1, got {supersample}")
+    w, h = intr.image_size
+    if background is None:
+        scene = _background(intr, rng)
+    else:
+        scene = np.asarray(background, dtype=np.float64)
+        if scene.shape != (h, w):
+            raise ValueError(f"background: expected shape {h}x{w}, got {'x'.join(map(str, scene.shape))}")
+        scene = scene.copy()
+    white_level = WHITE_AT_1M_COUNTS * rng.uniform(0.6, 1.4)
+    exposure8 = 255.0 / 65535.0 * 16.0
+    if T_cv_from_board is not None:
+        T = check_transform(T_cv_from_board, "T_cv_from_board")
+        radiance, covered = _render_board(board, intr, T, supersample, white_level)
+        scene = np.where(covered > 0, radiance + (1.0 - covered) * scene, scene)
+        depth = T[2, 3] + T[2, :3] @ np.array([*np.array(board.size_m) / 2, 0.0])
+        paper = white_level * WHITE_ALBEDO / max(depth, 0.1) ** 2
+        exposure8 = 215.0 / min(paper, 65535.0)
+    scene = cv2.GaussianBlur(scene, (0, 0), float(np.hypot(LENS_PSF_PX, blur_px)))
+    noisy = scene + rng.normal(size=scene.shape) * np.sqrt(15.0 ** 2 + 2.0 * np.clip(scene, 0, None))
+    if bit_depth == 16:
+        out = np.clip(np.round(noisy), 0, 65535).astype(np.uint16)
+    else:
+        out = np.clip(np.round(noisy * exposure8), 0, 255).astype(np.uint8)
+    return out[:, ::-1].copy() if mirrored else out
+
+
+def _render_board(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarray, ss: int,
+                  white_level: float) -> tuple[np.ndarray, np.ndarray]:
+    """Board radiance in counts (h, w) and its coverage fraction (h, w) in [0, 1] of each pixel."""
+    import cv2
+
+    w, h = intr.image_size
+    tex, margin = _texture(board)
+    texels_per_m = TEXELS_PER_SQUARE / board.square_length
+    # Point samples of a sharp texture quantise an edge aligned with the pixel grid to 1/ss pixel;
+    # pre-filtering the texture over about one sub-pixel footprint (at the board's centre) removes that.
+    centre_depth = T_cv_from_board[2, 3] + T_cv_from_board[2, :3] @ np.array([*board.size_m, 0.0]) / 2
+    sigma_texels = 0.5 * texels_per_m * max(centre_depth, 0.05) / (intr.fx * ss)
+    if sigma_texels > 0.3:
+        tex = cv2.GaussianBlur(tex, (0, 0), sigma_texels)
+    H = T_cv_from_board[:3, [0, 1, 3]]  # board plane (X, Y, 1) -> normalised ray, up to scale
+    H_inv = np.linalg.inv(H)
+    normal = T_cv_from_board[:3, 2]
+    width_m, height_m = board.size_m
+    gu, gv, grid = _ray_grid(intr)
+    us = (np.arange(w * ss) + 0.5) / ss - 0.5  # sub-pixel centres
+    vs = (np.arange(h * ss) + 0.5) / ss - 0.5
+    iu, fu = _interp_index(gu, us)
+    rays_x = grid[:, iu] * (1 - fu)[None, :, None] + grid[:, iu + 1] * fu[None, :, None]  # (gh, W*ss, 2)
+    radiance = np.zeros((h, w))
+    covered = np.zeros((h, w))
+    rows = max(1, MAX_CHUNK_SAMPLES // (w * ss * ss))
+    for r0 in range(0, h, rows):
+        r1 = min(h, r0 + rows)
+        iv, fv = _interp_index(gv, vs[r0 * ss:r1 * ss])
+        ray = rays_x[iv] * (1 - fv)[:, None, None] + rays_x[iv + 1] * fv[:, None, None]
+        x, y = ray[..., 0], ray[..., 1]
+        q = [H_inv[i, 0] * x + H_inv[i, 1] * y + H_inv[i, 2] for i in range(3)]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bx, by = q[0] / q[2], q[1] / q[2]
+        inside = ((q[2] > 0) & (bx >= -margin) & (bx <= width_m + margin)
+                  & (by >= -margin) & (by <= height_m + margin))
+        bx, by = np.where(inside, bx, -1.0), np.where(inside, by, -1.0)
+        albedo = cv2.remap(tex, ((bx + margin) * texels_per_m - 0.5).astype(np.float32),
+                           ((by + margin) * texels_per_m - 0.5).astype(np.float32),
+                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        norm2 = x * x + y * y + 1.0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dist2 = norm2 / (q[2] * q[2])  # the hit point is (x, y, 1) / q2
+            cos = np.abs(normal[0] * x + normal[1] * y + normal[2]) / np.sqrt(norm2)
+            shade = np.where(inside, white_level * cos / dist2 / norm2, 0.0)  # with off-axis falloff
+        value = np.where(inside, albedo * shade, 0.0)
+        n = r1 - r0
+        radiance[r0:r1] = value.reshape(n, ss, w, ss).mean(axis=(1, 3))
+        covered[r0:r1] = inside.reshape(n, ss, w, ss).mean(axis=(1, 3))
+    return radiance, covered
+
+
+def _board_corners(board: Board) -> np.ndarray:
+    """(4, 3) outer corners of the printed pattern in the board frame."""
+    wm, hm = board.size_m
+    return np.array([[0, 0, 0], [wm, 0, 0], [wm, hm, 0], [0, hm, 0]], dtype=np.float64)
+
+
+def _pose_at(board: Board, intr: Intrinsics, centre_px: np.ndarray, width_frac: float,
+             tilt_rad: float, tilt_axis_rad: float, roll_rad: float) -> np.ndarray:
+    """T_cv_from_board: board centre on the ray of `centre_px`, about `width_frac` of the image wide."""
+    R_tilt = rotation_from_axis_angle(np.array([np.cos(tilt_axis_rad), np.sin(tilt_axis_rad), 0.0]),
+                                      tilt_rad)
+    R = rotation_from_axis_angle(np.array([0.0, 0.0, 1.0]), roll_rad) @ R_tilt
+    wm, hm = board.size_m
+    z = intr.fx * wm / (width_frac * intr.image_size[0])
+    ray = pixel_rays(intr, np.asarray(centre_px, dtype=np.float64))
+    return make_transform(R, ray * z - R @ np.array([wm / 2, hm / 2, 0.0]))
+
+
+def _inside_fraction(board: Board, intr: Intrinsics, T: np.ndarray, margin_px: float) -> tuple[float, bool]:
+    """Fraction of inner corners inside the image (with a margin), and whether the whole pattern is."""
+    w, h = intr.image_size
+
+    def ok(p_board: np.ndarray) -> np.ndarray:
+        p = p_board @ T[:3, :3].T + T[:3, 3]
+        uv = project(intr, p)
+        return ((p[:, 2] > 0.05) & (uv[:, 0] >= margin_px) & (uv[:, 0] <= w - 1 - margin_px)
+                & (uv[:, 1] >= margin_px) & (uv[:, 1] <= h - 1 - margin_px))
+
+    return float(ok(board.corner_points()).mean()), bool(ok(_board_corners(board)).all())
+
+
+def sample_intrinsic_views(board: Board, intr: Intrinsics, n_views: int,
+                           rng: np.random.Generator) -> list[np.ndarray | None]:
+    """Board poses for an intrinsic calibration set: `n_views` entries of (4, 4) T_cv_from_board or None.
+
+    Most views show the whole board at varied distance (40-75 % of the image width), tilt (up to 35
+    degrees) and roll, their centres spread over the image on a jittered grid. About 8 % of the views
+    (at least one from 5 views on) show no board (None) and as many only part of it.
+    """
+    if n_views < 1:
+        raise ValueError(f"n_views: expected >= 1, got {n_views}")
+    w, h = intr.image_size
+    n_special = max(1, round(0.08 * n_views)) if n_views >= 5 else 0
+    kinds = ["empty"] * n_special + ["partial"] * n_special
+    kinds += ["full"] * (n_views - len(kinds))
+    kinds = [kinds[i] for i in rng.permutation(n_views)]
+    n_full = kinds.count("full")
+    cols = int(np.ceil(np.sqrt(n_full * w / h)))
+    rows = int(np.ceil(n_full / cols))
+    cells = rng.permutation(rows * cols)[:n_full]
+    max_roll = np.pi if board.type == "charuco" else np.radians(30)
+    views: list[np.ndarray | None] = []
+    i_full = 0
+    for kind in kinds:
+        if kind == "empty":
+            views.append(None)
+            continue
+        for attempt in range(200):
+            tilt, axis = rng.uniform(0, np.radians(35)), rng.uniform(0, 2 * np.pi)
+            roll = rng.uniform(-max_roll, max_roll)
+            if kind == "full":
+                cr, cc = divmod(int(cells[i_full]), cols)
+                shrink = 0.97 ** attempt  # move towards the middle and shrink when it does not fit
+                cu = w / 2 + shrink * (((cc + rng.uniform()) / cols) * 0.8 * w + 0.1 * w - w / 2)
+                cv = h / 2 + shrink * (((cr + rng.uniform()) / rows) * 0.8 * h + 0.1 * h - h / 2)
+                T = _pose_at(board, intr, np.array([cu, cv]), rng.uniform(0.4, 0.75) * np.sqrt(shrink),
+                             tilt, axis, roll)
+                if _inside_fraction(board, intr, T, 0.02 * w)[1]:
+                    break
+            else:
+                edge = rng.integers(4)
+                cu = (0.02, 0.98)[edge % 2] * w if edge < 2 else rng.uniform(0.2, 0.8) * w
+                cv = (0.02, 0.98)[edge % 2] * h if edge >= 2 else rng.uniform(0.2, 0.8) * h
+                T = _pose_at(board, intr, np.array([cu, cv]), rng.uniform(0.4, 0.7), tilt, axis, roll)
+                if 0.25 <= _inside_fraction(board, intr, T, 0.0)[0] <= 0.75:
+                    break
+        else:
+            raise ValueError(f"sample_intrinsic_views: could not place a {kind} view of the board")
+        i_full += kind == "full"
+        views.append(T)
+    return views
+
+
+def write_intrinsic_views(out_dir: str | os.PathLike, board: Board, intr: Intrinsics, n_views: int,
+                          rng: np.random.Generator) -> dict[str, np.ndarray | None]:
+    """Sample and render `n_views` 16-bit IR views as `out_dir/ir_NNNN.png` (from ir_0000.png).
+
+    Returns the true T_cv_from_board (4, 4) of each file name, None where no board is in view.
+    """
+    import cv2
+
+    out = Path(out_dir)
+    truth: dict[str, np.ndarray | None] = {}
+    for i, T in enumerate(sample_intrinsic_views(board, intr, n_views, rng)):
+        name = f"ir_{i:04d}.png"
+        ok, png = cv2.imencode(".png", render_board_image(board, intr, T, rng))
+        if not ok:
+            raise OSError(f"{out / name}: PNG encoding failed")
+        atomic_write_bytes(out / name, png.tobytes())
+        truth[name] = T
+    return truth
+
+
+__all__ = ["render_board_image", "sample_intrinsic_views", "write_intrinsic_views"]
