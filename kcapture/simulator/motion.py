@@ -118,6 +118,7 @@ def _calib(tau: np.ndarray, d: float, a: _Actor) -> dict[str, np.ndarray]:
     """The paper's calibration motion (sec. 6.1): along X, then Z, then Y (squats), limbs moving."""
     third = d / 3.0
     n = max(1, round(third / 4.0))
+    amplitude = min(0.4, 0.12 * third / n)  # metres, about 0.75 m/s at most
     out = {k: np.zeros_like(tau) for k in _PARAMS}
     out["x"] += a.lateral
     for part in range(3):
@@ -128,13 +129,13 @@ def _calib(tau: np.ndarray, d: float, a: _Actor) -> dict[str, np.ndarray]:
         raise_ = (1 - np.cos(2 * np.pi * 2 * n * u)) / 2 * inside
         step = np.sin(2 * np.pi * 4 * n * u)
         if part == 0:  # side steps along X, arms raised sideways
-            out["x"] += 0.4 * wave
+            out["x"] += amplitude * wave
             out["hip_abd_l"] += 12 * _DEG * env * np.maximum(step, 0)
             out["hip_abd_r"] += 12 * _DEG * env * np.maximum(-step, 0)
             out["sh_abd_l"] += 85 * _DEG * raise_
             out["sh_abd_r"] += 85 * _DEG * raise_
         elif part == 1:  # steps forward and back along Z, arms raised forward
-            out["z"] += 0.4 * wave
+            out["z"] += amplitude * wave
             out["hip_flex_l"] += 20 * _DEG * env * step
             out["hip_flex_r"] -= 20 * _DEG * env * step
             out["knee_l"] += 25 * _DEG * env * np.maximum(step, 0)
