@@ -160,6 +160,8 @@ class Aligner:
         if tr.dropped:
             tr.clock_dropped += 1
             return ticks
+        if tr.inactive_seen and tr.last_arrival is not None:
+            log.info("alignment: %s is back after %.1f s", tr.name, arrival_s - tr.last_arrival)
         tr.last_arrival = arrival_s
         tr.inactive_seen = False
         lag = arrival_s - t

@@ -25,6 +25,9 @@ COMMAND_MODULES = (
     "kcapture.commands.render",
     "kcapture.commands.export",
     "kcapture.commands.export_calibration",
+    "kcapture.commands.run",
+    "kcapture.commands.send",
+    "kcapture.commands.fuse",
 )
 
 

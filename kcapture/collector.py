@@ -95,6 +95,8 @@ class CollectorStats:
         if self.address:
             lines.append("  outside the address allowlist: " + ", ".join(
                 f"{k} ({v})" for k, v in sorted(self.address.items())))
+        if math.isnan(self.latency_p50_s):
+            return "\n".join(lines)
         lines.append(f"  latency p50 {self.latency_p50_s * 1e3:.1f} ms, "
                      f"p99 {self.latency_p99_s * 1e3:.1f} ms "
                      f"(from the last packet a tick needed); beyond the alignment wait p50 "
@@ -130,6 +132,8 @@ class Collector:
     clock: seconds on the same clock as the arrival times, read when a fused frame has been written
     (for latency); None offline, where latencies are not measured. recorder: called with
     (arrival_us, datagram) for every datagram from an allowed address (malformed ones included).
+    The address allowlist of a sensor applies to its decoded frames; a malformed datagram or an
+    unknown id is dropped by address only when every sensor has an allowlist (their union).
     """
 
     rig: Rig
@@ -138,6 +142,7 @@ class Collector:
     config: AlignerConfig = field(default_factory=AlignerConfig)
     clock: Callable[[], float] | None = None
     recorder: Callable[[int, bytes], None] | None = None
+    max_frames: int | None = None  # write no more fused frames than this
 
     def __post_init__(self):
         self.aligner = Aligner(self.rig, self.config)
@@ -197,6 +202,8 @@ class Collector:
         return self._handle(self.aligner.flush())
 
     def _handle(self, ticks: list[Tick]) -> int:
+        if self.max_frames is not None:
+            ticks = ticks[:max(0, self.max_frames - self.fused)]
         for tick in ticks:
             fused = self.fuser.step(tick.index, tick.t, tick_views(tick, self.rig))
             for sink in self.sinks:

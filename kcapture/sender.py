@@ -80,12 +80,12 @@ def frame_schedule(items: Iterable[tuple[float, Frame]]) -> Iterator[tuple[float
 
 def send_paced(schedule: Iterable[tuple[float, bytes]], address: tuple[str, int],
                stop: threading.Event | None = None, sock: socket.socket | None = None,
-               clock: Callable[[], float] = time.monotonic) -> int:
-    """Send each datagram at its time (s after the first call), to `address`. Returns the count sent.
-    A send time already past is sent at once (the schedule catches up)."""
+               clock: Callable[[], float] = time.monotonic, start: float | None = None) -> int:
+    """Send each datagram at its time (s after `start`, default now on `clock`) to `address`.
+    Returns the count sent. A send time already past is sent at once (the schedule catches up)."""
     own = sock is None
     sock = sock or socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    start = clock()
+    start = clock() if start is None else start
     sent = 0
     try:
         for t, data in schedule:
@@ -103,3 +103,47 @@ def send_paced(schedule: Iterable[tuple[float, bytes]], address: tuple[str, int]
         if own:
             sock.close()
     return sent
+
+
+class SimulatedSensors:
+    """The simulator's virtual sensors sending their live stream (latency jitter, loss) over UDP,
+    one background thread per sensor. `rig` is the simulator's TRUE rig."""
+
+    def __init__(self, config, duration: float | None = None):
+        from kcapture.simulator import build_rig, live_stream
+
+        self.sim_rig = build_rig(config)
+        self.rig = self.sim_rig.to_rig()
+        events = list(live_stream(config, self.sim_rig, duration))
+        t0 = events[0][0] if events else 0.0
+        self.schedules = {name: [(t - t0, encode(f)) for t, n, f in events if n == name]
+                          for name in self.sim_rig.names}
+        self.sent: dict[str, int] = {}
+        self._threads: list[threading.Thread] = []
+
+    def start(self, address: tuple[str, int], stop: threading.Event, tail_s: float = 1.5) -> None:
+        """Start sending to `address`; `stop` is set `tail_s` after the last datagram (or earlier by
+        the caller, which stops the senders)."""
+        start = time.monotonic() + 0.05
+
+        def send(name):
+            self.sent[name] = send_paced(self.schedules[name], address, stop, start=start)
+
+        senders = [threading.Thread(target=send, args=(n,), name=f"sim-{n}", daemon=True)
+                   for n in self.schedules]
+        for th in senders:
+            th.start()
+
+        def watch():
+            for th in senders:
+                th.join()
+            if not stop.wait(tail_s):
+                stop.set()
+
+        watcher = threading.Thread(target=watch, name="sim-watch", daemon=True)
+        watcher.start()
+        self._threads = [*senders, watcher]
+
+    def join(self) -> None:
+        for th in self._threads:
+            th.join()

@@ -1,0 +1,55 @@
+"""`kcapture fuse`: the live alignment and fusion, offline over a session's recordings."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from kcapture.commands.run import add_alignment_args
+
+
+def register(sub) -> None:
+    p = sub.add_parser("fuse", help="align and fuse recordings offline (same output as live)",
+                       description="Replay recordings through the collector's checks, time alignment "
+                                   "and fusion, on their recorded arrival times, and write fused JSON "
+                                   "lines: the output `kcapture run` gave for the same packets.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--session", metavar="DIR", help="a session folder: <sensor>/<take>.kcrec")
+    src.add_argument("--recording", metavar="FILE", action="append",
+                     help="a .kcrec recording (e.g. from run --record); repeatable")
+    p.add_argument("--rig", required=True, help="rig.yaml")
+    p.add_argument("--take", default="take", help="the session's take (default take)")
+    add_alignment_args(p)
+    p.add_argument("--out", required=True, help="fused JSON lines file (or - for stdout)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.alignment import AlignerConfig
+    from kcapture.fused import frame_to_json, write_fused
+    from kcapture.offline import fuse_records, merge_records, resolve_fusion
+    from kcapture.rig import read_rig
+    from kcapture.session import read_session
+
+    rig = read_rig(args.rig)
+    fps = args.fps
+    if args.session:
+        session = read_session(args.session)
+        recordings = {name: session.recording(name, args.take) for name in session.sensor_names}
+        missing = [str(p) for p in recordings.values() if not p.is_file()]
+        if missing:
+            raise ValueError(f"take {args.take!r}: recording(s) not found: {', '.join(missing)}")
+        if fps == 30.0:
+            fps = session.fps
+    else:
+        recordings = {path: path for path in args.recording}
+    config = AlignerConfig(fps=fps, latency_s=args.latency_ms * 1e-3)
+    fusion = resolve_fusion(args.fusion)
+    frames, stats = fuse_records(merge_records(recordings), rig, fusion, config)
+    if args.out == "-":
+        sys.stdout.write("".join(frame_to_json(f) + "\n" for f in frames))
+    else:
+        write_fused(args.out, frames)
+    print(f"kcapture fuse: {len(frames)} fused frames ({fusion}) -> {args.out}\n{stats.report()}",
+          file=sys.stderr)
+    return 0

@@ -1,0 +1,211 @@
+"""`kcapture run`: collect skeletons over UDP, align, fuse, stream the fused frames.
+
+Without `--rig` it runs an embedded simulated rig: virtual sensors in background threads send real
+UDP to the collector on 127.0.0.1, and the collector uses the simulator's true rig.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Final
+
+DEFAULT_HOST: Final = "127.0.0.1"  # a studio listens on 0.0.0.0 by saying so
+DEFAULT_PORT: Final = 9750
+
+
+def host_port(text: str) -> tuple[str, int]:
+    """`HOST:PORT` (or `:PORT`, `PORT`) -> (host, port)."""
+    host, _, port = text.rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
+    if not 0 <= number <= 65535:
+        raise argparse.ArgumentTypeError(f"port must be 0 to 65535, got {number}")
+    return host or DEFAULT_HOST, number
+
+
+def add_alignment_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fusion", default=None, help="fusion mode (default: robust)")
+    p.add_argument("--latency-ms", type=float, default=50.0,
+                   help="how long a tick waits for late sensors (default 50)")
+    p.add_argument("--fps", type=float, default=30.0, help="the sensors' frame rate (default 30)")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="collect, align and fuse skeletons live (simulated rig without --rig)",
+                       description="Receive skeleton datagrams over UDP, align them in time, fuse them "
+                                   "and stream fused frames. Without --rig, a simulated rig sends to "
+                                   "the collector on 127.0.0.1.")
+    p.add_argument("--rig", help="rig.yaml; without it, an embedded simulated rig")
+    p.add_argument("--listen", type=host_port, default=None,
+                   help=f"HOST:PORT to listen on (default {DEFAULT_HOST}:{DEFAULT_PORT})")
+    add_alignment_args(p)
+    p.add_argument("--out-jsonl", metavar="PATH|-", help="fused JSON lines to a file or - for stdout "
+                   "(the default when no other output is given)")
+    p.add_argument("--out-udp", type=host_port, metavar="HOST:PORT", help="fused frames as datagrams")
+    p.add_argument("--out-osc", type=host_port, metavar="HOST:PORT", help="fused frames as OSC messages")
+    p.add_argument("--out-robot", type=host_port, metavar="HOST:PORT", help="joint angles for a robot")
+    p.add_argument("--record", metavar="FILE", help="record every datagram received (.kcrec)")
+    p.add_argument("--frames", type=int, help="stop after N fused frames")
+    p.add_argument("--duration", type=float, help="stop after S seconds")
+    sim = p.add_argument_group("embedded simulation (without --rig)")
+    sim.add_argument("--sensors", type=int, default=2, help="simulated sensors (default 2)")
+    sim.add_argument("--people", type=int, default=1, help="simulated people (default 1)")
+    sim.add_argument("--layout", default="front-back", help="front-back, ring or arc")
+    sim.add_argument("--loss", type=float, default=0.0, help="datagram loss probability")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--save-rig", metavar="FILE", help="write the simulated rig used (for kcapture fuse)")
+    p.set_defaults(func=run)
+
+
+def make_sinks(args) -> list:
+    """The sinks the output flags ask for; JSON lines to stdout when none is given."""
+    from kcapture.sinks import JsonlSink, UdpSink
+
+    sinks = []
+    if args.out_jsonl or not (args.out_udp or args.out_osc or args.out_robot):
+        sinks.append(JsonlSink(args.out_jsonl or "-"))
+    if args.out_udp:
+        sinks.append(UdpSink(*args.out_udp))
+    if args.out_osc:
+        from kcapture.export.osc import OscSink
+
+        sinks.append(OscSink(*args.out_osc))
+    if args.out_robot:
+        from kcapture.export.robot import RobotSink
+
+        sinks.append(RobotSink(*args.out_robot))
+    return sinks
+
+
+def run(args: argparse.Namespace) -> int:
+    import threading
+    import time
+
+    from kcapture.alignment import AlignerConfig
+    from kcapture.collector import Collector, serve
+    from kcapture.fusion import make_fuser
+    from kcapture.offline import resolve_fusion
+    from kcapture.rig import read_rig
+    from kcapture.sinks import PacketRecorder
+
+    if args.frames is not None and args.frames < 1:
+        raise ValueError(f"--frames must be at least 1, got {args.frames}")
+    if args.duration is not None and not args.duration > 0:
+        raise ValueError(f"--duration must be positive, got {args.duration}")
+    config = AlignerConfig(fps=args.fps, latency_s=args.latency_ms * 1e-3)
+    simulated = None
+    if args.rig:
+        rig = read_rig(args.rig)
+    else:
+        from kcapture.sender import SimulatedSensors
+        from kcapture.simulator import SimConfig
+
+        duration = args.duration or (args.frames / args.fps + 2.0 if args.frames else 20.0)
+        simulated = SimulatedSensors(SimConfig(layout=args.layout, n_sensors=args.sensors,
+                                               n_people=args.people, duration=duration, seed=args.seed,
+                                               loss=args.loss, fps=args.fps), duration)
+        rig = simulated.rig
+        if args.save_rig:
+            from kcapture.rig import write_rig
+
+            write_rig(args.save_rig, rig)
+        print(f"kcapture run: no --rig: simulating {len(rig.sensors)} sensors ({args.layout}, "
+              f"{args.people} people, loss {args.loss:g}); the collector uses the simulator's TRUE rig",
+              file=sys.stderr)
+    fusion = resolve_fusion(args.fusion)
+    fuser = make_fuser(fusion, rig)
+    sock = _bind(args.listen, pick_free=simulated is not None)
+    host, port = sock.getsockname()
+    print(f"kcapture run: listening on {host}:{port}, fusion {fusion}, latency {args.latency_ms:g} ms",
+          file=sys.stderr)
+    sinks, recorder = [], None
+    stop = threading.Event()
+    try:
+        sinks = make_sinks(args)
+        recorder = PacketRecorder(args.record) if args.record else None
+        collector = Collector(rig, fuser, sinks, config, clock=time.monotonic, recorder=recorder,
+                              max_frames=args.frames)
+        status = StatusLine(collector, sys.stderr)
+        if simulated is not None:
+            simulated.start((host, port), stop, tail_s=config.inactive_after_s + 0.5)
+        interrupted = False
+        try:
+            serve(collector, sock, stop, frames=args.frames, duration_s=args.duration,
+                  on_status=status.update)
+        except KeyboardInterrupt:
+            interrupted = True
+        collector.flush()
+        status.clear()
+        print(("kcapture run: interrupted, output flushed\n" if interrupted else "")
+              + collector.stats().report(), file=sys.stderr)
+    finally:
+        stop.set()
+        if simulated is not None:
+            simulated.join()
+        sock.close()
+        for sink in sinks:
+            sink.close()
+        if recorder is not None:
+            recorder.close()
+    return 0
+
+
+def _bind(listen, pick_free: bool):
+    """The collector's socket on `listen`; the embedded default falls back to a free port."""
+    from kcapture.collector import open_socket
+
+    host, port = listen or (DEFAULT_HOST, DEFAULT_PORT)
+    try:
+        return open_socket(host, port)
+    except OSError as e:
+        if listen is None and pick_free:
+            print(f"kcapture run: port {port} is taken, picking a free one", file=sys.stderr)
+            return open_socket(host, 0)
+        raise OSError(f"cannot listen on {host}:{port} ({e.strerror})") from e
+
+
+class StatusLine:
+    """The live status on stderr: per-sensor fps, drops, fused fps, latency. Rewritten in place on a
+    terminal; a plain line every 5 s otherwise."""
+
+    def __init__(self, collector, stream):
+        import time
+
+        self.collector = collector
+        self.stream = stream
+        self.tty = stream.isatty()
+        self._time = time.monotonic
+        self._last = (self._time(), dict(collector.received), collector.fused, 0)
+        self._last_print = self._time()
+        self._shown = False
+
+    def update(self) -> None:
+        now = self._time()
+        if not self.tty and now - self._last_print < 5.0:
+            return
+        c = self.collector
+        t0, received0, fused0, lat0 = self._last
+        dt = max(now - t0, 1e-6)
+        fps = " ".join(f"{n} {(c.received[n] - received0.get(n, 0)) / dt:4.1f}" for n in c.rig.sensors)
+        drops = sum(c.malformed.values()) + sum(c.unknown.values()) + sum(c.address.values()) + sum(
+            sum(d.values()) for d in c.dropped.values()) + sum(
+            s.late + s.clock_dropped for s in c.aligner.stats().values())
+        recent = c.latencies[lat0:]
+        latency = f"{sorted(recent)[len(recent) // 2] * 1e3:5.1f} ms" if recent else "  -  "
+        line = f"fps {fps} | drops {drops} | fused {(c.fused - fused0) / dt:4.1f} fps | latency {latency}"
+        self._last = (now, dict(c.received), c.fused, len(c.latencies))
+        self._last_print = now
+        if self.tty:
+            self.stream.write("\r" + line + "\033[K")
+            self._shown = True
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def clear(self) -> None:
+        if self._shown:
+            self.stream.write("\r\033[K")
+            self.stream.flush()

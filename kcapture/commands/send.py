@@ -1,0 +1,58 @@
+"""`kcapture send`: replay a recording (or a session sensor's take) as datagrams, paced in real time."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from kcapture.commands.run import host_port
+
+
+def register(sub) -> None:
+    p = sub.add_parser("send", help="replay a recording or a session sensor to a collector over UDP",
+                       description="Send the datagrams of a recording to HOST:PORT at their recorded "
+                                   "pace (or a steady --rate), like a sensor PC would.")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--recording", metavar="FILE", help="a .kcrec recording")
+    src.add_argument("--session", metavar="DIR", help="a session folder (with --sensor)")
+    p.add_argument("--sensor", help="the session's sensor to stream (e.g. k1)")
+    p.add_argument("--take", default="take", help="the session's take (default take)")
+    p.add_argument("--to", type=host_port, required=True, metavar="HOST:PORT")
+    p.add_argument("--sensor-id", type=int, help="rewrite the sensor_id of every datagram")
+    p.add_argument("--rate", type=float, help="send at a steady RATE Hz instead of the recorded pace")
+    p.add_argument("--speed", type=float, default=1.0, help="play faster (>1) or slower (default 1)")
+    p.add_argument("--loop", action="store_true", help="replay again and again (seq and time continue)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.recording import read_recording
+    from kcapture.sender import replay_schedule, send_paced
+    from kcapture.session import read_session
+
+    if args.session:
+        if not args.sensor:
+            raise ValueError("--session needs --sensor (the sensor to stream)")
+        session = read_session(args.session)
+        path = session.recording(session.sensor(args.sensor).id, args.take)
+        sensor_id = args.sensor_id if args.sensor_id is not None else session.sensor(args.sensor).sensor_id
+    else:
+        if args.sensor:
+            raise ValueError("--sensor goes with --session")
+        path, sensor_id = args.recording, args.sensor_id
+    if sensor_id is not None and not 0 <= sensor_id < 65535:
+        raise ValueError(f"--sensor-id must be 0 to 65534, got {sensor_id}")
+    records = list(read_recording(path))
+    if not records:
+        raise ValueError(f"{path}: the recording is empty")
+    pace = f"{args.rate:g} Hz" if args.rate else "the recorded pace"
+    print(f"kcapture send: {len(records)} datagrams from {path} to {args.to[0]}:{args.to[1]} at {pace}"
+          f"{f' x{args.speed:g}' if args.speed != 1 else ''}{', looping' if args.loop else ''}",
+          file=sys.stderr)
+    try:
+        sent = send_paced(replay_schedule(records, sensor_id, args.rate, args.speed, args.loop), args.to)
+    except KeyboardInterrupt:
+        print("kcapture send: interrupted", file=sys.stderr)
+        return 0
+    print(f"kcapture send: sent {sent} datagrams", file=sys.stderr)
+    return 0

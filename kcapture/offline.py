@@ -1,0 +1,83 @@
+"""Offline fusion of recordings: the live collector's pipeline replayed on recorded arrival times.
+
+The recordings hold the raw datagrams with their arrival times, so feeding them in arrival order to
+the same `Collector` (same checks, aligner and fuser) gives the fused frames the live run gave for
+the same packets. Only the address allowlist is not applied (a recording keeps no source address;
+the live recorder already left out what the allowlist dropped).
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+import os
+from collections.abc import Mapping
+
+from kcapture.alignment import AlignerConfig
+from kcapture.collector import Collector, CollectorStats
+from kcapture.errors import FormatError
+from kcapture.fused import FusedFrame
+from kcapture.fusion import FUSERS, make_fuser
+from kcapture.recording import read_recording
+from kcapture.rig import Rig
+from kcapture.session import Session
+from kcapture.sinks import ListSink
+
+log = logging.getLogger(__name__)
+
+DEFAULT_FUSION = "robust"
+
+
+def resolve_fusion(name: str | None) -> str:
+    """`name`, or the default mode: robust when registered, else mean."""
+    if name is not None:
+        return name
+    return DEFAULT_FUSION if DEFAULT_FUSION in FUSERS else "mean"
+
+
+def merge_records(recordings: Mapping[str, str | os.PathLike]) -> list[tuple[int, bytes]]:
+    """Every (arrival_us, datagram) of the recordings in arrival order (ties keep file order).
+
+    The keys only name the recordings in messages: a recording of `kcapture run --record` holds
+    every sensor, a session's recordings one each.
+    """
+    streams = [list(read_recording(path)) for path in recordings.values()]
+    return list(heapq.merge(*streams, key=lambda r: r[0]))
+
+
+def fuse_records(records: list[tuple[int, bytes]], rig: Rig, fusion: str | None = None,
+                 config: AlignerConfig | None = None) -> tuple[list[FusedFrame], CollectorStats]:
+    """Fused frames and the collector's stats for (arrival_us, datagram) records."""
+    sink = ListSink()
+    collector = Collector(rig, make_fuser(resolve_fusion(fusion), rig), [sink], config or AlignerConfig())
+    for arrival_us, data in records:
+        collector.feed(data, arrival_us)
+    if records:  # as live after the senders stop: the world clock ticks on until all sensors are silent
+        cfg = collector.config
+        collector.poll(records[-1][0] * 1e-6 + cfg.inactive_after_s + cfg.latency_s + 1e-3)
+    collector.flush()
+    return sink.frames, collector.stats()
+
+
+def fuse_recordings(recordings: Mapping[str, str | os.PathLike], rig: Rig, fusion: str | None = "robust",
+                    config: AlignerConfig | None = None) -> list[FusedFrame]:
+    """Fuse recordings (name -> .kcrec path) with `rig`; see the module doc."""
+    if not recordings:
+        raise ValueError("fuse_recordings: no recordings given")
+    frames, stats = fuse_records(merge_records(recordings), rig, fusion, config)
+    log.info("%s", stats.report())
+    return frames
+
+
+def fuse_session(session: Session, rig: Rig, take: str = "take", fusion: str | None = "robust",
+                 config: AlignerConfig | None = None) -> list[FusedFrame]:
+    """Fuse the `<sensor>/<take>.kcrec` recordings of a session folder."""
+    recordings = {name: session.recording(name, take) for name in session.sensor_names}
+    missing = [str(p) for p in recordings.values() if not p.is_file()]
+    if missing:
+        raise FormatError(f"{session.root}: take {take!r}: recording(s) not found: {', '.join(missing)}")
+    unknown = [name for name in recordings if name not in rig.sensors]
+    if unknown:
+        log.warning("fuse: sensor(s) %s of the session are not in the rig; their frames are dropped",
+                    ", ".join(unknown))
+    return fuse_recordings(recordings, rig, fusion, config or AlignerConfig(fps=session.fps))
