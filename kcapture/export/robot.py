@@ -161,7 +161,10 @@ class RobotRetargeter:
 
     def step(self, joints: np.ndarray, t: float) -> tuple[dict[str, float], list[str]]:
         """Angles for joints (25, 3) at world time t (s): ({name: rad}, names held)."""
-        raw = robot_angles(joints, self.limits.up)
+        return self.step_raw(robot_angles(joints, self.limits.up), t)
+
+    def step_raw(self, raw: dict[str, float], t: float) -> tuple[dict[str, float], list[str]]:
+        """Clamp and rate-limit raw angles (rad, NaN where unknown) at world time t (s)."""
         dt = None if self._t is None else max(t - self._t, 0.0)
         held = []
         for name in ROBOT_JOINTS:
@@ -190,12 +193,13 @@ def write_robot_angles(path: str | os.PathLike, frames: list[FusedFrame], limits
                        person: int | None = None) -> int:
     """JSON lines of robot angles, one per fused frame in which the person appears; returns the count."""
     track = select_track(frames, person)
+    raw = robot_angles(track.joints, limits.up)  # every frame at once, (F,) per joint
     retarget = RobotRetargeter(limits)
     lines = []
     for i, fr in enumerate(frames):
         if not np.isfinite(track.joints[i]).any():
             continue
-        angles, held = retarget.step(track.joints[i], float(track.t[i]))
+        angles, held = retarget.step_raw({n: raw[n][i] for n in ROBOT_JOINTS}, float(track.t[i]))
         lines.append(json.dumps(angles_record(fr.frame, fr.t, track.body_id, angles, held),
                                 separators=(",", ":")))
     atomic_write_text(path, "".join(line + "\n" for line in lines))
