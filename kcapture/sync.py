@@ -28,6 +28,7 @@ from kcapture.transforms import apply, check_shape, check_transform
 
 DEFAULT_F_MAX_S: Final = 1.0  # search window of eq. 3, seconds either side of the prior
 CLIP_M: Final = 0.3  # a joint farther than this from its partner counts as this far (outliers)
+NOISE_FLOOR_M: Final = 0.005  # joint noise is never taken below this when weighting joints
 MIN_JOINTS: Final = 5  # Tracked joints both skeletons must share for a frame pair to count
 _LATERAL: Final = np.array([j for pair in MIRROR_PAIRS for j in pair])
 
@@ -126,27 +127,35 @@ def best_bodies(track: Track, min_joints: int = MIN_JOINTS) -> tuple[np.ndarray,
     return joints, mask
 
 
-def _pair_costs(j0: np.ndarray, m0: np.ndarray, jn: np.ndarray, mn: np.ndarray, clip_m: float):
+def _pair_costs(j0: np.ndarray, m0: np.ndarray, jn: np.ndarray, mn: np.ndarray, clip_m: float,
+                weights: np.ndarray):
     """Cost of matching each main skeleton to each body of its partner frame, in both labellings.
 
-    j0 (P, 25, 3), m0 (P, 25); jn (P, B, 25, 3), mn (P, B, 25). Returns cost (P,) m^2 (NaN when no
-    body shares MIN_JOINTS Tracked joints) and swapped (P,) bool, the labelling that won.
+    j0 (P, 25, 3), m0 (P, 25); jn (P, B, 25, 3), mn (P, B, 25); weights (25,) per joint. Returns cost
+    (P,) m^2, the weighted mean squared distance over the shared Tracked joints (NaN when no body shares
+    MIN_JOINTS), swapped (P,) bool, the labelling that won, and d2 (P, 25) m^2 of the winner (NaN where
+    not shared).
     """
     best = np.full(len(j0), np.inf)
     swapped = np.zeros(len(j0), bool)
+    best_d2 = np.full(j0.shape[:2], np.nan)
     for swap in (False, True):
         jb = jn[..., MIRROR_INDEX, :] if swap else jn
         mb = mn[..., MIRROR_INDEX] if swap else mn
         common = m0[:, None, :] & mb  # (P, B, 25)
         d2 = np.minimum(np.sum((jb - j0[:, None]) ** 2, axis=-1), clip_m ** 2)
-        count = common.sum(-1)
+        w = np.where(common, weights, 0.0)
         with np.errstate(invalid="ignore", divide="ignore"):
-            cost = np.where(common, d2, 0.0).sum(-1) / count
-        cost = np.where(count >= MIN_JOINTS, cost, np.inf).min(-1)  # best body
+            cost = np.where(common, d2 * w, 0.0).sum(-1) / w.sum(-1)
+        cost = np.where(common.sum(-1) >= MIN_JOINTS, cost, np.inf)
+        body = cost.argmin(-1)  # the best body of the partner frame
+        rows = np.arange(len(j0))
+        cost = cost[rows, body]
         better = cost < best
         best = np.where(better, cost, best)
         swapped = np.where(better, swap, swapped)
-    return np.where(np.isfinite(best), best, np.nan), swapped
+        best_d2 = np.where(better[:, None], np.where(common[rows, body], d2[rows, body], np.nan), best_d2)
+    return np.where(np.isfinite(best), best, np.nan), swapped, best_d2
 
 
 def _partners(t_world0: np.ndarray, t_other: np.ndarray, tau: float, period: float) -> np.ndarray:
@@ -181,36 +190,53 @@ def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
     jn, mn = on.joints, on.states == TrackingState.Tracked
     w0 = main.t + main_offset
 
-    def costs_at(k: int):
+    def costs_at(k: int, weights: np.ndarray):
         idx = _partners(w0, on.t, prior + k * period, period)
         ok = idx >= 0
         cost = np.full(len(w0), np.nan)
         swapped = np.zeros(len(w0), bool)
+        d2 = np.full((len(w0), N_JOINTS), np.nan)
         if ok.any():
-            cost[ok], swapped[ok] = _pair_costs(j0[ok], m0[ok], jn[idx[ok]], mn[idx[ok]], clip_m)
-        return cost, swapped, np.where(ok, w0 - on.t[np.maximum(idx, 0)], np.nan)
+            cost[ok], swapped[ok], d2[ok] = _pair_costs(j0[ok], m0[ok], jn[idx[ok]], mn[idx[ok]], clip_m,
+                                                        weights)
+        return cost, swapped, np.where(ok, w0 - on.t[np.maximum(idx, 0)], np.nan), d2
 
-    per_frame = np.stack([costs_at(int(k))[0] for k in shifts])  # (K, M)
-    counts = np.isfinite(per_frame).sum(1)
-    with np.errstate(invalid="ignore"):
-        curve = np.nansum(per_frame, 1) / counts
-    curve = np.where(counts >= 10, curve, np.nan)
-    if not np.isfinite(curve).any():
-        raise CalibrationError(f"no shift within +-{f_max_s:g} s of the prior {prior:+.3f} s gives 10 frame "
-                               f"pairs sharing {MIN_JOINTS} Tracked joints ({len(main)} main, "
-                               f"{len(other)} other frames)")
-    best = int(np.nanargmin(curve))
-    if best in (0, len(shifts) - 1):
-        raise CalibrationError(f"the best shift lies on the edge of the +-{f_max_s:g} s search window "
-                               f"({shifts[best] * period + prior:+.3f} s); widen the window or fix the prior")
+    def curve_for(weights: np.ndarray):
+        per_frame = np.stack([costs_at(int(k), weights)[0] for k in shifts])  # (K, M)
+        counts = np.isfinite(per_frame).sum(1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            curve = np.nansum(per_frame, 1) / counts
+        return per_frame, np.where(counts >= 10, curve, np.nan)
+
+    # Pass 1 with equal weights finds the best shift; the joints' residuals there estimate each joint's
+    # noise, and pass 2 weights the joints by its inverse (the maximum-likelihood cost under Gaussian
+    # noise), so that noisy end joints do not drown the steadier torso.
+    weights = np.ones(N_JOINTS)
+    for _ in range(2):
+        per_frame, curve = curve_for(weights)
+        if not np.isfinite(curve).any():
+            raise CalibrationError(f"no shift within +-{f_max_s:g} s of the prior {prior:+.3f} s gives 10 "
+                                   f"frame pairs sharing {MIN_JOINTS} Tracked joints ({len(main)} main, "
+                                   f"{len(other)} other frames)")
+        best = int(np.nanargmin(curve))
+        if best in (0, len(shifts) - 1):
+            raise CalibrationError(f"the best shift lies on the edge of the +-{f_max_s:g} s search window "
+                                   f"({shifts[best] * period + prior:+.3f} s); widen the window or fix the "
+                                   "prior")
+        d2 = costs_at(int(shifts[best]), weights)[3]
+        seen = np.isfinite(d2).sum(0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            noise = np.nansum(d2, 0) / seen
+        weights = np.where(seen >= 10, 1.0 / np.maximum(noise, NOISE_FLOOR_M ** 2), 0.0)
+        weights = weights / weights.max() if weights.max() > 0 else np.ones(N_JOINTS)
     # Refine on the main frames that have partners at all three shifts around the best one.
-    trio = [costs_at(int(shifts[best + d])) for d in (-1, 0, 1)]
-    both = np.all([np.isfinite(c) for c, _, _ in trio], axis=0)
+    trio = [costs_at(int(shifts[best + d]), weights) for d in (-1, 0, 1)]
+    both = np.all([np.isfinite(c) for c, _, _, _ in trio], axis=0)
     if both.sum() < 10:
         raise CalibrationError(f"only {int(both.sum())} main frames have partners at the three shifts "
                                "around the best one (need 10)")
-    x = np.array([taus[both].mean() for _, _, taus in trio])  # effective offsets (s)
-    y = np.array([c[both].mean() for c, _, _ in trio])
+    x = np.array([taus[both].mean() for _, _, taus, _ in trio])  # effective offsets (s)
+    y = np.array([c[both].mean() for c, _, _, _ in trio])
     offset, subframe = _parabola_vertex(x, y, period)
     finite = np.isfinite(per_frame)
     own_best = np.nanargmin(np.where(finite, per_frame, np.inf), 0)
