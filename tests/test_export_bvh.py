@@ -182,3 +182,39 @@ def test_bvh_resamples_to_the_requested_rate(tmp_path):
     names, _, _ = read_bvh_positions((tmp_path / "half.bvh").read_text())
     order = [names.index(n) for n in JOINT_NAMES]
     assert np.linalg.norm(pos[:, order] - joints[::2], axis=-1).max() < 0.01
+
+
+def _real_view(path, scenario, skeleton_id=0):
+    """One sensor's view from the KinectMultiTrack CSV: t (F,) s, joints (F, 25, 3) in SDK order."""
+    import csv
+
+    with open(path, newline="") as f:
+        reader = csv.reader(f, skipinitialspace=True)
+        header = next(reader)
+        cols = [header.index(f"{name}_{axis}") for name in JOINT_NAMES for axis in "XYZ"]
+        sc, sk, tt = (header.index(k) for k in ("Scenario_Id", "Skeleton_Id", "Tracker_Time"))
+        rows = sorted((float(r[tt]) / 1000.0, [float(r[c]) for c in cols]) for r in reader
+                      if int(r[sc]) == scenario and int(r[sk]) == skeleton_id)
+    t = np.array([r[0] for r in rows])
+    keep = np.concatenate([[True], np.diff(t) > 1e-4])
+    joints = np.array([r[1] for r in rows]).reshape(-1, N_JOINTS, 3)[keep]
+    return t[keep] - t[0], np.where(joints <= -9999, np.nan, joints)
+
+
+@pytest.mark.parametrize("scenario, mean_cm, p95_cm", [(1, 0.3, 1.0), (2, 2.0, 6.0)])
+def test_bvh_of_real_kinect_skeletons(tmp_path, shared_data, scenario, mean_cm, p95_cm):
+    """Real Kinect v2 bones change length from frame to frame; the rigid BVH skeleton follows them
+    within the tolerances measured here (standing 0.10 cm mean, stepping 1.4 cm mean)."""
+    from kcapture.export import resample, select_track
+
+    csv_path = shared_data / "kinect2x_kinectmultitrack" / "Study_10_Kinect_0_Time_4_06_33_PM.csv"
+    t, joints = _real_view(csv_path, scenario)
+    state = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
+    frames = [FusedFrame(f, t[f], [FusedBody(1, joints[f], state[f], np.ones(N_JOINTS))])
+              for f in range(len(t))]
+    track = select_track(frames)
+    write_bvh(tmp_path / "real.bvh", track, 30.0)
+    names, pos, _ = read_bvh_positions((tmp_path / "real.bvh").read_text())
+    grid, _ = resample(track, 30.0, fill_gaps=True)
+    err = np.linalg.norm(pos[:, [names.index(n) for n in JOINT_NAMES]] - grid.joints, axis=-1)
+    assert 100 * err.mean() < mean_cm and 100 * np.percentile(err, 95) < p95_cm
