@@ -205,3 +205,25 @@ def test_calibrate_sync_command_writes_offsets_and_dmax(tmp_path, capsys):
     assert rig.sensors["k0"].time_offset == -100.0
     assert set(rig.dmax) == {"k0", "k1", "k2"}
     assert np.all((rig.dmax["k1"] > 0.005) & (rig.dmax["k1"] < 0.5))
+
+
+@pytest.mark.parametrize("layout,n_sensors,seed", [("front-back", 2, 0), ("ring", 4, 1)])
+def test_calibrate_sync_on_simulated_session_recovers_true_offsets(tmp_path, layout, n_sensors, seed):
+    from kcapture.cli import main
+    from kcapture.rig import read_rig, write_rig
+    from kcapture.simulator import SimConfig
+    from kcapture.simulator.session_writer import write_simulated_session
+
+    config = SimConfig(layout=layout, n_sensors=n_sensors, duration=1.0, seed=seed, loss=0.05)
+    root = tmp_path / "session"
+    write_simulated_session(root, config, images=False, progress=False, calib_duration=30.0)
+    truth = read_rig(root / "truth" / "rig.yaml")
+    start = truth
+    for name in truth.names:
+        start = start.replace_sensor(name, time_offset=0.0, source="marker")
+    write_rig(tmp_path / "rig.yaml", start)
+    assert main(["calibrate-sync", "--session", str(root), "--rig", str(tmp_path / "rig.yaml")]) == 0
+    rig = read_rig(tmp_path / "rig.yaml")
+    errors_ms = [1e3 * (rig.sensors[n].time_offset - truth.sensors[n].time_offset) for n in truth.names]
+    assert max(abs(e) for e in errors_ms) < 3.0, errors_ms
+    assert set(rig.dmax) == set(truth.names)
