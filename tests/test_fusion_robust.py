@@ -170,10 +170,14 @@ def test_bodymodel_learns_and_enforces_bone_length():
     hand = list(BONES).index((Joint.WristLeft, Joint.HandLeft))
     direction = (body[Joint.HandLeft] - body[Joint.WristLeft]) / true_len[hand]
     stretched[Joint.HandLeft] += 0.1 * direction
-    stiffness = np.full(N_JOINTS, 0.9)
-    fixed = model.enforce(1, stretched, stiffness)
-    new_len = bone_lengths(fixed)[hand]
-    assert abs(new_len - true_len[hand]) == pytest.approx(0.1 * 0.1, abs=0.003)
+    mobility = np.full(N_JOINTS, 0.1)
+    mobility[Joint.HandLeft] = 0.9  # a poorly seen hand, everything else well seen
+    fixed = model.enforce(1, stretched, mobility)
+    assert abs(bone_lengths(fixed)[hand] - true_len[hand]) < 0.1 * 0.25  # 75 % of the stretch undone
+    others = np.delete(np.arange(N_JOINTS), Joint.HandLeft)
+    assert np.abs(fixed[others] - body[others]).max() < 0.01
+    # a well-seen body with the right lengths does not move
+    np.testing.assert_allclose(model.enforce(1, body, np.full(N_JOINTS, 0.1)), body, atol=0.002)
 
 
 def test_inferred_only_joint_has_state_1():

@@ -1,11 +1,12 @@
 """A body model per person: bone lengths learnt online from trusted frames, enforced softly.
 
 A bone's length is learnt only from frames where both its joints are trusted (fused from Tracked
-observations of several agreeing sensors): a running mean over the first WARMUP samples, then an
+observations of at least two sensors): a running mean over the first WARMUP samples, then an
 exponential average with weight `rate`, ignoring samples more than `outlier_frac` off. Enforcing
-moves each child joint (with its whole subtree) along its bone towards the learnt length, by the
-fraction `stiffness` (per joint, in [0, 1]: about 0.2 for a well-seen joint, up to 0.9 for one that
-only Inferred or predicted), parents first, so a hand stays at forearm length from its wrist.
+moves the two joints of each bone along it towards the learnt length, in proportion to the
+mobility of its joints (per joint, in [0, 1]: about 0.2 for a well-seen joint, up to 0.9 for one only
+Inferred or predicted), so a poorly seen hand is pulled back to the right distance from its wrist
+while a well-seen wrist barely moves.
 """
 
 from __future__ import annotations
@@ -18,24 +19,9 @@ from kcapture.skeleton import BONES, N_JOINTS
 
 WARMUP: Final = 30  # samples averaged plainly before the exponential average takes over
 MIN_SAMPLES: Final = 10  # a bone is enforced once it has this many trusted samples
+ITERATIONS: Final = 3  # Jacobi sweeps over the bones when enforcing
 
 
-def _subtrees() -> list[np.ndarray]:
-    """For each joint, the indices of itself and all its descendants."""
-    children: dict[int, list[int]] = {i: [] for i in range(N_JOINTS)}
-    for parent, child in BONES:
-        children[parent].append(child)
-
-    def collect(j: int) -> list[int]:
-        out = [j]
-        for c in children[j]:
-            out += collect(c)
-        return out
-
-    return [np.array(collect(j)) for j in range(N_JOINTS)]
-
-
-SUBTREE: Final = _subtrees()
 _BONES: Final = np.asarray(BONES)
 
 
@@ -66,22 +52,36 @@ class BoneModel:
         for person in [p for p in self.lengths if p not in keep]:
             del self.lengths[person], self.counts[person]
 
-    def enforce(self, person: int, joints: np.ndarray, stiffness: np.ndarray) -> np.ndarray:
-        """joints (25, 3) with each bone pulled towards its learnt length by stiffness (25,) of
-        the child; a copy. Bones not yet learnt, or with a missing joint, are left alone."""
+    def enforce(self, person: int, joints: np.ndarray, mobility: np.ndarray) -> np.ndarray:
+        """joints (25, 3) with the learnt bones' lengths restored softly; a copy.
+
+        mobility (25,) in [0, 1]: how freely a joint may move (small for a well-seen joint). Each
+        bone's length error is corrected by the larger mobility of its two joints, shared between
+        them in proportion to their mobilities (a distance constraint of position-based dynamics),
+        over ITERATIONS Jacobi sweeps. Bones not yet learnt, or with a missing joint, are left alone.
+        """
         out = joints.copy()
         L = self.lengths.get(person)
         if L is None:
             return out
         ready = self.counts[person] >= MIN_SAMPLES
-        for b, (parent, child) in enumerate(BONES):
-            if not ready[b]:
-                continue
+        parent, child = _BONES[ready, 0], _BONES[ready, 1]
+        target = L[ready]
+        m_p, m_c = mobility[parent], mobility[child]
+        total = np.maximum(m_p + m_c, 1e-9)
+        strength = np.maximum(m_p, m_c)
+        for _ in range(ITERATIONS):
             vec = out[child] - out[parent]
-            length = float(np.sqrt(vec @ vec))
-            if not np.isfinite(length) or length < 1e-6:
-                continue
-            step = stiffness[child] * (L[b] - length)
-            out[SUBTREE[child]] += vec * (step / length)
+            length = np.linalg.norm(vec, axis=-1)
+            ok = np.isfinite(length) & (length > 1e-6)
+            err = np.where(ok, length - target, 0.0)
+            direction = np.where(ok[:, None], vec / np.where(ok, length, 1.0)[:, None], 0.0)
+            step = (strength * err)[:, None] * direction
+            delta = np.zeros_like(out)
+            counts = np.zeros(N_JOINTS)
+            np.add.at(delta, parent, step * (m_p / total)[:, None])
+            np.add.at(delta, child, -step * (m_c / total)[:, None])
+            np.add.at(counts, parent, ok)
+            np.add.at(counts, child, ok)
+            out = out + delta / np.maximum(counts, 1)[:, None]
         return out
-

@@ -3,13 +3,17 @@ left and right swapped), decided per person and sensor, with hysteresis, across 
 
 The Kinect tracker assumes the person faces it, so a skeleton seen from behind comes with the
 labels swapped, and its torso normal (`skeleton.facing_direction`, from shoulders and hips) then
-points back at the sensor: one sensor alone cannot tell. kcapture keeps one facing direction per
-person in the floor plane and calls sensor n a back view when its raw torso normal points against
-it (dot below -hysteresis to switch to back, above +hysteresis to switch to front). After the swap
-every sensor's normal agrees with the facing, which is updated from them, so the decision follows a
-person turning. The one label-free cue, the feet (each foot joint lies ahead of its ankle, whatever
-the labels), sets the facing of a new person and flips it back when it persistently disagrees; a
-new person without usable feet is taken as facing the sensor that tracks most of its joints.
+points back at the sensor: one sensor alone cannot tell. kcapture keeps one facing direction and
+yaw rate per person in the floor plane, predicted forward each tick and updated from the sensors'
+torso normals (weighted by how many of the shoulders and hips are Tracked) with their signs
+resolved by continuity, so the
+facing follows a person turning whatever the labels. Sensor n is then a back view when its raw
+normal points against the facing (label test, decided when |cos| > hysteresis); when its normal is
+unusable or ambiguous (side-on, occluded torso) the geometry decides: the facing against the
+direction to the sensor, when |cos| > hysteresis; otherwise the last decision stands. The one
+label-free cue, the feet (each foot joint lies ahead of its ankle, whatever the labels), sets the
+facing of a new person and flips it when it persistently disagrees; a new person without usable
+feet is taken as facing the sensor that tracks most of its joints.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState, facing_directi
 
 HYSTERESIS: Final = 0.3  # |cos| band around side-on in which a sensor keeps its last decision
 FACING_GAIN: Final = 0.5  # weight of this tick's normals in the facing update
+YAW_RATE_GAIN: Final = 0.3  # weight of this tick's turn in the yaw-rate estimate
+MAX_YAW_RATE: Final = 6.0  # rad/s, a fast pirouette
 FEET_MIN_M: Final = 0.04  # mean foot-ahead-of-ankle length (floor plane) that counts as a cue
 FEET_FLIP_SCORE: Final = 4.0  # accumulated disagreement with the feet that flips the facing
 FEET_DECAY: Final = 0.9
@@ -34,6 +40,8 @@ _FEET: Final = ((Joint.AnkleLeft, Joint.FootLeft), (Joint.AnkleRight, Joint.Foot
 @dataclass(eq=False)
 class _Person:
     facing: np.ndarray  # (3,) unit, floor plane
+    t: float
+    yaw_rate: float = 0.0  # rad/s about up
     back: dict[int, bool] = field(default_factory=dict)  # sensor id -> seen from behind
     feet_score: float = 0.0
 
@@ -74,46 +82,43 @@ class LeftRight:
         """Drop the people not in `keep`."""
         self._people = {k: p for k, p in self._people.items() if k in keep}
 
-    def correct(self, person: int, sensor_ids: list[int], joints: np.ndarray, states: np.ndarray,
-                up: np.ndarray):
-        """Swap the labels of the sensors that see `person` from behind.
+    def correct(self, person: int, t: float, sensor_ids: list[int], sensor_pos: np.ndarray,
+                joints: np.ndarray, states: np.ndarray, up: np.ndarray):
+        """Swap the labels of the sensors that see `person` from behind at world time t (s).
 
-        joints (S, 25, 3) world metres, NaN rows for sensors that do not see the person;
-        states (S, 25). Returns joints, states (swapped copies) and back (S,) bool.
+        sensor_pos (S, 3) world; joints (S, 25, 3) world metres, NaN rows for sensors that do not
+        see the person; states (S, 25). Returns joints, states (swapped copies) and back (S,) bool.
         """
         S = len(sensor_ids)
         seen = np.isfinite(joints).all(-1).all(-1)
-        torso_ok = (states[:, _TORSO_LR] > 0).all(-1) & seen
         normals = _unit(planar(facing_direction(joints), up))
-        normals[~torso_ok] = np.nan
+        normals[~seen] = np.nan
+        weight = 1.0 + (states[:, _TORSO_LR] == TrackingState.Tracked).sum(-1)
         feet = feet_direction(joints[seen], states[seen], up) if self.use_feet else np.full(3, np.nan)
         feet_ok = bool(np.linalg.norm(feet) > FEET_MIN_M) if np.isfinite(feet).all() else False
         p = self._people.get(person)
         if p is None:
-            p = self._new_person(normals, states, feet if feet_ok else None)
+            p = self._new_person(normals, states, feet if feet_ok else None, t)
             if p is None:
                 return joints, states, np.zeros(S, bool)
             self._people[person] = p
+        else:
+            self._update_facing(p, t, normals, weight, up)
         dots = normals @ p.facing
+        centre = np.nanmean(joints[seen][:, :, :], axis=(0, 1)) if seen.any() else np.zeros(3)
+        geo = _unit(planar(sensor_pos - centre, up)) @ p.facing
+        h = self.hysteresis
         back = np.zeros(S, bool)
         for s, sid in enumerate(sensor_ids):
             if not seen[s]:
                 continue
-            last = p.back.get(sid)
-            d = dots[s]
-            if not np.isfinite(d):
-                back[s] = bool(last)
-            elif last is None:
-                back[s] = d < 0
+            if np.isfinite(dots[s]) and abs(dots[s]) > h:
+                back[s] = dots[s] < 0
+            elif abs(geo[s]) > h:
+                back[s] = geo[s] < 0
             else:
-                back[s] = (d < self.hysteresis) if last else (d < -self.hysteresis)
+                back[s] = bool(p.back.get(sid, geo[s] < 0))
             p.back[sid] = bool(back[s])
-        corrected = np.where(back[:, None], -normals, normals)
-        weight = np.isfinite(corrected).all(-1)
-        if weight.any():
-            mean = _unit(corrected[weight].sum(0))
-            if np.isfinite(mean).all():
-                p.facing = _unit((1 - FACING_GAIN) * p.facing + FACING_GAIN * mean)
         if feet_ok:
             agree = float(p.facing @ _unit(feet))
             p.feet_score = FEET_DECAY * p.feet_score - agree
@@ -126,7 +131,31 @@ class LeftRight:
         return joints, states, back
 
     @staticmethod
-    def _new_person(normals: np.ndarray, states: np.ndarray, feet: np.ndarray | None) -> _Person | None:
+    def _update_facing(p: _Person, t: float, normals: np.ndarray, weight: np.ndarray,
+                       up: np.ndarray) -> None:
+        """Predict the facing with the yaw rate, then blend in the sign-resolved normals."""
+        dt = max(t - p.t, 0.0)
+        predicted = _rotate(p.facing, up, p.yaw_rate * dt)
+        ok = np.isfinite(normals).all(-1)
+        p.t = t
+        if not ok.any():
+            p.facing = predicted
+            return
+        signs = np.where(normals[ok] @ predicted >= 0, 1.0, -1.0)
+        measured = _unit((normals[ok] * (signs * weight[ok])[:, None]).sum(0))
+        if not np.isfinite(measured).all():
+            p.facing = predicted
+            return
+        new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * measured)
+        if dt > 0:
+            turn = float(np.arctan2(np.cross(p.facing, new) @ up, p.facing @ new)) / dt
+            p.yaw_rate = float(np.clip((1 - YAW_RATE_GAIN) * p.yaw_rate + YAW_RATE_GAIN * turn,
+                                       -MAX_YAW_RATE, MAX_YAW_RATE))
+        p.facing = new
+
+    @staticmethod
+    def _new_person(normals: np.ndarray, states: np.ndarray, feet: np.ndarray | None,
+                    t: float) -> _Person | None:
         ok = np.isfinite(normals).all(-1)
         if not ok.any():
             return None
@@ -137,4 +166,9 @@ class LeftRight:
             ref = normals[int(np.argmax(tracked))]
         signs = np.where(normals[ok] @ ref >= 0, 1.0, -1.0)
         facing = _unit((normals[ok] * signs[:, None]).sum(0))
-        return _Person(facing if np.isfinite(facing).all() else ref)
+        return _Person(facing if np.isfinite(facing).all() else ref, t)
+
+
+def _rotate(v: np.ndarray, up: np.ndarray, angle: float) -> np.ndarray:
+    """v (3,) turned by angle (rad) about the unit axis up (3,) (Rodrigues)."""
+    return v * np.cos(angle) + np.cross(up, v) * np.sin(angle) + up * (up @ v) * (1 - np.cos(angle))

@@ -38,8 +38,9 @@ from kcapture.skeleton import END_JOINTS, N_JOINTS, TrackingState, facing_direct
 from kcapture.transforms import T_cv_from_sensor, invert
 
 PREDICTION_FLOOR: Final = 1e-3
-STIFFNESS_BASE: Final = 0.3  # body model stiffness = base / (base + sum of weights), in [0.1, 0.9]
-TRUSTED_WEIGHT: Final = 0.8  # sum of Tracked weights above which a joint teaches the body model
+# Body model mobility of a joint fused from >= 2 Tracked observations, from 1, from none.
+MOBILITY: Final = (0.1, 0.3, 0.9)
+TRUSTED_SOURCES: Final = 2  # Tracked observations a joint needs to teach the body model
 
 
 def _default_psd() -> tuple[float, ...]:
@@ -61,13 +62,13 @@ class RobustOptions:
     outliers: bool = True
     filter: bool = True
     bodymodel: bool = True
-    inferred_weight: float = 0.05
-    back_weight: float = 0.5
+    inferred_weight: float = 0.2
+    back_weight: float = 0.25  # a back view's noise is about twice a front view's
     distance_ref_m: float = 3.0
     angle_floor: float = 0.3
     border_px: float = 30.0
-    prediction_sigma_m: float = 0.08
-    outlier_gate_m: float = 0.15
+    prediction_sigma_m: float = 0.25
+    outlier_gate_m: float = 0.25
     measurement_sigma_m: float = 0.03
     kalman: KalmanParams = field(default_factory=lambda: KalmanParams(accel_psd=_default_psd()))
 
@@ -168,9 +169,10 @@ class RobustFuser:
         sensor_ids = [v.sensor_id for v in views]
         back = np.zeros((S, G), bool)
         if o.leftright:
+            sensor_pos = np.stack([v.T_world_from_sensor[:3, 3] for v in views])
             for g, grp in enumerate(groups):
                 joints[:, g], states[:, g], back[:, g] = self.leftright.correct(
-                    grp.id, sensor_ids, joints[:, g], states[:, g], up)
+                    grp.id, t, sensor_ids, sensor_pos, joints[:, g], states[:, g], up)
         present = np.isfinite(joints).all(-1)
         predicted = np.stack([self._filter(grp.id).predict(t) for grp in groups])  # (G, 25, 3)
         weights = self._weights(groups, views, joints, states, present, back, predicted, up)
@@ -178,7 +180,9 @@ class RobustFuser:
             weights = reject_outliers(joints, weights, predicted if o.filter else
                                       np.full_like(predicted, np.nan), o.outlier_gate_m)
         total = weights.sum(0)
-        tracked_w = (weights * (states == TrackingState.Tracked)).sum(0)
+        tracked_used = (weights > 0) & (states == TrackingState.Tracked)
+        tracked_w = (weights * tracked_used).sum(0)
+        n_tracked = tracked_used.sum(0)
         with np.errstate(invalid="ignore", divide="ignore"):
             measured = np.einsum("sgj,sgjk->gjk", weights, np.where(present[..., None], joints, 0.0)) \
                 / total[..., None]
@@ -194,10 +198,10 @@ class RobustFuser:
             st = np.where(np.isfinite(out).all(-1),
                           np.maximum(state[g], TrackingState.Inferred), TrackingState.NotTracked)
             if o.bodymodel:
-                trusted = (st == TrackingState.Tracked) & (tracked_w[g] >= TRUSTED_WEIGHT)
+                trusted = (st == TrackingState.Tracked) & (n_tracked[g] >= TRUSTED_SOURCES)
                 self.bones.observe(grp.id, out, trusted)
-                stiffness = np.clip(STIFFNESS_BASE / (STIFFNESS_BASE + total[g]), 0.1, 0.9)
-                out = self.bones.enforce(grp.id, out, stiffness)
+                mobility = np.select([n_tracked[g] >= 2, n_tracked[g] == 1], MOBILITY[:2], MOBILITY[2])
+                out = self.bones.enforce(grp.id, out, mobility)
             confidence = np.where(st > 0, np.where(total[g] > 0, 1.0 - np.exp(-total[g]), 0.1), 0.0)
             sources = tuple(sorted({views[s].sensor_id for s, _ in grp.members}))
             bodies.append(FusedBody(grp.id, out, st.astype(np.uint8), confidence, sources))

@@ -1,0 +1,196 @@
+"""Fusion accuracy and speed: single sensors, mean, paper and robust (with each part switched off)
+on simulated takes, and eq. 4-11 vectorised against a plain per-joint loop.
+
+Run: .venv/bin/python benchmarks/fusion.py [--duration 60] [--seed 0] [--skip-ring] [--skip-speed]
+
+Fusion only: each sensor's frames are mapped to world with the TRUE rig and paired with the main
+sensor's frames by nearest true world time, so calibration and time alignment play no part.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from kcapture.evaluation import SourceReport, evaluate, fused_arrays
+from kcapture.fusion import SensorView
+from kcapture.fusion.mean import MeanFuser
+from kcapture.fusion.paper import PaperFuser, paper_fuse, paper_fuse_loop
+from kcapture.fusion.robust import RobustFuser, RobustOptions
+from kcapture.simulator import SimConfig, build_rig, simulate_take
+from kcapture.skeleton import N_JOINTS
+from kcapture.transforms import apply
+
+ABLATIONS = ("leftright", "weight_state", "weight_distance", "weight_angle", "weight_border",
+             "weight_prediction", "outliers", "filter", "bodymodel")
+
+
+def ticks(take, sim_rig):
+    """(frame, t, views) per main-sensor frame; other sensors paired by nearest true world time."""
+    rig = sim_rig.to_rig()
+    main = sim_rig.main
+    out = []
+    cap = take.capture_world_t
+    for n, t in enumerate(cap[main]):
+        views = []
+        for name in sim_rig.names:
+            k = n if name == main else int(np.argmin(np.abs(cap[name] - t)))
+            f = take.frames[name][k]
+            T = rig.sensors[name].T_world_from_sensor
+            views.append(SensorView(f.sensor_id, name, float(cap[name][k]), f.tracking_ids,
+                                    apply(T, f.positions), f.states, T))
+        out.append((n, float(t), views))
+    return out
+
+
+def single_sensor(take, sim_rig, name: str) -> SourceReport:
+    T = sim_rig.to_rig().sensors[name].T_world_from_sensor
+    frames = take.frames[name]
+    b = max(max(f.body_count for f in frames), 1)
+    F = len(frames)
+    ids = np.full((F, b), -1, np.int64)
+    joints = np.full((F, b, N_JOINTS, 3), np.nan)
+    states = np.zeros((F, b, N_JOINTS), np.uint8)
+    for i, f in enumerate(frames):
+        nb = f.body_count
+        ids[i, :nb] = f.tracking_ids.astype(np.int64) % (2**62)
+        joints[i, :nb] = np.where((f.states > 0)[..., None], apply(T, f.positions), np.nan)
+        states[i, :nb] = f.states
+    return evaluate(name, take.capture_world_t[name], ids, joints, states, take.t, take.joints, take.present)
+
+
+def run_fuser(name: str, fuser, tick_list, take) -> tuple[SourceReport, float]:
+    start = time.perf_counter()
+    frames = [fuser.step(n, t, views) for n, t, views in tick_list]
+    per_frame = (time.perf_counter() - start) / len(tick_list)
+    t, ids, joints, states = fused_arrays(frames)
+    return evaluate(name, t, ids, joints, states, take.t, take.joints, take.present), per_frame
+
+
+def row(r: SourceReport, ms: float | None = None) -> str:
+    speed = f"{ms:7.2f}" if ms is not None else "      -"
+    return (f"{r.name:<22} {100 * r.tracking.rate:6.1f} {1000 * r.mpjpe.overall:7.1f} "
+            f"{1000 * r.mpjpe.end_joints:7.1f} {100 * r.swap_rate:6.2f} {r.jitter:6.2f} "
+            f"{1000 * r.bone_std:6.1f} {r.id_switches:4d} {speed}")
+
+
+HEADER = (f"{'source':<22} {'rate%':>6} {'MPJPE':>7} {'end':>7} {'swap%':>6} {'jit':>6} "
+          f"{'bone':>6} {'ids':>4} {'ms/fr':>7}\n" + "-" * 78)
+
+
+def accuracy(config: SimConfig, ablations: bool) -> dict[str, SourceReport]:
+    sim_rig = build_rig(config)
+    take = simulate_take(config, sim_rig)
+    tick_list = ticks(take, sim_rig)
+    rig = sim_rig.to_rig()
+    intrinsics = {s.name: s.intrinsics for s in sim_rig.sensors}
+    print(f"\n{config.layout}, {config.n_sensors} sensors, {config.n_people} people, "
+          f"{'+'.join(config.motions)}, {config.duration:.0f} s, seed {config.seed} "
+          f"(MPJPE, end joints and bone std in mm; jitter m/s^2; ids = id switches)", file=sys.stderr)
+    print(HEADER)
+    reports = {}
+    for name in sim_rig.names:
+        reports[name] = single_sensor(take, sim_rig, name)
+        print(row(reports[name]))
+    fusers = {"mean": MeanFuser(rig), "paper": PaperFuser(rig),
+              "robust": RobustFuser(rig, intrinsics=intrinsics)}
+    if ablations:
+        for part in ABLATIONS:
+            fusers[f"robust -{part}"] = RobustFuser(rig, replace(RobustOptions(), **{part: False}),
+                                                    intrinsics=intrinsics)
+    for name, fuser in fusers.items():
+        reports[name], per_frame = run_fuser(name, fuser, tick_list, take)
+        print(row(reports[name], 1000 * per_frame))
+    best = min(reports[n].mpjpe.overall for n in sim_rig.names)
+    r, p = reports["robust"], reports["paper"]
+    minutes = config.duration / 60
+    print(f"robust / best single sensor MPJPE: {r.mpjpe.overall / best:.3f}   "
+          f"robust / paper: {r.mpjpe.overall / p.mpjpe.overall:.3f}   "
+          f"id switches per person per minute: robust {r.id_switches / config.n_people / minutes:.2f}, "
+          f"paper {p.id_switches / config.n_people / minutes:.2f}")
+    return reports
+
+
+def _random_problem(rng, S: int, G: int):
+    joints = rng.normal(0.0, 1.0, (S, G, N_JOINTS, 3))
+    prev = joints + rng.normal(0.0, 0.03, joints.shape)
+    states = rng.choice(np.array([0, 1, 2], np.uint8), (S, G, N_JOINTS), p=[0.1, 0.2, 0.7])
+    return joints, states, prev, rng.uniform(0.02, 0.2, (S, N_JOINTS))
+
+
+def _time(fn, repeat: int) -> float:
+    start = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - start) / repeat
+
+
+def _views(rng, S: int, G: int, t: float, base: np.ndarray) -> list[SensorView]:
+    views = []
+    for s in range(S):
+        a = 2 * np.pi * s / S
+        T = np.eye(4)
+        T[:3, 3] = [4.0 * np.sin(a), 0.0, 4.0 * np.cos(a)]
+        joints = base + rng.normal(0.0, 0.01, base.shape)
+        views.append(SensorView(s, f"k{s}", t, np.arange(G, dtype=np.uint64) + 100 * s, joints,
+                                np.full((G, N_JOINTS), 2, np.uint8), T))
+    return views
+
+
+def speed() -> None:
+    rng = np.random.default_rng(0)
+    print("\neq. 4-11 core: vectorised paper_fuse against the per-joint Python loop")
+    print(f"{'sensors x bodies':<18} {'loop ms':>9} {'vector ms':>10} {'ratio':>7} {'frames/s':>9} "
+          f"{'max diff':>9}")
+    for S, G in ((2, 1), (10, 6)):
+        problem = _random_problem(rng, S, G)
+        fast, loop = paper_fuse(*problem), paper_fuse_loop(*problem)
+        diff = float(np.nanmax(np.abs(fast.joints - loop.joints)))
+        t_loop = _time(lambda p=problem: paper_fuse_loop(*p), 20)
+        t_fast = _time(lambda p=problem: paper_fuse(*p), 500)
+        print(f"{S:>2} x {G:<13} {1000 * t_loop:9.3f} {1000 * t_fast:10.4f} {t_loop / t_fast:7.0f} "
+              f"{1 / t_fast:9.0f} {diff:9.1e}")
+    print("\nwhole Fuser.step (association, fusion, and for robust left/right, filter, body model)")
+    print(f"{'sensors x bodies':<18} {'paper ms':>9} {'robust ms':>10} {'mean ms':>9}")
+    for S, G in ((2, 1), (10, 6)):
+        base = np.zeros((G, N_JOINTS, 3))
+        base[:, :, 1] = np.linspace(0.1, 1.7, N_JOINTS)
+        base[:, :, 0] = 1.2 * (np.arange(G) - G / 2)[:, None]
+        rig_sensors = _views(rng, S, G, 0.0, base)
+        from kcapture.rig import Rig, SensorCalib
+        rig = Rig("k0", {v.name: SensorCalib(v.name, v.sensor_id, v.T_world_from_sensor) for v in rig_sensors})
+        times = []
+        for fuser in (PaperFuser(rig), RobustFuser(rig), MeanFuser(rig)):
+            seq = [_views(rng, S, G, k / 30, base) for k in range(90)]
+            for k in range(30):
+                fuser.step(k, k / 30, seq[k])
+            start = time.perf_counter()
+            for k in range(30, 90):
+                fuser.step(k, k / 30, seq[k])
+            times.append((time.perf_counter() - start) / 60)
+        print(f"{S:>2} x {G:<13} {1000 * times[0]:9.3f} {1000 * times[1]:10.3f} {1000 * times[2]:9.3f}")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--skip-ring", action="store_true")
+    parser.add_argument("--skip-speed", action="store_true")
+    parser.add_argument("--no-ablations", action="store_true")
+    args = parser.parse_args()
+    accuracy(SimConfig("front-back", 2, 1, ("calib", "walk", "turn"), args.duration, args.seed),
+             not args.no_ablations)
+    if not args.skip_ring:
+        accuracy(SimConfig("ring", 4, 3, ("walk", "pass", "turn"), args.duration, args.seed), False)
+    if not args.skip_speed:
+        speed()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
