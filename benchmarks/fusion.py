@@ -21,6 +21,7 @@ from kcapture.fusion import SensorView
 from kcapture.fusion.mean import MeanFuser
 from kcapture.fusion.paper import PaperFuser, paper_fuse, paper_fuse_loop
 from kcapture.fusion.robust import RobustFuser, RobustOptions
+from kcapture.rig import Rig, SensorCalib
 from kcapture.simulator import SimConfig, build_rig, simulate_take
 from kcapture.skeleton import N_JOINTS
 from kcapture.transforms import apply
@@ -160,9 +161,8 @@ def speed() -> None:
         base = np.zeros((G, N_JOINTS, 3))
         base[:, :, 1] = np.linspace(0.1, 1.7, N_JOINTS)
         base[:, :, 0] = 1.2 * (np.arange(G) - G / 2)[:, None]
-        rig_sensors = _views(rng, S, G, 0.0, base)
-        from kcapture.rig import Rig, SensorCalib
-        rig = Rig("k0", {v.name: SensorCalib(v.name, v.sensor_id, v.T_world_from_sensor) for v in rig_sensors})
+        rig = Rig("k0", {v.name: SensorCalib(v.name, v.sensor_id, v.T_world_from_sensor)
+                         for v in _views(rng, S, G, 0.0, base)})
         times = []
         for fuser in (PaperFuser(rig), RobustFuser(rig), MeanFuser(rig)):
             seq = [_views(rng, S, G, k / 30, base) for k in range(90)]

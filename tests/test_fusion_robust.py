@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from kcapture.camera import Intrinsics
 from kcapture.fusion import SensorView, make_fuser
