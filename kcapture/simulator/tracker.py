@@ -93,7 +93,9 @@ def track(joints_sensor: np.ndarray, occluded: np.ndarray, intr: Intrinsics, dt:
     N, P = joints_sensor.shape[:2]
     observable = in_view(intr, joints_sensor) & ~occluded
     in_sight = in_view(intr, joints_sensor)  # occluded but in view: Inferred for a while
-    reported = observable.sum(axis=-1) >= MIN_JOINTS_FOR_BODY
+    centre_z = joints_sensor[..., Joint.SpineMid, 2]
+    reported = ((observable.sum(axis=-1) >= MIN_JOINTS_FOR_BODY)
+                & (centre_z >= RANGE_M[0]) & (centre_z <= RANGE_M[1]))
     mirrored = facing_away(joints_sensor) & reported
 
     # Correlated position noise, larger for end joints, with depth and from behind.

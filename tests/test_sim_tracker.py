@@ -1,0 +1,217 @@
+"""The simulated Kinect tracker, clocks and live stream against the simulator's own truth."""
+
+from __future__ import annotations
+
+import socket
+
+import numpy as np
+import pytest
+
+from kcapture.protocol import decode, encode
+from kcapture.simulator import SimConfig, build_rig, live_stream, simulate_take
+from kcapture.simulator.body import occluded_joints, occluded_joints_raycast
+from kcapture.simulator.clocks import LATENCY_RANGE_S
+from kcapture.simulator.motion import Choreography
+from kcapture.simulator.tracker import INFERRED_ERROR_M, facing_away, track
+from kcapture.skeleton import END_JOINTS, MIRROR_INDEX, N_JOINTS, Joint, TrackingState
+from kcapture.transforms import apply, invert
+
+CONFIG = SimConfig(layout="front-back", motions=("calib", "turn"), duration=20.0, seed=0)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return build_rig(CONFIG)
+
+
+@pytest.fixture(scope="module")
+def take(rig):
+    return simulate_take(CONFIG, rig)
+
+
+def _tracked(take, name):
+    return take.true_states[name] == TrackingState.Tracked  # (N, P, 25), by true joint
+
+
+def test_tracking_rates_like_the_paper(take, rig):
+    """Paper Table 2: 85.6 % and 84.3 % single; here each in [75, 92] %, end joints lowest, union >= 95 %."""
+    rates = {}
+    for name in rig.names:
+        per_joint = _tracked(take, name).mean(axis=(0, 1))
+        rates[name] = per_joint.mean()
+        assert 0.75 <= rates[name] <= 0.92, (name, rates[name])
+        assert int(np.argmin(per_joint)) in END_JOINTS
+        body = np.delete(per_joint, END_JOINTS)
+        assert per_joint[list(END_JOINTS)].mean() < body.mean() - 0.03
+    # Union: the other sensor's frame nearest in capture time to each main frame.
+    t0, t1 = take.capture_world_t["k0"], take.capture_world_t["k1"]
+    nearest = np.clip(np.searchsorted(t1, t0), 0, len(t1) - 1)
+    union = _tracked(take, "k0") | _tracked(take, "k1")[nearest]
+    assert union.mean() >= 0.95
+
+
+def test_mirrored_exactly_when_facing_away_and_labels_swapped(take, rig):
+    for name in rig.names:
+        s = rig.sensor(name)
+        truth = apply(invert(s.T_room_from_sensor), take.choreography.joints(take.capture_world_t[name]))
+        away = facing_away(truth)
+        reported = take.reported[name]
+        np.testing.assert_array_equal(take.mirrored[name], away & reported)
+        assert 0.1 < take.mirrored[name].mean() < 0.9  # both cases occur for both sensors
+        # In a mirrored frame the label HandLeft carries the true right hand.
+        frames = take.frames[name]
+        for n in np.flatnonzero(take.mirrored[name][:, 0])[::25]:
+            f = frames[n]
+            label, true_joint = Joint.WristLeft, MIRROR_INDEX[Joint.WristLeft]
+            if f.states[0, label] == TrackingState.Tracked:
+                assert np.linalg.norm(f.positions[0, label] - truth[n, 0, true_joint]) < 0.15
+                assert (np.linalg.norm(f.positions[0, label] - truth[n, 0, label])
+                        > np.linalg.norm(f.positions[0, label] - truth[n, 0, true_joint]))
+
+
+def _errors(take, rig, name):
+    """Per frame and joint (true identity): reported position minus truth, and the true states."""
+    s = rig.sensor(name)
+    truth = apply(invert(s.T_room_from_sensor), take.choreography.joints(take.capture_world_t[name]))
+    pos = np.stack([f.positions[0] for f in take.frames[name]])
+    mirrored = take.mirrored[name][:, 0]
+    pos = np.where(mirrored[:, None, None], pos[:, MIRROR_INDEX], pos)
+    return pos - truth[:, 0], take.true_states[name][:, 0], mirrored
+
+
+def test_noise_and_inferred_errors(take, rig):
+    err, states, mirrored = _errors(take, rig, "k0")
+    dist = np.linalg.norm(err, axis=-1)
+    tracked = states == TrackingState.Tracked
+    torso = [Joint.SpineMid, Joint.SpineShoulder, Joint.Neck]
+    front = tracked & ~mirrored[:, None]
+    torso_rms = np.sqrt(np.mean(dist[:, torso][front[:, torso]] ** 2))
+    end_rms = np.sqrt(np.mean(dist[:, list(END_JOINTS)][front[:, list(END_JOINTS)]] ** 2))
+    assert 0.005 < torso_rms < 0.03 and end_rms > 1.5 * torso_rms
+    back = tracked & mirrored[:, None]
+    back_rms = np.sqrt(np.mean(dist[:, torso][back[:, torso]] ** 2))
+    assert back_rms > 1.5 * torso_rms  # seen from behind: noisier
+    # Temporal correlation of the tracked noise: consecutive errors agree.
+    e = err[:, Joint.SpineMid, 0]
+    ok = tracked[:-1, Joint.SpineMid] & tracked[1:, Joint.SpineMid]
+    assert np.corrcoef(e[:-1][ok], e[1:][ok])[0, 1] > 0.5
+    # Inferred guesses are 5-15 cm off (noise-free offsets, so inside the range up to rounding).
+    inferred = states == TrackingState.Inferred
+    lo, hi = INFERRED_ERROR_M
+    assert inferred.sum() > 100
+    assert np.all((dist[inferred] > lo - 1e-3) & (dist[inferred] < hi + 1e-3))
+
+
+def test_out_of_range_hidden_and_lost_bodies():
+    choreo = Choreography.random(np.random.default_rng(1), 1, ("arms",), 0.0, 4.0)
+    t = np.arange(120) / 30.0
+    truth = choreo.joints(t)  # room frame; put a sensor 2.5 m in front, looking back at the person
+    T_sensor_from_room = np.diag([-1.0, 1.0, -1.0, 1.0])
+    T_sensor_from_room[2, 3] = 2.5
+    joints = apply(T_sensor_from_room, truth)
+    intr = build_rig(CONFIG).sensors[0].intrinsics
+    occluded = occluded_joints(joints, choreo.heights)
+    rng = np.random.default_rng(0)
+    # Hidden entirely for frames 40-79: not reported, then back with a new TrackingId.
+    hidden = occluded.copy()
+    hidden[40:80] = True
+    out = track(joints, hidden, intr, 1 / 30, rng, id_base=1000)
+    assert out.reported[:40].all() and not out.reported[40:80].any() and out.reported[80:].all()
+    assert len(set(out.tracking_ids[:40, 0])) == 1 and len(set(out.tracking_ids[80:, 0])) == 1
+    assert out.tracking_ids[80, 0] != out.tracking_ids[0, 0]
+    # Beyond 4.5 m: NotTracked, the body not reported; positions stay finite throughout.
+    far = joints + np.array([0.0, 0.0, 2.5])
+    out = track(far, occluded, intr, 1 / 30, rng, id_base=1000)
+    assert not out.reported.any() and np.all(out.states[out.reported] == 0)
+    assert np.all(np.isfinite(out.positions))
+    # Half outside the image: the joints out of view are NotTracked.
+    side = joints + np.array([1.45, 0.0, 0.0])
+    out = track(side, occluded_joints(side, choreo.heights), intr, 1 / 30, rng, id_base=1000)
+    assert out.reported.all()
+    slope = side[:, 0, :, 0] / side[:, 0, :, 2]
+    outside, inside = slope > 0.75, slope < 0.6  # the half field of view is about 35 deg (0.70)
+    assert outside.any() and np.all(out.true_states[:, 0][outside] == TrackingState.NotTracked)
+    assert (out.true_states[:, 0][inside] == TrackingState.Tracked).mean() > 0.7
+
+
+def test_sustained_occlusion_becomes_not_tracked(take, rig):
+    for name in rig.names:
+        states, observable = take.true_states[name][:, 0], take.observable[name][:, 0]
+        hidden_run = np.zeros(N_JOINTS)
+        long_hidden = np.zeros_like(observable)
+        for n in range(len(states)):
+            hidden_run = np.where(observable[n], 0, hidden_run + 1)
+            long_hidden[n] = hidden_run > 1.2 * 30 + 1
+        assert long_hidden.any()
+        assert np.all(states[long_hidden] == TrackingState.NotTracked)
+        brief = ~observable & ~long_hidden
+        assert (states[brief] == TrackingState.Inferred).mean() > 0.3
+
+
+def test_tracking_ids_differ_across_sensors(take, rig):
+    ids = [set(np.unique(take.tracking_ids[n][take.reported[n]])) for n in rig.names]
+    assert all(ids) and not ids[0] & ids[1]
+
+
+def test_clocks_offsets_drift_and_phase(take, rig):
+    for s in rig.sensors:
+        stamps = np.array([f.timestamp_us for f in take.frames[s.name]]) * 1e-6
+        t = take.capture_world_t[s.name]
+        # world = sensor + time_offset, with the offset drifting at the sensor's rate.
+        offsets = np.array([s.time_offset(ti) for ti in t])
+        np.testing.assert_allclose(stamps + offsets, t, atol=2e-6)
+        np.testing.assert_allclose(np.diff(stamps), 1 / 30, atol=2e-6)  # regular on its own clock
+        drift = (offsets[-1] - offsets[0]) / (t[-1] - t[0])
+        assert drift == pytest.approx(-s.clock_drift_ppm * 1e-6, abs=1e-7)
+        assert abs(s.clock_offset_s) <= 0.5 and abs(s.clock_drift_ppm) <= 50
+        seq = np.array([f.seq for f in take.frames[s.name]])
+        assert np.all(np.diff(seq) == 1)
+        latency = take.arrival_world_t[s.name] - t
+        assert LATENCY_RANGE_S[0] <= latency.min() and latency.max() <= LATENCY_RANGE_S[1]
+    truth = rig.to_rig(take.t[0])
+    other = rig.sensors[1]
+    assert truth.sensors[other.name].time_offset == pytest.approx(other.clock_offset_s
+                                                                  - other.clock_drift_ppm * 1e-6 * take.t[0])
+    assert abs(truth.sensors["k1"].time_offset) > 1e-3  # the sensors' clocks really differ
+    np.testing.assert_allclose(truth.sensors["k0"].T_world_from_sensor, np.eye(4), atol=1e-12)
+
+
+def test_occlusion_matches_open3d_raycasting(take, rig):
+    s = rig.sensor("k1")
+    t = take.capture_world_t["k1"][::75]
+    joints = apply(invert(s.T_room_from_sensor), take.choreography.joints(t))
+    analytic = occluded_joints(joints, take.choreography.heights)
+    raycast = np.stack([occluded_joints_raycast(j, take.choreography.heights) for j in joints])
+    assert analytic.any()
+    assert (analytic == raycast).mean() >= 0.98
+
+
+def test_deterministic_for_a_seed(take, rig):
+    again = simulate_take(CONFIG, build_rig(CONFIG))
+    assert all(a == b for a, b in zip(take.frames["k1"], again.frames["k1"]))
+    other = SimConfig(motions=CONFIG.motions, duration=CONFIG.duration, seed=1)
+    different = simulate_take(other, build_rig(other))
+    assert not np.allclose(different.joints, take.joints)
+
+
+def test_live_stream_order_loss_and_real_udp(rig):
+    config = SimConfig(motions=("walk",), duration=10.0, seed=2, loss=0.2)
+    events = list(live_stream(config, build_rig(config)))
+    send = np.array([e[0] for e in events])
+    assert np.all(np.diff(send) >= 0)
+    expected = sum(len(simulate_take(config, build_rig(config)).frames[n]) for n in ("k0", "k1"))
+    lost = 1 - len(events) / expected  # 600 datagrams: binomial sd 1.6 %
+    assert lost == pytest.approx(0.2, abs=0.065)
+    # Through a real socket on 127.0.0.1, frames arrive as sent.
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        rx.bind(("127.0.0.1", 0))
+        rx.settimeout(2.0)
+        for _, _, frame in events[:40]:
+            tx.sendto(encode(frame), rx.getsockname())
+        received = [decode(rx.recv(4096)) for _ in range(40)]
+    finally:
+        rx.close()
+        tx.close()
+    assert received == [e[2] for e in events[:40]]
