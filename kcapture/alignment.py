@@ -267,7 +267,7 @@ class Aligner:
 
     def _active(self, tr: _Track, now: float) -> bool:
         return (not tr.dropped and tr.last_arrival is not None
-                and now - tr.last_arrival <= self.config.inactive_after_s)
+                and now <= tr.last_arrival + self.config.inactive_after_s)  # as the event time in advance()
 
     def _step(self, now: float) -> list[Tick]:
         self._now = max(self._now, now)
