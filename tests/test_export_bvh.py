@@ -149,6 +149,7 @@ def test_bvh_round_trip_recovers_joints_within_1cm(tmp_path):
     assert pos.shape[0] == 90
     assert err.max() < 0.01, f"max FK error {err.max():.4f} m"
     assert motion.fk_error_max_m == pytest.approx(err.max(), abs=1e-4)
+    assert motion.bone_std_max_m < 1e-4  # rigid bones (up to the fused file's 1e-5 m rounding)
 
 
 def test_bvh_fills_gaps_by_interpolation_and_logs_them(tmp_path, caplog):

@@ -50,7 +50,9 @@ def run(args: argparse.Namespace) -> int:
         motion = write_bvh(args.out, track, args.fps)
         print(f"{args.out}: person {track.body_id}, {len(motion.t)} frames at {args.fps:g} fps, "
               f"{int(motion.filled.sum())} joint samples filled, forward kinematics within "
-              f"{motion.fk_error_max_m * 100:.1f} cm (mean {motion.fk_error_mean_m * 100:.2f} cm)")
+              f"{motion.fk_error_max_m * 100:.1f} cm (mean {motion.fk_error_mean_m * 100:.2f} cm); "
+              f"input bone lengths vary by up to {motion.bone_std_max_m * 100:.1f} cm (std, "
+              f"{motion.bone_std_worst})")
     elif args.format == "csv":
         from kcapture.export.tables import write_csv
 

@@ -89,7 +89,9 @@ class BvhSkeleton:
 class BvhMotion:
     """A solved motion. t (G,) s on the uniform grid; root_positions (G, 3) m; rotations
     (G, 25, 3, 3) global (world from rest); filled (G, 25) samples interpolated over a gap;
-    fk_error_mean_m / fk_error_max_m: forward kinematics against the (filled) fused positions."""
+    fk_error_mean_m / fk_error_max_m: forward kinematics against the (filled) fused positions;
+    bone_std_max_m / bone_std_worst: the largest standard deviation of an input bone's length and
+    that bone's name (a rigid skeleton cannot follow bones that change length)."""
 
     skeleton: BvhSkeleton
     fps: float
@@ -99,6 +101,8 @@ class BvhMotion:
     filled: np.ndarray
     fk_error_mean_m: float
     fk_error_max_m: float
+    bone_std_max_m: float
+    bone_std_worst: str
 
 
 def _unit(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -216,8 +220,12 @@ def solve_motion(track: Track, fps: float) -> BvhMotion:
     rotations = solve_rotations(skeleton, grid.joints)
     root = grid.joints[:, ROOT]
     err = np.linalg.norm(forward_kinematics(skeleton, root, rotations) - grid.joints, axis=-1)
-    return BvhMotion(skeleton, fps, grid.t, root, rotations, filled,
-                     float(err.mean()), float(err.max()))
+    with np.errstate(invalid="ignore"):
+        std = np.nan_to_num(np.nanstd(bone_lengths(track.joints), axis=0))
+    worst = int(np.argmax(std))
+    parent, child = BONES[worst]
+    return BvhMotion(skeleton, fps, grid.t, root, rotations, filled, float(err.mean()), float(err.max()),
+                     float(std[worst]), f"{JOINT_NAMES[parent]}-{JOINT_NAMES[child]}")
 
 
 def _fmt(values) -> str:
