@@ -222,3 +222,35 @@ def test_real_two_kinect_views_agree_as_documented_and_fusing_steadies_bones(sha
         assert np.nanmean(bone_length_std(fused)) <= min(view_bone) + 1e-4
         if scenario > 1:  # moving: the fused skeleton is smoother than either view
             assert jitter(s.t, fused) < min(jitter(s.t, s.joints[:, v]) for v in (0, 1))
+
+
+def test_eval_on_a_simulated_session_truth_as_fused_and_compare(tmp_path, capsys):
+    import json
+
+    from kcapture.cli import main
+    from kcapture.fused import FusedBody, FusedFrame, write_fused
+    from kcapture.simulator import SimConfig
+    from kcapture.simulator.session_writer import write_simulated_session
+
+    root = tmp_path / "session"
+    write_simulated_session(root, SimConfig(layout="front-back", duration=4.0, seed=3), images=False,
+                            progress=False, calib_duration=2.0)
+    with np.load(root / "truth" / "joints.npz") as z:
+        t, joints = z["t"], z["joints"]
+    state = np.full(N_JOINTS, 2, np.uint8)
+    write_fused(tmp_path / "truth.jsonl",
+                [FusedFrame(i, float(ti), [FusedBody(1, j[0], state, np.ones(N_JOINTS))])
+                 for i, (ti, j) in enumerate(zip(t, joints))])
+    out = tmp_path / "eval.json"
+    assert main(["eval", "--fused", str(tmp_path / "truth.jsonl"), "--truth", str(root),
+                 "--compare", "mean,paper", "--json", str(out)]) == 0
+    assert "paper" in capsys.readouterr().out
+    rows = {r["source"]: r for r in json.loads(out.read_text())}
+    assert list(rows) == ["k0", "k1", "truth", "mean", "paper"]
+    perfect = rows["truth"]
+    assert perfect["rate"] == 1.0 and perfect["mpjpe_m"] < 1e-4 and perfect["swap_rate"] == 0.0
+    assert perfect["jitter_m_s2"] == pytest.approx(perfect["truth_jitter_m_s2"], rel=0.05)
+    for name in ("k0", "k1", "mean", "paper"):
+        assert 0.3 < rows[name]["rate"] < 1.0 and 0.0 < rows[name]["mpjpe_m"] < 0.5
+    # A fused joint is Tracked when any sensor tracks it: the union beats each single sensor.
+    assert rows["mean"]["rate"] >= max(rows["k0"]["rate"], rows["k1"]["rate"]) - 0.01
