@@ -8,7 +8,6 @@ own clock (`clocks`), world = sensor + time_offset.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -20,6 +19,7 @@ from kcapture.rig import Rig, SensorCalib
 from kcapture.simulator import clocks
 from kcapture.simulator.body import occluded_joints
 from kcapture.simulator.layout import LAYOUTS, sensor_poses, unit_intrinsics
+from kcapture.simulator.live import live_stream, lost_mask
 from kcapture.simulator.motion import MOTIONS, Choreography, check_motions
 from kcapture.simulator.tracker import TRACKING_ID_BASE, track
 from kcapture.skeleton import MAX_BODIES
@@ -200,34 +200,6 @@ def _frames(sensor_id: int, k: np.ndarray, stamp_us: np.ndarray, out) -> list[Fr
     return frames
 
 
-def lost_mask(config: SimConfig, name_index: int, n: int, seed: int | None = None,
-              start: float = TAKE_START_S) -> np.ndarray:
-    """(n,) bool: which of a sensor's n datagrams the network loses, at rate config.loss."""
-    seed = config.seed if seed is None else seed
-    rng = np.random.default_rng([seed, 4, name_index, int(round(start * 1000))])
-    return rng.random(n) < config.loss
-
-
-def live_stream(config: SimConfig, sim_rig: SimRig, duration: float | None = None
-                ) -> Iterator[tuple[float, str, Frame]]:
-    """(send_world_t, sensor name, Frame) of every sensor in send-time order, lost datagrams left out.
-
-    send_world_t is capture time + network latency (2-15 ms jitter): when the datagram should leave
-    for a receiver to see it as the real rig would. A caller replays it in real time by sleeping
-    until each send time.
-    """
-    take = simulate_take(config, sim_rig, duration=duration)
-    events = []
-    for i, name in enumerate(sim_rig.names):
-        lost = lost_mask(config, i, len(take.frames[name]))
-        for n, frame in enumerate(take.frames[name]):
-            if not lost[n]:
-                events.append((float(take.arrival_world_t[name][n]), i, n, name, frame))
-    events.sort(key=lambda e: e[:3])
-    for send_t, _, _, name, frame in events:
-        yield send_t, name, frame
-
-
 def write_session(out_dir, config: SimConfig, images: bool = True, progress: bool = True, **options):
     """Write a whole simulated session folder (formats.md section 6); returns its Session.
 
@@ -239,4 +211,4 @@ def write_session(out_dir, config: SimConfig, images: bool = True, progress: boo
 
 
 __all__ = ["SimConfig", "SimSensor", "SimRig", "SimTake", "build_rig", "simulate_take", "live_stream",
-           "write_session", "MOTIONS", "LAYOUTS", "TAKE_START_S"]
+           "lost_mask", "write_session", "MOTIONS", "LAYOUTS", "TAKE_START_S"]
