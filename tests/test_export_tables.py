@@ -78,6 +78,14 @@ def test_trc_resamples_to_a_lower_rate(tmp_path):
     np.testing.assert_allclose(markers, joints[::3], atol=1e-5, equal_nan=True)
 
 
+def test_trc_spans_the_frames_where_the_person_is_present(tmp_path):
+    t, joints, _ = make_fused(tmp_path / "f.jsonl")
+    n = write_trc(tmp_path / "p9.trc", load_track(tmp_path / "f.jsonl", 9), FPS)
+    t2, markers, _, _ = read_trc(tmp_path / "p9.trc")
+    assert n == 25 and t2[0] == pytest.approx(t[20], abs=1e-6)
+    np.testing.assert_allclose(markers, joints[20:] + 1.0, atol=1e-5, equal_nan=True)
+
+
 def read_c3d_points(path):
     """A minimal independent C3D reader: header, POINT:LABELS and UNITS, float point data."""
     raw = path.read_bytes()

@@ -57,6 +57,8 @@ def select_track(frames: list[FusedFrame], person: int | None = None) -> Track:
     if np.any(np.diff(t) <= 0):
         raise KcaptureError("fused frames are not in strictly increasing time order")
     joints = np.where((state > 0)[..., None], joints, np.nan)
+    if not np.isfinite(joints).all(-1).any():
+        raise KcaptureError(f"person {person} has no joint in any of the {len(frames)} fused frames")
     return Track(person, t, joints, np.where(np.isfinite(joints).all(-1), state, 0).astype(np.uint8))
 
 
@@ -80,43 +82,39 @@ def uniform_times(t: np.ndarray, fps: float) -> np.ndarray:
 
 
 def resample(track: Track, fps: float, fill_gaps: bool) -> tuple[Track, np.ndarray]:
-    """The track on the uniform grid `uniform_times(track.t, fps)`, linearly interpolated per joint.
+    """The track on a uniform grid at `fps`, linearly interpolated per joint.
 
-    A grid sample between two valid samples is interpolated. With fill_gaps, samples in a gap are
-    interpolated across it (held constant before the first and after the last valid sample) and
-    keep the state of the nearer neighbour; without, they stay NaN with state 0.
-    Returns the resampled track and filled (G, 25) bool: samples that lay in a gap and were filled.
-    A joint never observed stays NaN in both cases.
+    The grid runs from the first to the last frame in which the person is present. A grid sample
+    between two valid samples is interpolated and takes the nearer one's state. With fill_gaps, a
+    sample in a gap is interpolated across it and takes the state of the nearest valid sample;
+    without, it stays NaN with state 0. A joint never observed stays NaN.
+    Returns the resampled track and filled (G, 25) bool: the samples that lay in a gap and were filled.
     """
-    grid = uniform_times(track.t, fps)
-    G = len(grid)
-    valid = np.isfinite(track.joints).all(-1)  # (F, 25)
+    present = np.flatnonzero(np.isfinite(track.joints).all(-1).any(-1))
+    t = track.t[present[0]:present[-1] + 1]
+    source = track.joints[present[0]:present[-1] + 1]
+    states = track.state[present[0]:present[-1] + 1]
+    grid = uniform_times(t, fps)
+    valid = np.isfinite(source).all(-1)  # (F, 25)
     # Bracketing samples of each grid time; a hit (within 1 % of a frame: fused times are rounded
     # to microseconds) has lo == hi.
     tol = 0.01 / fps
-    hi = np.clip(np.searchsorted(track.t, grid - tol), 0, len(track.t) - 1)
-    lo = np.where(np.abs(track.t[hi] - grid) <= tol, hi, np.maximum(hi - 1, 0))
-    in_gap = ~(valid[lo] & valid[hi])
-    nearer = np.where(np.abs(track.t[lo] - grid)[:, None] <= np.abs(track.t[hi] - grid)[:, None],
-                      lo[:, None], hi[:, None])  # (G, 1)
-    joints = np.full((G, N_JOINTS, 3), np.nan)
-    state = np.zeros((G, N_JOINTS), np.uint8)
-    filled = np.zeros((G, N_JOINTS), bool)
+    hi = np.clip(np.searchsorted(t, grid - tol), 0, len(t) - 1)
+    lo = np.where(np.abs(t[hi] - grid) <= tol, hi, np.maximum(hi - 1, 0))
+    joints = np.full((len(grid), N_JOINTS, 3), np.nan)
+    state = np.zeros((len(grid), N_JOINTS), np.uint8)
+    filled = np.zeros((len(grid), N_JOINTS), bool)
     for j in range(N_JOINTS):
-        v = valid[:, j]
-        if not v.any():
+        idx = np.flatnonzero(valid[:, j])
+        if not len(idx):
             continue
-        tv = track.t[v]
         for axis in range(3):
-            joints[:, j, axis] = np.interp(grid, tv, track.joints[v, j, axis])
-        # State: the nearer bracketing sample's, or for a filled sample the nearest valid one's.
-        near_valid = np.flatnonzero(v)[np.clip(np.searchsorted(tv, grid), 0, len(tv) - 1)]
-        prev_valid = np.flatnonzero(v)[np.clip(np.searchsorted(tv, grid) - 1, 0, len(tv) - 1)]
-        pick = np.where(np.abs(track.t[prev_valid] - grid) <= np.abs(track.t[near_valid] - grid),
-                        prev_valid, near_valid)
-        state[:, j] = np.where(in_gap[:, j], track.state[pick, j],
-                               track.state[nearer[:, 0], j])
-        filled[:, j] = in_gap[:, j]
+            joints[:, j, axis] = np.interp(grid, t[idx], source[idx, j, axis])
+        after = idx[np.clip(np.searchsorted(t[idx], grid), 0, len(idx) - 1)]
+        before = idx[np.clip(np.searchsorted(t[idx], grid) - 1, 0, len(idx) - 1)]
+        nearest = np.where(np.abs(t[before] - grid) <= np.abs(t[after] - grid), before, after)
+        state[:, j] = states[nearest, j]
+        filled[:, j] = ~(valid[lo, j] & valid[hi, j])
     if not fill_gaps:
         joints[filled] = np.nan
         state[filled] = 0
