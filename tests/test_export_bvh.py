@@ -172,6 +172,22 @@ def test_bvh_fills_gaps_by_interpolation_and_logs_them(tmp_path, caplog):
     assert err[20:26, 7].max() < 0.03
 
 
+def test_bvh_survives_zero_length_bones(tmp_path):
+    joints = walking_person(30, seed=2)
+    joints[10:15, 21] = joints[10:15, 7]  # HandTipLeft on top of HandLeft
+    write_bvh(tmp_path / "take.bvh", load_track_of(joints, tmp_path), fps=30.0)
+    text = (tmp_path / "take.bvh").read_text()
+    assert "nan" not in text.lower()
+    names, pos, _ = read_bvh_positions(text)
+    err = np.linalg.norm(pos[:, [names.index(n) for n in JOINT_NAMES]] - joints, axis=-1)
+    assert np.delete(err, 21, axis=1).max() < 0.01  # all but the collapsed hand tip
+
+
+def load_track_of(joints, tmp_path):
+    write_fused(tmp_path / "fused.jsonl", fused_frames(joints))
+    return load_track(tmp_path / "fused.jsonl")
+
+
 def test_bvh_resamples_to_the_requested_rate(tmp_path):
     joints = walking_person(61)
     write_fused(tmp_path / "fused.jsonl", fused_frames(joints))

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Final
 
@@ -181,6 +182,9 @@ def solve_rotations(skeleton: BvhSkeleton, joints: np.ndarray) -> np.ndarray:
         else:
             observed = _frame(joints[:, main] - joints[:, j], twist(joints), R_parent @ s0)
             rotations[:, j] = observed @ _rest_frame(p0, s0).T
+        # A zero-length bone (a child on top of its joint) has no direction: keep the parent's.
+        degenerate = ~np.isfinite(rotations[:, j]).all(axis=(1, 2))
+        rotations[degenerate, j] = R_parent[degenerate]
     return rotations
 
 
@@ -259,7 +263,9 @@ def bvh_text(motion: BvhMotion) -> str:
         parent = PARENT[j]
         local[:, j] = R[:, j] if parent < 0 else np.swapaxes(R[:, parent], -1, -2) @ R[:, j]
     G = len(motion.t)
-    euler = Rotation.from_matrix(local[:, order].reshape(-1, 3, 3)).as_euler("ZXY", degrees=True)
+    with warnings.catch_warnings():  # at gimbal lock scipy picks one of the equivalent triples
+        warnings.simplefilter("ignore", UserWarning)
+        euler = Rotation.from_matrix(local[:, order].reshape(-1, 3, 3)).as_euler("ZXY", degrees=True)
     euler = euler.reshape(G, len(order) * 3)
     lines += ["MOTION", f"Frames: {G}", f"Frame Time: {1.0 / motion.fps:.8f}"]
     for g in range(G):
