@@ -156,8 +156,8 @@ class RobotRetargeter:
     """
 
     limits: RobotLimits = DEFAULT_LIMITS
-    _angles: dict[str, float] = field(default_factory=dict)
-    _t: float | None = None
+    _angles: dict[str, float] = field(default_factory=dict, init=False)
+    _t: float | None = field(default=None, init=False)
 
     def step(self, joints: np.ndarray, t: float) -> tuple[dict[str, float], list[str]]:
         """Angles for joints (25, 3) at world time t (s): ({name: rad}, names held)."""
