@@ -33,9 +33,10 @@ EDGE_JUMP_RATIO: Final = 0.04  # a neighbour more than 4 % nearer/farther: a fly
 MIN_INCIDENCE_COS: Final = 0.12  # grazing surfaces return no depth
 DROPOUT_RATE: Final = 0.002  # isolated invalid pixels
 WALL_ALBEDO: Final = 0.35  # IR reflectance of walls, floor and furniture
-# The world-origin board: a floor mat, large enough that its markers decode from 2.6 m at a shallow
-# angle (a 1.0 m high sensor sees the floor at the centre about 20 degrees from grazing).
-WORLD_BOARD: Final = Board(squares_x=6, squares_y=4, square_length=0.40, marker_length=0.30,
+# The world-origin board: a floor runner (1.6 x 2.56 m) centred between the sensors, long along room Z
+# so that a sensor 1 m high at 2.6 m (the front-back layout, 20 degrees above grazing) still decodes
+# three rows of big markers near it; the far rows are too foreshortened to decode.
+WORLD_BOARD: Final = Board(squares_x=5, squares_y=8, square_length=0.32, marker_length=0.25,
                            dictionary="DICT_4X4_50")
 
 
