@@ -134,6 +134,7 @@ def test_c3d_round_trip(tmp_path):
     assert (tmp_path / "out.c3d").stat().st_size % 512 == 0
 
 
+@pytest.mark.filterwarnings("ignore:No analog data found")
 def test_c3d_reads_in_the_c3d_library(tmp_path):
     c3d = pytest.importorskip("c3d")
     _, joints, _ = make_fused(tmp_path / "f.jsonl")
