@@ -97,7 +97,8 @@ def track_from_frames(frames: Iterable[Frame], arrival_s: Iterable[float] | None
 class OffsetResult:
     """time_offset (s) of a sensor such that world time = sensor time + time_offset.
 
-    shift_frames: the best whole-frame shift of eq. 3 relative to the prior; subframe: the parabola's
+    shift_frames: the best whole-frame shift of eq. 3 relative to the prior; whole_frame_offset: the
+    offset that shift means (s), eq. 3's answer before refinement; subframe: the parabola's
     correction in frames (within +-1); shifts (K,) and costs (K,) m^2: the cost curve of eq. 3 over the
     search window; pairs: frame pairs in the refined estimate; swapped: how many of them matched
     better with left/right swapped; rms_m: root of the cost at the best shift; agreement: fraction of
@@ -107,6 +108,7 @@ class OffsetResult:
     time_offset: float
     prior: float
     shift_frames: int
+    whole_frame_offset: float
     subframe: float
     shifts: np.ndarray
     costs: np.ndarray
@@ -128,7 +130,7 @@ def best_bodies(track: Track, min_joints: int = MIN_JOINTS) -> tuple[np.ndarray,
 
 
 def _pair_costs(j0: np.ndarray, m0: np.ndarray, jn: np.ndarray, mn: np.ndarray, clip_m: float,
-                weights: np.ndarray):
+                weights: np.ndarray, labellings: tuple[bool, ...] = (False, True)):
     """Cost of matching each main skeleton to each body of its partner frame, in both labellings.
 
     j0 (P, 25, 3), m0 (P, 25); jn (P, B, 25, 3), mn (P, B, 25); weights (25,) per joint. Returns cost
@@ -139,7 +141,7 @@ def _pair_costs(j0: np.ndarray, m0: np.ndarray, jn: np.ndarray, mn: np.ndarray, 
     best = np.full(len(j0), np.inf)
     swapped = np.zeros(len(j0), bool)
     best_d2 = np.full(j0.shape[:2], np.nan)
-    for swap in (False, True):
+    for swap in labellings:
         jb = jn[..., MIRROR_INDEX, :] if swap else jn
         mb = mn[..., MIRROR_INDEX] if swap else mn
         common = m0[:, None, :] & mb  # (P, B, 25)
@@ -170,12 +172,13 @@ def _partners(t_world0: np.ndarray, t_other: np.ndarray, tau: float, period: flo
 def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
                     T_world_from_other: np.ndarray, main_offset: float = 0.0, prior: float = 0.0,
                     f_max_s: float = DEFAULT_F_MAX_S, fps: float = 30.0,
-                    clip_m: float = CLIP_M) -> OffsetResult:
+                    clip_m: float = CLIP_M, mirror_invariant: bool = True) -> OffsetResult:
     """Eq. 3 with sub-frame refinement: the time_offset of `other` against the main sensor.
 
     main, other: the two sensors' tracks of the same calibration motion, each in its own camera space
     and on its own clock; main_offset: the main sensor's own time_offset (s); prior: the offset (s)
-    the search is centred on; f_max_s: the half-width of the search window (s).
+    the search is centred on; f_max_s: the half-width of the search window (s); mirror_invariant:
+    also try the left/right-swapped labelling of each frame (off only to measure what it buys).
     Raises CalibrationError when too few frames overlap or the minimum lies on the window's edge.
     """
     if not (f_max_s > 0 and fps > 0):
@@ -183,6 +186,7 @@ def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
     if len(main) < 3 or len(other) < 3:
         raise CalibrationError(f"too few frames to synchronise: main {len(main)}, other {len(other)}")
     period = 1.0 / fps
+    labellings = (False, True) if mirror_invariant else (False,)
     k_max = max(1, int(round(f_max_s * fps)))
     shifts = np.arange(-k_max, k_max + 1)
     j0, m0 = best_bodies(main.mapped(T_world_from_main))
@@ -198,7 +202,7 @@ def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
         d2 = np.full((len(w0), N_JOINTS), np.nan)
         if ok.any():
             cost[ok], swapped[ok], d2[ok] = _pair_costs(j0[ok], m0[ok], jn[idx[ok]], mn[idx[ok]], clip_m,
-                                                        weights)
+                                                        weights, labellings)
         return cost, swapped, np.where(ok, w0 - on.t[np.maximum(idx, 0)], np.nan), d2
 
     def curve_for(weights: np.ndarray):
@@ -243,6 +247,7 @@ def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
     has = finite.any(0)
     agreement = float(np.mean(np.abs(own_best[has] - best) <= 1)) if has.any() else 0.0
     return OffsetResult(time_offset=offset, prior=prior, shift_frames=int(shifts[best]),
+                        whole_frame_offset=float(x[1]),
                         subframe=subframe, shifts=shifts, costs=curve, pairs=int(both.sum()),
                         swapped=int(trio[1][1][both].sum()), rms_m=float(np.sqrt(y[1])),
                         agreement=agreement)
