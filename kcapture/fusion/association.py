@@ -100,13 +100,18 @@ class Associator:
         if not views:
             return []
         up = rig_up([v.T_world_from_sensor for v in views])
-        centres = [planar(body_centres(v.joints, v.states), up) for v in views]
+        splits = np.cumsum([len(v.tracking_ids) for v in views])[:-1]
+        all_full = body_centres(np.concatenate([v.joints for v in views]),
+                                np.concatenate([v.states for v in views]))
+        full = np.split(all_full, splits)
+        centres = np.split(planar(all_full, up), splits)
         track_ids = list(self._tracks)
         predicted = np.array([self._predict(self._tracks[i], t, up) for i in track_ids]).reshape(-1, 3)
+        key_track = {key: k for k, i in enumerate(track_ids) for key in self._tracks[i].keys}
         members: dict[int, list[tuple[int, int]]] = {i: [] for i in track_ids}
         leftover: list[tuple[int, int]] = []
         for v_i, v in enumerate(views):
-            taken = self._assign_view(v, centres[v_i], track_ids, predicted)
+            taken = self._assign_view(v, centres[v_i], track_ids, predicted, key_track)
             for b in range(len(v.tracking_ids)):
                 if b in taken:
                     members[taken[b]].append((v_i, b))
@@ -117,7 +122,7 @@ class Associator:
             self._tracks[track.id] = track
             self._next_id += 1
             members[track.id] = new_group
-        groups = self._update_tracks(t, views, centres, members)
+        groups = self._update_tracks(t, views, centres, full, members)
         self._merge_duplicates(groups)
         return groups
 
@@ -125,14 +130,15 @@ class Associator:
         dt = min(t - track.last_t, 0.5)
         return planar(track.centre + track.velocity * dt, up)
 
-    def _assign_view(self, v, centres: np.ndarray, track_ids: list[int],
-                     predicted: np.ndarray) -> dict[int, int]:
-        """Body index -> track id for one view's bodies."""
+    def _assign_view(self, v, centres: np.ndarray, track_ids: list[int], predicted: np.ndarray,
+                     key_track: dict) -> dict[int, int]:
+        """Body index -> track id for one view's bodies; key_track: (sensor, TrackingId) -> track
+        index of the track that key fed last."""
         if not track_ids or len(centres) == 0:
             return {}
         dist = np.linalg.norm(centres[:, None, :] - predicted[None, :, :], axis=-1)
-        known = np.array([[(v.sensor_id, int(tid)) in self._tracks[i].keys for i in track_ids]
-                          for tid in v.tracking_ids])
+        last = np.array([key_track.get((v.sensor_id, int(tid)), -1) for tid in v.tracking_ids])
+        known = last[:, None] == np.arange(len(track_ids))[None, :]
         gate = np.where(known, self.gate_m * KNOWN_KEY_GATE, self.gate_m)
         cost = np.where(known, dist * KNOWN_KEY_COST, dist)
         cost = np.where(np.isfinite(cost) & (dist <= gate), cost, _BIG)
@@ -158,22 +164,20 @@ class Associator:
                     cluster_centres.append(c[k])
         return clusters
 
-    def _update_tracks(self, t, views, centres, members) -> list[Group]:
+    def _update_tracks(self, t, views, centres, full, members) -> list[Group]:
         groups = []
         for track_id, group in sorted(members.items()):
             if not group:
                 continue
             track = self._tracks[track_id]
             centre = np.mean([centres[v][b] for v, b in group], axis=0)
-            full = np.nanmean([body_centres(views[v].joints[b:b + 1], views[v].states[b:b + 1])[0]
-                               for v, b in group], axis=0)
             if track.keys:
                 dt = t - track.last_t
                 if 1e-6 < dt <= 0.5:
                     track.velocity = 0.7 * track.velocity + 0.3 * (centre - track.centre) / dt
             track.centre, track.last_t = centre, t
             track.keys = {(views[v].sensor_id, int(views[v].tracking_ids[b])) for v, b in group}
-            groups.append(Group(track_id, tuple(group), full))
+            groups.append(Group(track_id, tuple(group), np.mean([full[v][b] for v, b in group], axis=0)))
         return groups
 
     def _merge_duplicates(self, groups: list[Group]) -> None:
@@ -203,9 +207,13 @@ def dense(views: list, groups: list[Group]):
     joints = np.full((S, G, 25, 3), np.nan)
     states = np.zeros((S, G, 25), np.uint8)
     tracking_ids = np.full((S, G), -1, np.int64)
-    for g, group in enumerate(groups):
-        for v, b in group.members:
-            joints[v, g] = views[v].joints[b]
-            states[v, g] = views[v].states[b]
-            tracking_ids[v, g] = int(views[v].tracking_ids[b])
+    pairs = [(v, b, g) for g, group in enumerate(groups) for v, b in group.members]
+    if not pairs:
+        return joints, states, tracking_ids
+    v_idx, b_idx, g_idx = np.array(pairs).T
+    offsets = np.concatenate([[0], np.cumsum([len(v.tracking_ids) for v in views])])
+    flat = offsets[v_idx] + b_idx
+    joints[v_idx, g_idx] = np.concatenate([v.joints for v in views])[flat]
+    states[v_idx, g_idx] = np.concatenate([v.states for v in views])[flat]
+    tracking_ids[v_idx, g_idx] = np.concatenate([v.tracking_ids for v in views]).astype(np.int64)[flat]
     return joints, states, tracking_ids

@@ -66,23 +66,24 @@ def paper_fuse(joints: np.ndarray, states: np.ndarray, prev_joints: np.ndarray,
     states = check_shape(states, (S, G, N_JOINTS), "states")
     prev_joints = check_shape(prev_joints, (S, G, N_JOINTS, 3), "prev_joints")
     dmax = check_shape(dmax, (S, N_JOINTS), "dmax")[:, None, :]
-    present = np.isfinite(joints).all(-1)
-    d = np.linalg.norm(joints - prev_joints, axis=-1)
-    d = np.where(np.isfinite(d), d, dmax)
-    r = np.where(present, np.exp(dmax - d) / np.exp(dmax), 0.0)
+    present = np.isfinite(joints.sum(-1))
+    diff = joints - prev_joints
+    d = np.sqrt(np.einsum("sgjk,sgjk->sgj", diff, diff))
+    d = np.where(np.isnan(d), dmax, d)
+    r = np.exp(dmax - d) / np.exp(dmax)
+    r[~present] = 0.0
     total = r.sum(0)
-    alpha = np.divide(r, total, out=np.zeros_like(r), where=total > 0)
-    tracked = alpha * (present & (states == TrackingState.Tracked))
-    inferred = alpha * (present & (states == TrackingState.Inferred))
+    alpha = r / np.where(total > 0, total, 1.0)
+    tracked = alpha * (states == TrackingState.Tracked)
+    inferred = alpha * (states == TrackingState.Inferred)
     mass_t, mass_i = tracked.sum(0), inferred.sum(0)
     use_tracked = mass_t > 0
-    num = np.where(use_tracked, tracked, inferred)
     den = np.where(use_tracked, mass_t, mass_i)
-    alpha_star = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
-    fused = np.einsum("sgj,sgjk->gjk", alpha_star, np.where(alpha_star[..., None] > 0, joints, 0.0))
+    alpha_star = np.where(use_tracked, tracked, inferred) / np.where(den > 0, den, 1.0)
+    fused = np.einsum("sgj,sgjk->gjk", alpha_star, np.where(present[..., None], joints, 0.0))
     state = np.where(use_tracked, TrackingState.Tracked,
                      np.where(mass_i > 0, TrackingState.Inferred, TrackingState.NotTracked))
-    fused[state == TrackingState.NotTracked] = np.nan
+    fused[den <= 0] = np.nan
     confidence = np.where(use_tracked, mass_t, INFERRED_CONFIDENCE * mass_i)
     return PaperResult(fused, state.astype(np.uint8), confidence, alpha_star)
 

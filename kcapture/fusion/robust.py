@@ -75,24 +75,37 @@ class RobustOptions:
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Component-wise weighted median over axis 0, interpolated between the weight centres (so two
-    points give their weighted mean). values (S, ..., 3), weights (S, ...) >= 0 -> (..., 3);
+    points give their weighted mean). values (K, ..., 3), weights (K, ...) >= 0 -> (..., 3);
     NaN where all weights are 0."""
-    w = np.broadcast_to(weights[..., None], values.shape)
-    x = np.where(w > 0, values, np.nan)
+    return _weighted_median(values, weights[None])[0]
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted medians of values (K, ..., 3) over K for M weight sets (M, K, ...) -> (M, ..., 3),
+    sorting the values once."""
+    x = np.where(np.isfinite(values), values, np.inf)
     order = np.argsort(x, axis=0)
-    xs = np.take_along_axis(x, order, 0)
-    ws = np.take_along_axis(w, order, 0)
-    cum = np.cumsum(ws, axis=0)
+    xs = np.take_along_axis(x, order, 0)[None]
+    w = np.broadcast_to(weights[..., None], weights.shape + (3,))
+    ws = np.take_along_axis(w, np.broadcast_to(order[None], w.shape), 1)
+    cum = np.cumsum(ws, axis=1)
     centre = cum - 0.5 * ws
-    half = 0.5 * cum[-1]
-    k = np.argmax(centre >= half, axis=0)[None]
-    km = np.maximum(k - 1, 0)
-    x1, c1 = np.take_along_axis(xs, k, 0)[0], np.take_along_axis(centre, k, 0)[0]
-    x0, c0 = np.take_along_axis(xs, km, 0)[0], np.take_along_axis(centre, km, 0)[0]
+    half = 0.5 * cum[:, -1:]
+    valid = ws > 0
+    k = np.argmax((centre >= half) & valid, axis=1)[:, None]
+    K = ws.shape[1]
+    index = np.where(valid, np.arange(K).reshape((1, K) + (1,) * (ws.ndim - 2)), -1)
+    prev = np.maximum.accumulate(index, axis=1)
+    km = np.take_along_axis(prev, np.maximum(k - 1, 0), 1)
+    km = np.where(k > 0, km, -1)
+    safe = np.maximum(km, 0)
+    xs = np.broadcast_to(xs, ws.shape)
+    x1, c1 = np.take_along_axis(xs, k, 1)[:, 0], np.take_along_axis(centre, k, 1)[:, 0]
+    x0, c0 = np.take_along_axis(xs, safe, 1)[:, 0], np.take_along_axis(centre, safe, 1)[:, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
-        f = np.where(c1 > c0, (half - c0) / (c1 - c0), 1.0)
-        out = np.where(k[0] == 0, x1, x0 + np.clip(f, 0.0, 1.0) * (x1 - x0))
-    return np.where(half > 0, out, np.nan)
+        f = np.clip((half[:, 0] - c0) / (c1 - c0), 0.0, 1.0)
+        out = np.where(km[:, 0] < 0, x1, x0 + f * (x1 - x0))
+    return np.where(half[:, 0] > 0, out, np.nan)
 
 
 def reject_outliers(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarray,
@@ -106,14 +119,12 @@ def reject_outliers(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarr
     n_used = used.sum(0)
     mean_w = np.divide(weights.sum(0), n_used, out=np.zeros(weights.shape[1:]), where=n_used > 0)
     has_pred = np.isfinite(predicted).all(-1)
-    pts = np.concatenate([joints, np.where(has_pred[..., None], predicted, 0.0)[None]], 0)
+    pts = np.concatenate([joints, np.where(has_pred[..., None], predicted, np.nan)[None]], 0)
     w_all = np.concatenate([weights, np.where(has_pred, mean_w, 0.0)[None]], 0)
-    dev = np.zeros(weights.shape)
-    for s in range(S):
-        others = w_all.copy()
-        others[s] = 0.0
-        ref = weighted_median(pts, others)
-        dev[s] = np.where(used[s], np.linalg.norm(joints[s] - ref, axis=-1), np.nan)
+    others = np.broadcast_to(w_all[None], (S,) + w_all.shape).copy()
+    others[np.arange(S), np.arange(S)] = 0.0  # leave each sensor out of its own reference
+    ref = _weighted_median(pts, others)  # (S, G, 25, 3)
+    dev = np.where(used, np.linalg.norm(joints - ref, axis=-1), np.nan)
     dev = np.where(np.isfinite(dev), dev, -1.0)
     worst = np.argmax(dev, axis=0)
     drop = (np.arange(S)[:, None, None] == worst[None]) & (dev > gate_m) & ((n_used + has_pred) >= 2)
