@@ -70,6 +70,15 @@ def _interp_index(grid: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return i, f - i
 
 
+def _interp_rays(gu: np.ndarray, gv: np.ndarray, grid: np.ndarray, us: np.ndarray,
+                 vs: np.ndarray) -> np.ndarray:
+    """Bilinear rays (len(vs), len(us), 2) from the ray grid at pixel columns `us` and rows `vs`."""
+    iu, fu = _interp_index(gu, us)
+    iv, fv = _interp_index(gv, vs)
+    rx = grid[:, iu] * (1 - fu)[None, :, None] + grid[:, iu + 1] * fu[None, :, None]
+    return rx[iv] * (1 - fv)[:, None, None] + rx[iv + 1] * fv[:, None, None]
+
+
 def _background(intr: Intrinsics, rng: np.random.Generator) -> np.ndarray:
     """(h, w) float64 IR counts of a dim room: smooth low-frequency shading plus a few saturated glints."""
     import cv2
@@ -150,37 +159,76 @@ def _render_board(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarray, s
     normal = T_cv_from_board[:3, 2]
     width_m, height_m = board.size_m
     gu, gv, grid = _ray_grid(intr)
-    us = (np.arange(w * ss) + 0.5) / ss - 0.5  # sub-pixel centres
-    vs = (np.arange(h * ss) + 0.5) / ss - 0.5
-    iu, fu = _interp_index(gu, us)
-    rays_x = grid[:, iu] * (1 - fu)[None, :, None] + grid[:, iu + 1] * fu[None, :, None]  # (gh, W*ss, 2)
+    c0, c1, r0_box, r1_box = _pixel_box(board, intr, T_cv_from_board, margin)
     radiance = np.zeros((h, w))
     covered = np.zeros((h, w))
-    rows = max(1, MAX_CHUNK_SAMPLES // (w * ss * ss))
-    for r0 in range(0, h, rows):
-        r1 = min(h, r0 + rows)
+    if c1 <= c0 or r1_box <= r0_box:
+        return radiance, covered
+    nc = c1 - c0
+    us = c0 + (np.arange(nc * ss) + 0.5) / ss - 0.5  # sub-pixel centres
+    vs = (np.arange(h * ss) + 0.5) / ss - 0.5
+    iu, fu = _interp_index(gu, us)
+    fu = fu.astype(np.float32)[None, :, None]
+    grid32 = grid.astype(np.float32)
+    rays_x = grid32[:, iu] * (1 - fu) + grid32[:, iu + 1] * fu  # (gh, nc*ss, 2)
+    Hi = H_inv.astype(np.float32)
+    lo_x, hi_x = np.float32(-margin), np.float32(width_m + margin)
+    lo_y, hi_y = np.float32(-margin), np.float32(height_m + margin)
+    rows = max(1, MAX_CHUNK_SAMPLES // (nc * ss * ss))
+    for r0 in range(r0_box, r1_box, rows):
+        r1 = min(r1_box, r0 + rows)
         iv, fv = _interp_index(gv, vs[r0 * ss:r1 * ss])
-        ray = rays_x[iv] * (1 - fv)[:, None, None] + rays_x[iv + 1] * fv[:, None, None]
+        fv = fv.astype(np.float32)[:, None, None]
+        ray = rays_x[iv] * (1 - fv) + rays_x[iv + 1] * fv
         x, y = ray[..., 0], ray[..., 1]
-        q = [H_inv[i, 0] * x + H_inv[i, 1] * y + H_inv[i, 2] for i in range(3)]
+        qz = Hi[2, 0] * x + Hi[2, 1] * y + Hi[2, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            bx, by = q[0] / q[2], q[1] / q[2]
-        inside = ((q[2] > 0) & (bx >= -margin) & (bx <= width_m + margin)
-                  & (by >= -margin) & (by <= height_m + margin))
-        bx, by = np.where(inside, bx, -1.0), np.where(inside, by, -1.0)
-        albedo = cv2.remap(tex, ((bx + margin) * texels_per_m - 0.5).astype(np.float32),
-                           ((by + margin) * texels_per_m - 0.5).astype(np.float32),
-                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        norm2 = x * x + y * y + 1.0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dist2 = norm2 / (q[2] * q[2])  # the hit point is (x, y, 1) / q2
-            cos = np.abs(normal[0] * x + normal[1] * y + normal[2]) / np.sqrt(norm2)
-            shade = np.where(inside, white_level * cos / dist2 / norm2, 0.0)  # with off-axis falloff
-        value = np.where(inside, albedo * shade, 0.0)
+            bx = (Hi[0, 0] * x + Hi[0, 1] * y + Hi[0, 2]) / qz
+            by = (Hi[1, 0] * x + Hi[1, 1] * y + Hi[1, 2]) / qz
+        inside = (qz > 0) & (bx >= lo_x) & (bx <= hi_x) & (by >= lo_y) & (by <= hi_y)
+        map_x = np.where(inside, (bx - lo_x) * np.float32(texels_per_m) - np.float32(0.5), np.float32(-9))
+        map_y = np.where(inside, (by - lo_y) * np.float32(texels_per_m) - np.float32(0.5), np.float32(-9))
+        albedo = cv2.remap(tex, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                           borderValue=0.0)
         n = r1 - r0
-        radiance[r0:r1] = value.reshape(n, ss, w, ss).mean(axis=(1, 3))
-        covered[r0:r1] = inside.reshape(n, ss, w, ss).mean(axis=(1, 3))
+        # INTER_AREA with an integer factor is the exact box mean over each pixel's sub-pixels
+        radiance[r0:r1, c0:c1] = cv2.resize(albedo, (nc, n), interpolation=cv2.INTER_AREA)
+        covered[r0:r1, c0:c1] = cv2.resize(inside.astype(np.float32), (nc, n), interpolation=cv2.INTER_AREA)
+    # Illumination varies smoothly: evaluate it once per pixel (cos / distance^2, off-axis falloff).
+    ray = _interp_rays(gu, gv, grid, np.arange(c0, c1, dtype=np.float64),
+                       np.arange(r0_box, r1_box, dtype=np.float64))
+    ray = np.concatenate([ray, np.ones(ray.shape[:-1] + (1,))], axis=-1)
+    qz = ray @ H_inv[2]
+    norm2 = np.sum(ray * ray, axis=-1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos = np.abs(ray @ normal) / np.sqrt(norm2)
+        shade = np.where(qz > 0, white_level * cos * qz * qz / norm2 / norm2, 0.0)
+    radiance[r0_box:r1_box, c0:c1] *= shade
     return radiance, covered
+
+
+def _pixel_box(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarray,
+               margin: float) -> tuple[int, int, int, int]:
+    """Pixel columns [c0, c1) and rows [r0, r1) holding the board and its margin (all if unsure)."""
+    w, h = intr.image_size
+    wm, hm = board.size_m
+    t = np.linspace(0.0, 1.0, 64)
+    edges = [np.stack([a, b], axis=1) for a, b in (
+        (-margin + t * (wm + 2 * margin), np.full_like(t, -margin)),
+        (-margin + t * (wm + 2 * margin), np.full_like(t, hm + margin)),
+        (np.full_like(t, -margin), -margin + t * (hm + 2 * margin)),
+        (np.full_like(t, wm + margin), -margin + t * (hm + 2 * margin)))]
+    outline = np.concatenate(edges)
+    p = outline @ T_cv_from_board[:3, :2].T + T_cv_from_board[:3, 3]
+    uv = project(intr, p)
+    # Far outside the image the distortion polynomial can fold back; only trust a box near the image.
+    near = np.all(p[:, 2] > 0.01) and np.all(np.abs(uv - np.array([w, h]) / 2) < np.array([w, h]) * 0.75)
+    if not near:
+        return 0, w, 0, h
+    pad = 3
+    c0, r0 = np.clip(np.floor(uv.min(axis=0)).astype(int) - pad, 0, [w, h])
+    c1, r1 = np.clip(np.ceil(uv.max(axis=0)).astype(int) + pad + 1, 0, [w, h])
+    return int(c0), int(c1), int(r0), int(r1)
 
 
 def _board_corners(board: Board) -> np.ndarray:
