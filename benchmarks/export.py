@@ -28,7 +28,13 @@ from kcapture.export.bvh import (
     write_bvh,
 )
 from kcapture.export.c3d import write_c3d
-from kcapture.export.robot import DEFAULT_LIMITS, write_robot_angles
+from kcapture.export.robot import (
+    DEFAULT_LIMITS,
+    ROBOT_JOINTS,
+    RobotRetargeter,
+    robot_angles,
+    write_robot_angles,
+)
 from kcapture.export.tables import write_csv, write_trc
 from kcapture.fused import FusedBody, FusedFrame, write_fused
 from kcapture.skeleton import BONES, JOINT_NAMES, N_JOINTS, Joint
@@ -100,6 +106,24 @@ def main() -> int:
         name = f"{SCENARIOS.get(scenario, scenario)} (view {skeleton_id})"
         print(f"{name:28s} {len(grid.t):6d} {100 * err.mean():6.2f} {100 * np.percentile(err, 95):6.2f} "
               f"{100 * err.max():6.2f} {100 * err_naive.mean():10.2f} {err.mean() / err_naive.mean():6.2f}")
+
+    print("\nrobot angles on real skeletons: frame-to-frame change in degrees (p99 / max over joints "
+          "and frames), raw vs clamped and rate-limited")
+    for (scenario, skeleton_id), (t, joints) in sorted(views.items()):
+        if len(t) < 30 or skeleton_id != 0:
+            continue
+        raw = robot_angles(joints, DEFAULT_LIMITS.up)
+        retarget = RobotRetargeter(DEFAULT_LIMITS)
+        out = np.array([list(retarget.step_raw({n: raw[n][i] for n in ROBOT_JOINTS}, t[i])[0].values())
+                        for i in range(len(t))])
+        d_raw = np.degrees(np.abs(np.diff(np.column_stack([raw[n] for n in ROBOT_JOINTS]), axis=0)))
+        d_out = np.degrees(np.abs(np.diff(out, axis=0)))
+        lo = np.array([DEFAULT_LIMITS.min_rad[n] for n in ROBOT_JOINTS])
+        hi = np.array([DEFAULT_LIMITS.max_rad[n] for n in ROBOT_JOINTS])
+        at_limit = np.mean((out <= lo + 1e-9) | (out >= hi - 1e-9))
+        print(f"{SCENARIOS.get(scenario, scenario):28s} raw {np.nanpercentile(d_raw, 99):6.2f} / "
+              f"{np.nanmax(d_raw):6.2f}   out {np.percentile(d_out, 99):6.2f} / {d_out.max():6.2f}   "
+              f"at a limit {100 * at_limit:4.1f} % of joint samples")
 
     (t, joints) = max(views.values(), key=lambda v: len(v[0]))
     frames = frames_of(t, joints)
