@@ -3,12 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import logging
 from pathlib import Path
 
 FORMATS = ("bvh", "csv", "trc", "c3d", "robot-angles")
-
-log = logging.getLogger(__name__)
 
 
 def register(sub) -> None:
