@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     import time
 
     from kcapture.alignment import AlignerConfig
-    from kcapture.collector import Collector, serve
+    from kcapture.collector import Collector
     from kcapture.fusion import make_fuser
     from kcapture.offline import resolve_fusion
     from kcapture.rig import read_rig
@@ -131,12 +131,7 @@ def run(args: argparse.Namespace) -> int:
         status = StatusLine(collector, sys.stderr)
         if simulated is not None:
             simulated.start((host, port), stop, tail_s=config.inactive_after_s + 0.5)
-        interrupted = False
-        try:
-            serve(collector, sock, stop, frames=args.frames, duration_s=args.duration,
-                  on_status=status.update)
-        except KeyboardInterrupt:
-            interrupted = True
+        interrupted = _serve_until_ctrl_c(collector, sock, stop, args, status)
         collector.flush()
         status.clear()
         print(("kcapture run: interrupted, output flushed\n" if interrupted else "")
@@ -151,6 +146,33 @@ def run(args: argparse.Namespace) -> int:
         if recorder is not None:
             recorder.close()
     return 0
+
+
+def _serve_until_ctrl_c(collector, sock, stop, args, status) -> bool:
+    """Serve until done or Ctrl-C; returns whether interrupted. Ctrl-C sets `stop` (in the main
+    thread), so the loop ends between two datagrams and no fused frame is cut in half."""
+    import signal
+    import threading
+
+    from kcapture.collector import serve
+
+    interrupted = threading.Event()
+
+    def on_sigint(signum, frame):
+        interrupted.set()
+        stop.set()
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        serve(collector, sock, stop, frames=args.frames, duration_s=args.duration, on_status=status.update)
+    except KeyboardInterrupt:
+        interrupted.set()
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    return interrupted.is_set()
 
 
 def _bind(listen, pick_free: bool):
