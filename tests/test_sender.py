@@ -1,0 +1,133 @@
+"""Pacing recordings to UDP (`kcapture send`), and the PyKinect2 body mapping with stand-in objects."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from test_alignment import make_rig, make_streams
+
+from kcapture.cli import main
+from kcapture.protocol import Frame, decode, encode, seq_delta
+from kcapture.pykinect_sender import body_frame_to_frame
+from kcapture.recording import write_recording
+from kcapture.sender import replay_schedule, rewrite_header, send_paced
+from kcapture.session import Session, SessionSensor, write_session
+
+
+def _records(n=30, sensor_id=1, period_us=33_333, start_us=5_000_000):
+    frames = [Frame(sensor_id, 100 + i, 7_000_000 + i * period_us) for i in range(n)]
+    return [(start_us + i * period_us + (i % 3) * 1000, encode(f)) for i, f in enumerate(frames)]
+
+
+def test_schedule_follows_the_recorded_arrivals_or_a_steady_rate():
+    records = _records()
+    times = [t for t, _ in replay_schedule(records)]
+    assert np.allclose(times, [(a - records[0][0]) * 1e-6 for a, _ in records])
+    fast = [t for t, _ in replay_schedule(records, speed=2.0)]
+    assert np.allclose(fast, np.array(times) / 2)
+    steady = [t for t, _ in replay_schedule(records, rate=30.0)]
+    assert np.allclose(np.diff(steady), 1 / 30)
+    with pytest.raises(ValueError, match="speed"):
+        list(replay_schedule(records, speed=0))
+
+
+def test_loop_continues_seq_and_time_and_rewrites_the_sensor_id():
+    records = _records(n=10)
+    out = []
+    for t, data in replay_schedule(records, sensor_id=4, loop=True):
+        out.append((t, decode(data)))
+        if len(out) == 35:
+            break
+    frames = [f for _, f in out]
+    assert {f.sensor_id for f in frames} == {4}
+    assert all(seq_delta(b.seq, a.seq) == 1 for a, b in zip(frames, frames[1:]))
+    assert np.allclose(np.diff([f.timestamp_us for f in frames]), 33_333, atol=1)
+    assert all(b > a for (a, _), (b, _) in zip(out, out[1:]))
+
+
+def test_rewrite_header_leaves_foreign_bytes_alone():
+    assert rewrite_header(b"hello", sensor_id=3) == b"hello"
+    data = encode(Frame(1, 2**32 - 1, 10))
+    f = decode(rewrite_header(data, sensor_id=9, seq_add=2, ts_add_us=5))
+    assert (f.sensor_id, f.seq, f.timestamp_us) == (9, 1, 15)
+
+
+def test_send_paced_keeps_the_schedule_over_udp():
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    schedule = [(i * 0.02, encode(Frame(0, i, i))) for i in range(25)]
+    got = []
+
+    def receive():
+        for _ in schedule:
+            data = rx.recv(4096)
+            got.append((time.monotonic(), decode(data).seq))
+
+    th = threading.Thread(target=receive)
+    th.start()
+    start = time.monotonic()
+    assert send_paced(schedule, rx.getsockname(), start=start) == len(schedule)
+    th.join()
+    rx.close()
+    assert [s for _, s in got] == list(range(25))
+    lag = np.array([t - start - i * 0.02 for i, (t, _) in enumerate(got)])
+    assert np.median(lag) < 0.005  # on time on loopback (a loaded machine may delay a few)
+
+
+def test_send_command_streams_a_session_sensor(tmp_path, capsys):
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=0.5, seed=31)
+    session = Session(tmp_path, "k0", "board.yaml", (SessionSensor("k0", 0), SessionSensor("k1", 1)))
+    write_session(session)
+    for name, frames in streams.items():
+        write_recording(session.recording(name), [(round(a * 1e6), encode(f)) for a, f, _ in frames])
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(2.0)
+    port = rx.getsockname()[1]
+    assert main(["send", "--session", str(tmp_path), "--sensor", "k1", "--to", f"127.0.0.1:{port}",
+                 "--speed", "4"]) == 0
+    got = [decode(rx.recv(4096)) for _ in streams["k1"]]
+    rx.close()
+    assert got == [f for _, f, _ in streams["k1"]]
+    assert f"sent {len(got)} datagrams" in capsys.readouterr().err
+    assert main(["send", "--session", str(tmp_path), "--to", f"127.0.0.1:{port}"]) == 1
+
+
+def _stand_in_body(tracking_id, positions, states, tracked=True):
+    joints = [SimpleNamespace(Position=SimpleNamespace(x=p[0], y=p[1], z=p[2]), TrackingState=s, JointType=j)
+              for j, (p, s) in enumerate(zip(positions, states))]
+    return SimpleNamespace(is_tracked=tracked, tracking_id=tracking_id, joints=joints)
+
+
+def test_pykinect_body_frame_maps_to_a_protocol_frame():
+    rng = np.random.default_rng(0)
+    positions = rng.normal(0, 1, (2, 25, 3))
+    positions[1, 5] = [np.nan, 0.0, 1.0]  # the SDK can hand out a non-finite joint
+    states = rng.integers(0, 3, (2, 25))
+    bodies = [_stand_in_body(0, np.zeros((25, 3)), np.zeros(25, int), tracked=False),
+              _stand_in_body(72057594037930001, positions[0], states[0]),
+              None,
+              _stand_in_body(72057594037930002, positions[1], states[1])] + [None] * 2
+    body_frame = SimpleNamespace(relative_time=123_456_789_0, bodies=bodies)
+    frame = body_frame_to_frame(body_frame, sensor_id=3, seq=17)
+    assert (frame.sensor_id, frame.seq, frame.timestamp_us) == (3, 17, 123_456_789)
+    assert frame.tracking_ids.tolist() == [72057594037930001, 72057594037930002]
+    want_states = states.copy()
+    want_states[1, 5] = 0
+    assert np.array_equal(frame.states, want_states)
+    want = np.nan_to_num(positions, nan=0.0)
+    want[1, 5] = 0.0
+    assert np.allclose(frame.positions, want)
+    again = decode(encode(frame))  # the wire carries it unchanged (float32)
+    assert np.allclose(again.positions, frame.positions, atol=1e-6)
+    no_time = SimpleNamespace(bodies=None)
+    assert body_frame_to_frame(no_time, 3, 0, fallback_us=99).timestamp_us == 99
+    with pytest.raises(ValueError, match="relative_time"):
+        body_frame_to_frame(no_time, 3, 0)
