@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from kcapture.camera import Intrinsics
 from kcapture.fusion import SensorView, make_fuser
@@ -12,7 +13,7 @@ from kcapture.fusion.paper import PaperFuser
 from kcapture.fusion.robust import RobustFuser, RobustOptions, border_weight, weighted_median
 from kcapture.rig import Rig, SensorCalib
 from kcapture.skeleton import BONES, MIRROR_INDEX, N_JOINTS, Joint, bone_lengths
-from kcapture.transforms import invert, look_at, rotation_from_axis_angle
+from kcapture.transforms import apply, invert, look_at, rotation_from_axis_angle
 
 # A standing 1.75 m person in its own frame: +X its left, +Y up, +Z forward (feet point forward).
 _LEFT = {
@@ -212,3 +213,68 @@ def test_weighted_median():
     two = weighted_median(values[:2], np.array([[1.0], [3.0]]))
     np.testing.assert_allclose(two[0], 0.75)  # two points: their weighted mean
     assert np.isnan(weighted_median(values, np.zeros((3, 1)))).all()
+
+
+def _sim_ticks(take, sim_rig):
+    """Views per main-sensor frame, the others paired by nearest true world time, true rig."""
+    rig, cap = sim_rig.to_rig(), take.capture_world_t
+    out = []
+    for n, t in enumerate(cap[sim_rig.main]):
+        views = []
+        for name in sim_rig.names:
+            k = int(np.argmin(np.abs(cap[name] - t)))
+            f, T = take.frames[name][k], rig.sensors[name].T_world_from_sensor
+            views.append(SensorView(f.sensor_id, name, float(cap[name][k]), f.tracking_ids,
+                                    apply(T, f.positions), f.states, T))
+        out.append((n, float(t), views))
+    return rig, out
+
+
+def _evaluate_sim(take, sim_rig, modes):
+    from kcapture.evaluation import evaluate, fused_arrays
+
+    rig, ticks = _sim_ticks(take, sim_rig)
+    reports = {}
+    for mode in modes:
+        fuser = make_fuser(mode, rig)
+        t, ids, joints, states = fused_arrays([fuser.step(n, t, views) for n, t, views in ticks])
+        reports[mode] = evaluate(mode, t, ids, joints, states, take.t, take.joints, take.present)
+    for name in sim_rig.names:
+        T = rig.sensors[name].T_world_from_sensor
+        frames = take.frames[name]
+        B = max(f.body_count for f in frames)
+        ids = np.full((len(frames), B), -1, np.int64)
+        joints = np.full((len(frames), B, N_JOINTS, 3), np.nan)
+        states = np.zeros((len(frames), B, N_JOINTS), np.uint8)
+        for i, f in enumerate(frames):
+            ids[i, :f.body_count] = np.arange(f.body_count)
+            joints[i, :f.body_count] = apply(T, f.positions)
+            states[i, :f.body_count] = f.states
+        joints[states == 0] = np.nan
+        reports[name] = evaluate(name, take.capture_world_t[name], ids, joints, states,
+                                 take.t, take.joints, take.present)
+    return reports
+
+
+def test_simulated_front_back_robust_beats_single_sensors_and_paper():
+    sim = pytest.importorskip("kcapture.simulator")
+    config = sim.SimConfig("front-back", 2, 1, ("walk", "turn"), duration=8.0, seed=3)
+    sim_rig = sim.build_rig(config)
+    reports = _evaluate_sim(sim.simulate_take(config, sim_rig), sim_rig, ("paper", "robust"))
+    best = min(reports[n].mpjpe.overall for n in sim_rig.names)
+    robust, paper = reports["robust"], reports["paper"]
+    assert robust.mpjpe.overall <= 0.6 * best
+    assert robust.mpjpe.overall <= 0.75 * paper.mpjpe.overall
+    assert robust.swap_rate < 0.02 < paper.swap_rate
+    assert robust.tracking.rate > max(reports[n].tracking.rate for n in sim_rig.names)
+    assert robust.id_switches == 0
+
+
+def test_simulated_ring_three_people_keep_ids():
+    sim = pytest.importorskip("kcapture.simulator")
+    config = sim.SimConfig("ring", 4, 3, ("pass",), duration=6.0, seed=1)
+    sim_rig = sim.build_rig(config)
+    reports = _evaluate_sim(sim.simulate_take(config, sim_rig), sim_rig, ("robust",))
+    best = min(reports[n].mpjpe.overall for n in sim_rig.names)
+    assert reports["robust"].id_switches <= 1
+    assert reports["robust"].mpjpe.overall <= 0.6 * best
