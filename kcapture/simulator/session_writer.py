@@ -139,6 +139,8 @@ def _write_all(root: Path, config: SimConfig, images: bool, progress: bool, n_vi
     from kcapture.simulator.scene import WORLD_BOARD, world_board_pose
 
     poses = [s.T_room_from_sensor for s in sim_rig.sensors]
+    if len(poses) == 1:  # centre the board on the capture area, as if a twin stood opposite
+        poses.append(np.diag([-1.0, 1.0, -1.0, 1.0]) @ poses[0])
     T_room_from_board = world_board_pose(poses, WORLD_BOARD)
     session = Session(root, sim_rig.main, "board.yaml",
                       tuple(SessionSensor(s.name, s.sensor_id) for s in sim_rig.sensors), config.fps,
