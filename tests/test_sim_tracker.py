@@ -215,3 +215,22 @@ def test_live_stream_order_loss_and_real_udp(rig):
         rx.close()
         tx.close()
     assert received == [e[2] for e in events[:40]]
+
+
+@pytest.mark.parametrize("layout, n", [("front-back", 2), ("front-back", 4), ("ring", 5), ("arc", 3)])
+def test_layouts_see_the_capture_area(layout, n):
+    from kcapture.simulator.tracker import in_view
+
+    config = SimConfig(layout=layout, n_sensors=n, motions=("arms",), duration=1.0, seed=5)
+    rig = build_rig(config)
+    standing = Choreography.random(np.random.default_rng(0), 1, ("arms",), 0.0, 1.0).joints([0.0])
+    positions = np.array([s.T_room_from_sensor[:3, 3] for s in rig.sensors])
+    assert len({s.sensor_id for s in rig.sensors}) == n
+    distance = np.hypot(positions[:, 0], positions[:, 2])  # from the capture area's centre
+    assert np.all((distance > 2.4) & (distance < 3.0))
+    for s in rig.sensors:
+        joints = apply(invert(s.T_room_from_sensor), standing)
+        assert in_view(s.intrinsics, joints).all(), s.name  # a person at the centre, head to toe
+        assert abs(s.intrinsics.fx - 365.5) < 10 and s.intrinsics.image_size == (512, 424)
+    fx = [s.intrinsics.fx for s in rig.sensors]
+    assert len(set(fx)) == n  # every unit has its own factory calibration
