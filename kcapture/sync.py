@@ -118,45 +118,37 @@ class OffsetResult:
     agreement: float
 
 
-def best_bodies(track: Track, min_joints: int = MIN_JOINTS) -> tuple[np.ndarray, np.ndarray]:
-    """Per frame the body with the most Tracked joints: joints (N, 25, 3) and tracked (N, 25) bool;
-    frames with fewer than `min_joints` Tracked joints are all False."""
-    tracked = track.states == TrackingState.Tracked  # (N, B, 25)
-    best = tracked.sum(-1).argmax(-1)  # (N,)
-    rows = np.arange(len(track))
-    joints, mask = track.joints[rows, best], tracked[rows, best]
-    mask &= (mask.sum(-1) >= min_joints)[:, None]
-    return joints, mask
-
-
 def _pair_costs(j0: np.ndarray, m0: np.ndarray, jn: np.ndarray, mn: np.ndarray, clip_m: float,
                 weights: np.ndarray, labellings: tuple[bool, ...] = (False, True)):
-    """Cost of matching each main skeleton to each body of its partner frame, in both labellings.
+    """Cost of each main frame against its partner frame: the best-matching pair of bodies (a person
+    both sensors see), in the better of the labellings.
 
-    j0 (P, 25, 3), m0 (P, 25); jn (P, B, 25, 3), mn (P, B, 25); weights (25,) per joint. Returns cost
-    (P,) m^2, the weighted mean squared distance over the shared Tracked joints (NaN when no body shares
-    MIN_JOINTS), swapped (P,) bool, the labelling that won, and d2 (P, 25) m^2 of the winner (NaN where
-    not shared).
+    j0 (P, A, 25, 3), m0 (P, A, 25) Tracked; jn (P, B, 25, 3), mn (P, B, 25); weights (25,) per joint.
+    Returns cost (P,) m^2, the weighted mean squared distance over the shared Tracked joints (NaN when
+    no pair of bodies shares MIN_JOINTS), swapped (P,) bool, the labelling that won, and d2 (P, 25)
+    m^2 of the winner (NaN where not shared).
     """
+    rows = np.arange(len(j0))
     best = np.full(len(j0), np.inf)
     swapped = np.zeros(len(j0), bool)
-    best_d2 = np.full(j0.shape[:2], np.nan)
+    best_d2 = np.full((len(j0), N_JOINTS), np.nan)
     for swap in labellings:
         jb = jn[..., MIRROR_INDEX, :] if swap else jn
         mb = mn[..., MIRROR_INDEX] if swap else mn
-        common = m0[:, None, :] & mb  # (P, B, 25)
-        d2 = np.minimum(np.sum((jb - j0[:, None]) ** 2, axis=-1), clip_m ** 2)
+        common = m0[:, :, None, :] & mb[:, None, :, :]  # (P, A, B, 25)
+        d2 = np.minimum(np.sum((jb[:, None] - j0[:, :, None]) ** 2, axis=-1), clip_m ** 2)
         w = np.where(common, weights, 0.0)
         with np.errstate(invalid="ignore", divide="ignore"):
             cost = np.where(common, d2 * w, 0.0).sum(-1) / w.sum(-1)
-        cost = np.where(common.sum(-1) >= MIN_JOINTS, cost, np.inf)
-        body = cost.argmin(-1)  # the best body of the partner frame
-        rows = np.arange(len(j0))
-        cost = cost[rows, body]
+        cost = np.where(common.sum(-1) >= MIN_JOINTS, cost, np.inf).reshape(len(j0), -1)
+        pair = cost.argmin(-1)
+        cost = cost[rows, pair]
+        d2 = d2.reshape(len(j0), -1, N_JOINTS)[rows, pair]
+        shared = common.reshape(len(j0), -1, N_JOINTS)[rows, pair]
         better = cost < best
         best = np.where(better, cost, best)
         swapped = np.where(better, swap, swapped)
-        best_d2 = np.where(better[:, None], np.where(common[rows, body], d2[rows, body], np.nan), best_d2)
+        best_d2 = np.where(better[:, None], np.where(shared, d2, np.nan), best_d2)
     return np.where(np.isfinite(best), best, np.nan), swapped, best_d2
 
 
@@ -189,7 +181,8 @@ def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
     labellings = (False, True) if mirror_invariant else (False,)
     k_max = max(1, int(round(f_max_s * fps)))
     shifts = np.arange(-k_max, k_max + 1)
-    j0, m0 = best_bodies(main.mapped(T_world_from_main))
+    j0 = main.mapped(T_world_from_main).joints
+    m0 = main.states == TrackingState.Tracked
     on = other.mapped(T_world_from_other)
     jn, mn = on.joints, on.states == TrackingState.Tracked
     w0 = main.t + main_offset
