@@ -33,6 +33,9 @@ class Kind(IntEnum):
     HEARTBEAT = 2
 
 
+_KINDS: Final = {int(k): k for k in Kind}  # faster than Kind(value) on the receive path
+
+
 class ProtocolError(KcaptureError, ValueError):
     """A malformed datagram. `reason` is one of REASONS, the key it is counted under."""
 
@@ -110,23 +113,25 @@ def decode(data: bytes) -> Frame:
         raise ProtocolError("bad_magic", f"magic {magic!r}, expected b'KCAP'")
     if version != VERSION:
         raise ProtocolError("bad_version", f"version {version}, expected {VERSION}")
-    if kind not in (Kind.BODY_FRAME, Kind.HEARTBEAT):
+    kind_ = _KINDS.get(kind)
+    if kind_ is None:
         raise ProtocolError("bad_kind", f"kind {kind}, expected 1 (body frame) or 2 (heartbeat)")
     if n > MAX_BODIES:
         raise ProtocolError("too_many_bodies", f"body_count {n}, at most {MAX_BODIES}")
-    if kind == Kind.HEARTBEAT and n:
+    if kind_ == Kind.HEARTBEAT and n:
         raise ProtocolError("heartbeat_with_bodies", f"heartbeat with body_count {n}")
     expected = HEADER_SIZE + n * BODY_SIZE
     if len(data) != expected:
         raise ProtocolError("bad_length", f"{len(data)} bytes, body_count {n} needs {expected}")
     bodies = np.frombuffer(data, BODY_DTYPE, count=n, offset=HEADER_SIZE)
     states = bodies["states"].copy()
-    if np.any(states > 2):
+    if n and states.max() > 2:
         raise ProtocolError("bad_state", f"tracking state {int(states.max())}, at most 2")
     positions = bodies["positions"].astype(np.float64)
-    if not np.all(np.isfinite(positions)):
+    # The float64 sum of float32 values cannot overflow, so it is finite exactly when all are (fast path).
+    if n and not np.isfinite(positions.sum()):
         raise ProtocolError("non_finite", "non-finite joint coordinate")
-    return Frame(sensor_id, seq, ts, Kind(kind), bodies["tracking_id"].copy(), positions, states)
+    return Frame(sensor_id, seq, ts, kind_, bodies["tracking_id"].copy(), positions, states)
 
 
 def heartbeat(sensor_id: int, seq: int, timestamp_us: int) -> Frame:
