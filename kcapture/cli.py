@@ -20,6 +20,8 @@ from kcapture.errors import KcaptureError
 COMMAND_MODULES = (
     "kcapture.commands.validate",
     "kcapture.commands.simulate",
+    "kcapture.commands.make_board",
+    "kcapture.commands.calibrate_intrinsics",
     "kcapture.commands.calibrate_sync",
     "kcapture.commands.eval",
     "kcapture.commands.render",

@@ -23,6 +23,7 @@ MIN_CORNERS: Final = 6          # fewest corners for a view to constrain a homog
 CLIP_PERCENTILES: Final = (0.5, 99.5)  # contrast stretch that ignores glints and dead pixels
 IR_GAMMA: Final = 0.5           # brightens dark IR; square root also evens out shot noise
 IMAGE_SUFFIXES: Final = (".png", ".jpg", ".jpeg")
+CHESSBOARD_MAX_SIDE_PX: Final = 1000  # findChessboardCornersSB runs on a copy no larger than this
 
 
 class BoardNotFound(KcaptureError):
@@ -141,11 +142,12 @@ def _collinear(points: np.ndarray) -> bool:
 def _charuco_detector(board: Board):
     import cv2
 
-    params = cv2.aruco.DetectorParameters()
-    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    # OpenCV's defaults: the ChArUco corners get their own cornerSubPix; refining the marker corners
+    # first only moves that start (it changed the real tutorial set's fx by 0.4 %, not its accuracy).
     charuco_params = cv2.aruco.CharucoParameters()
-    charuco_params.tryRefineMarkers = True
-    return cv2.aruco.CharucoDetector(board.cv_board(), charuco_params, params), board.cv_board()
+    charuco_params.tryRefineMarkers = True  # recover markers missed at the first pass from the board layout
+    return (cv2.aruco.CharucoDetector(board.cv_board(), charuco_params, cv2.aruco.DetectorParameters()),
+            board.cv_board())
 
 
 def _detect_charuco(gray: np.ndarray, board: Board) -> Detection:
@@ -160,14 +162,28 @@ def _detect_charuco(gray: np.ndarray, board: Board) -> Detection:
 
 
 def _detect_chessboard(gray: np.ndarray, board: Board) -> Detection:
+    """findChessboardCornersSB; on a large image it runs on a reduced copy (it is slow, about 1 s per
+    megapixel) and the corners are then refined at full resolution with cornerSubPix."""
     import cv2
 
     nx, ny = board.inner_corners
     flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
-    found, corners = cv2.findChessboardCornersSB(gray, (nx, ny), flags=flags)
+    scale = min(1.0, CHESSBOARD_MAX_SIDE_PX / max(gray.shape))
+    small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    found, corners = cv2.findChessboardCornersSB(small, (nx, ny), flags=flags)
     if not found:
         return Detection(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)))
-    return Detection(np.arange(nx * ny), corners.reshape(-1, 2).astype(np.float64), board.corner_points())
+    pts = corners.reshape(-1, 2).astype(np.float64)
+    if scale < 1.0:
+        pts = (pts + 0.5) / scale - 0.5
+        grid = pts.reshape(ny, nx, 2)
+        spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
+                      np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
+        half = int(np.clip(0.25 * spacing, 3, 15))
+        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
+        pts = cv2.cornerSubPix(gray, pts.astype(np.float32).reshape(-1, 1, 2), (half, half), (-1, -1),
+                               criteria).reshape(-1, 2).astype(np.float64)
+    return Detection(np.arange(nx * ny), pts, board.corner_points())
 
 
 __all__ = ["BoardNotFound", "Detection", "load_gray", "read_image", "detect_board", "normalize_contrast",

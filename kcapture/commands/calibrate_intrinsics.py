@@ -1,0 +1,67 @@
+"""`kcapture calibrate-intrinsics`: Zhang calibration of one camera from board views, with a report."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "calibrate-intrinsics", help="calibrate one camera from ChArUco or chessboard views",
+        description="Detect the board in every image (8/16-bit PNG, JPEG), calibrate with Zhang's method, "
+                    "drop outlier views and calibrate again; write formats.md section 3 YAML.")
+    p.add_argument("--images", required=True, metavar="DIR_OR_GLOB",
+                   help="a folder of images or a quoted glob pattern such as 'k0/intrinsics/*.png'")
+    p.add_argument("--board", required=True, type=Path, help="board.yaml (formats.md section 2)")
+    p.add_argument("--out", required=True, type=Path, help="output intrinsics YAML, e.g. calibration/k0.yaml")
+    p.add_argument("--model", default="plumb_bob", choices=("plumb_bob", "rational_polynomial"))
+    p.add_argument("--camera-name", help="camera_name in the file (default: the output file's stem)")
+    p.add_argument("--report", type=Path, help="also write a PNG report: corners by view, per-view errors")
+    p.add_argument("--min-views", type=int, default=10, help="fewest usable views (default 10)")
+    p.add_argument("--fix-aspect-ratio", action="store_true", help="estimate one focal length (fx = fy)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.board import read_board
+    from kcapture.camera import write_intrinsics
+    from kcapture.detection import load_gray
+    from kcapture.fileio import atomic_write_bytes
+    from kcapture.intrinsics import calibrate, detect_images, draw_report, find_images, report_text
+
+    if args.min_views < 3:
+        raise ValueError(f"--min-views: expected at least 3, got {args.min_views}")
+    name = args.camera_name or args.out.stem
+    board = read_board(args.board)
+    paths = find_images(args.images)
+
+    tty = sys.stderr.isatty()
+
+    def progress(done: int, total: int) -> None:
+        if tty:
+            end = "\n" if done == total else ""
+            print(f"\r{name}: detecting the board: {done} of {total} views", end=end, file=sys.stderr,
+                  flush=True)
+        elif done == total or done % max(1, total // 10) == 0:
+            print(f"{name}: detecting the board: {done} of {total} views", file=sys.stderr, flush=True)
+
+    image_size, views = detect_images(paths, board, progress)
+    result = calibrate(views, image_size, board, model=args.model, camera_name=name,
+                       min_views=args.min_views, fix_aspect_ratio=args.fix_aspect_ratio)
+    report_png = None
+    if args.report:
+        import cv2
+
+        first = next(p for p in paths if p.name == result.views_used[0])
+        ok, data = cv2.imencode(".png", draw_report(result, load_gray(first)))
+        if not ok:
+            raise OSError(f"{args.report}: PNG encoding failed")
+        report_png = data.tobytes()
+    write_intrinsics(args.out, result.intrinsics)
+    if report_png is not None:
+        atomic_write_bytes(args.report, report_png)
+    print(report_text(result))
+    print(f"wrote {args.out}" + (f" and {args.report}" if args.report else ""))
+    return 0

@@ -1,0 +1,84 @@
+"""`kcapture make-board`: a printable PNG of a board at its exact physical size."""
+
+from __future__ import annotations
+
+import argparse
+import struct
+import zlib
+from pathlib import Path
+
+MM_PER_INCH = 25.4
+MARGIN_MM = 10.0   # white paper around the pattern
+CAPTION_MM = 8.0   # strip below it for the board's parameters
+
+
+def register(sub) -> None:
+    p = sub.add_parser("make-board", help="write a printable image of the calibration board",
+                       description="Draw the board of board.yaml at its exact physical size for the given "
+                                   "resolution (print at 100 %%), with its parameters in the margin.")
+    p.add_argument("--board", required=True, type=Path, help="board.yaml (formats.md section 2)")
+    p.add_argument("--out", required=True, type=Path, help="output PNG")
+    p.add_argument("--dpi", type=float, default=300.0, help="dots per inch (default 300)")
+    p.set_defaults(func=run)
+
+
+def board_image(board, dpi: float):
+    """(H, W) uint8 printable image: the pattern at `dpi`, a white margin and a caption line."""
+    import cv2
+    import numpy as np
+
+    px_per_mm = dpi / MM_PER_INCH
+    w = int(round(board.size_m[0] * 1000 * px_per_mm))
+    h = int(round(board.size_m[1] * 1000 * px_per_mm))
+    if board.type == "charuco":
+        pattern = board.cv_board().generateImage((w, h), marginSize=0, borderBits=1)
+    else:
+        ix = (np.arange(w) * board.squares_x // w)[None, :]
+        iy = (np.arange(h) * board.squares_y // h)[:, None]
+        pattern = np.where((ix + iy) % 2 == 0, 0, 255).astype(np.uint8)
+    m = int(round(MARGIN_MM * px_per_mm))
+    cap = int(round(CAPTION_MM * px_per_mm))
+    img = cv2.copyMakeBorder(pattern, m, m + cap, m, m, cv2.BORDER_CONSTANT, value=255)
+    text = (f"{board.type} {board.squares_x}x{board.squares_y} squares, "
+            f"square {board.square_length * 1000:g} mm"
+            + (f", marker {board.marker_length * 1000:g} mm, {board.dictionary}"
+               + (", legacy pattern" if board.legacy_pattern else "") if board.type == "charuco" else "")
+            + f"; print at 100 % ({dpi:g} dpi): pattern {board.size_m[0] * 1000:.1f} x "
+              f"{board.size_m[1] * 1000:.1f} mm")
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    scale = 1.0
+    (tw, th), _ = cv2.getTextSize(text, font, scale, 1)
+    scale = min((img.shape[1] - 2 * m) / tw, 0.45 * cap / th)
+    thickness = max(1, int(round(scale * 1.5)))
+    cv2.putText(img, text, (m, h + 2 * m + int(0.2 * cap)), font, scale, 0, thickness, cv2.LINE_AA)
+    return img
+
+
+def png_with_dpi(image, dpi: float) -> bytes:
+    """PNG bytes of `image` with a pHYs chunk, so that printing at 100 % gives the physical size."""
+    import cv2
+
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise OSError("PNG encoding failed")
+    data = data.tobytes()
+    ppm = int(round(dpi / MM_PER_INCH * 1000))
+    body = b"pHYs" + struct.pack(">IIB", ppm, ppm, 1)
+    chunk = struct.pack(">I", 9) + body + struct.pack(">I", zlib.crc32(body) & 0xFFFFFFFF)
+    end_of_ihdr = 8 + 8 + 13 + 4  # signature, IHDR length+type, IHDR data, CRC
+    return data[:end_of_ihdr] + chunk + data[end_of_ihdr:]
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.board import read_board
+    from kcapture.fileio import atomic_write_bytes
+
+    if not 50 <= args.dpi <= 2400:
+        raise ValueError(f"--dpi: expected 50 to 2400, got {args.dpi}")
+    board = read_board(args.board)
+    image = board_image(board, args.dpi)
+    atomic_write_bytes(args.out, png_with_dpi(image, args.dpi))
+    h, w = image.shape
+    print(f"wrote {args.out}: {w}x{h} px at {args.dpi:g} dpi, pattern {board.size_m[0] * 1000:.1f} x "
+          f"{board.size_m[1] * 1000:.1f} mm")
+    return 0
