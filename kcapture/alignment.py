@@ -144,6 +144,9 @@ class Aligner:
         self._anchor: float | None = None  # world time of the newest main frame
         self._lag_est = math.inf
         self._now = -math.inf
+        self._next_event = math.inf  # a lower bound of the next time a sensor goes inactive
+        self._lag_mins: dict[str, float] = {}
+        self._next_cache: tuple[float, float] | None = None  # (t_prev, next tick time)
         self._count = 0
 
     # ---- public ----
@@ -164,11 +167,14 @@ class Aligner:
             log.info("alignment: %s is back after %.1f s", tr.name, arrival_s - tr.last_arrival)
         tr.last_arrival = arrival_s
         tr.inactive_seen = False
+        self._next_event = min(self._next_event, arrival_s + self.config.inactive_after_s)
         lag = arrival_s - t
         while tr.lag and tr.lag[-1][1] >= lag:
             tr.lag.pop()
         tr.lag.append((arrival_s, lag))
-        self._lag_est = min(x.lag_min(arrival_s, self.config.lag_window_s) for x in self._tracks.values())
+        # Each sensor's window minimum is refreshed when it sends; the estimate is the least of them.
+        self._lag_mins[name] = tr.lag_min(arrival_s, self.config.lag_window_s)
+        self._lag_est = min(self._lag_mins.values())
         if self._last_emitted is not None and t < self._last_emitted - EPS_S:
             tr.late += 1
         else:
@@ -181,14 +187,21 @@ class Aligner:
             tr.aligned += 1
             if name == self.main:
                 self._anchor = t if self._anchor is None else max(self._anchor, t)
+                self._next_cache = None  # the next tick may snap to this frame
+        if not self._pending and name != self.main and self._active(self._tracks[self.main], arrival_s):
+            return ticks  # this frame neither completes a tick nor moves the horizon
         return ticks + self._step(arrival_s)
 
     def advance(self, now: float) -> list[Tick]:
         """Process the time-driven events up to `now`: deadlines, sensors going inactive."""
+        if now <= self._next_event:  # no sensor can have gone silent yet: the common case
+            return self._step(now)
         ticks: list[Tick] = []
-        events = sorted(tr.last_arrival + self.config.inactive_after_s for tr in self._tracks.values()
-                        if not tr.inactive_seen and tr.last_arrival is not None
-                        and tr.last_arrival + self.config.inactive_after_s < now)
+        pending = [tr.last_arrival + self.config.inactive_after_s for tr in self._tracks.values()
+                   if not tr.inactive_seen and tr.last_arrival is not None]
+        events = sorted(e for e in pending if e < now)
+        later = [e for e in pending if e >= now]
+        self._next_event = min(later) if later else math.inf
         for e in events:
             ticks += self._step(e)
             for tr in self._tracks.values():
@@ -257,8 +270,8 @@ class Aligner:
             tr.ref = (seq, ts)
         return base + tr.correction(seq)
 
-    @staticmethod
-    def _clear(tr: _Track) -> None:
+    def _clear(self, tr: _Track) -> None:
+        self._next_cache = None
         tr.times.clear()
         tr.items.clear()
         tr.latest_t = -math.inf
@@ -271,7 +284,9 @@ class Aligner:
 
     def _step(self, now: float) -> list[Tick]:
         self._now = max(self._now, now)
-        active = [tr for tr in self._tracks.values() if self._active(tr, now)]
+        inactive_after = self.config.inactive_after_s
+        active = [tr for tr in self._tracks.values() if not tr.dropped and tr.last_arrival is not None
+                  and now <= tr.last_arrival + inactive_after]  # as _active()
         if not active:
             ticks = [self._emit(now, "idle") for _ in range(len(self._pending))]
             self._restart = True
@@ -301,7 +316,9 @@ class Aligner:
             self._pending.append(first)
             self._last_t = first
         while True:
-            t = self._next_tick_time(self._last_t)
+            if self._next_cache is None or self._next_cache[0] != self._last_t:
+                self._next_cache = (self._last_t, self._next_tick_time(self._last_t))
+            t = self._next_cache[1]
             if t > horizon + EPS_S:
                 return
             self._pending.append(t)

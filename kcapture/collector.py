@@ -27,7 +27,6 @@ from kcapture.fusion import Fuser, SensorView
 from kcapture.protocol import MAX_DATAGRAM, ProtocolError, decode, seq_delta
 from kcapture.rig import Rig
 from kcapture.skeleton import TrackingState
-from kcapture.transforms import apply
 
 log = logging.getLogger(__name__)
 
@@ -36,14 +35,28 @@ RCVBUF_BYTES = 8 * 1024 * 1024  # asked of the kernel; absorbs bursts while a ti
 
 
 def tick_views(tick: Tick, rig: Rig) -> list[SensorView]:
-    """The tick's frames as SensorViews in the world frame, in rig order; NotTracked joints are NaN."""
-    views = []
-    for name, frame in tick.frames.items():
+    """The tick's frames as SensorViews in the world frame, in rig order; NotTracked joints are NaN.
+
+    All sensors' bodies are mapped in one batch (B_total, 25, 3): a tick costs a few numpy calls,
+    not a few per sensor.
+    """
+    names = list(tick.frames)
+    if not names:
+        return []
+    frames = [tick.frames[n] for n in names]
+    counts = [f.body_count for f in frames]
+    T = np.stack([rig.sensors[n].T_world_from_sensor for n in names])
+    T = T[np.repeat(np.arange(len(names)), counts)]
+    positions = np.concatenate([f.positions for f in frames])
+    states = np.concatenate([f.states for f in frames])
+    joints = positions @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]  # transforms.apply, batched
+    joints[states == TrackingState.NotTracked] = np.nan
+    views, k = [], 0
+    for name, frame, n in zip(names, frames, counts):
         s = rig.sensors[name]
-        joints = apply(s.T_world_from_sensor, frame.positions)
-        joints[frame.states == TrackingState.NotTracked] = np.nan
-        views.append(SensorView(s.sensor_id, name, tick.frame_t[name], frame.tracking_ids, joints,
+        views.append(SensorView(s.sensor_id, name, tick.frame_t[name], frame.tracking_ids, joints[k:k + n],
                                 frame.states, s.T_world_from_sensor))
+        k += n
     return views
 
 

@@ -1,0 +1,252 @@
+"""Collector benchmark on loopback: a studio load, and the highest sustained datagram rate.
+
+    .venv/bin/python benchmarks/collector.py [--duration 30] [--fusion mean] [--rates 5000,10000,...]
+
+1. Studio: 10 sensors x 6 bodies at 30 Hz for --duration s, sent in real time by another process
+   (with 2-15 ms latency jitter): drops by the collector itself (sent - received), fused frames,
+   latency from the last packet a tick needed to its output (p50, p99), and the part of it beyond
+   the alignment wait (p99), with the JSON-lines output going to /dev/null.
+2. Highest sustained datagram rate: 6-body datagrams (2,022 bytes) from 10 sensors at increasing
+   rates, each for 2 s; sustained = nothing dropped and the backlog drained within 0.2 s of the last
+   send. Receivers: the baseline (a bare recvfrom loop that only counts) and the collector (decode,
+   checks, duplicates, alignment; a no-op fuser, since fusion runs once per tick, not per datagram).
+   Ratios collector / baseline are printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing as mp
+import os
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from kcapture.alignment import AlignerConfig  # noqa: E402
+from kcapture.collector import Collector, open_socket, serve  # noqa: E402
+from kcapture.fused import FusedFrame  # noqa: E402
+from kcapture.fusion import make_fuser  # noqa: E402
+from kcapture.protocol import Frame, encode  # noqa: E402
+from kcapture.rig import Rig, SensorCalib  # noqa: E402
+from kcapture.sender import rewrite_header  # noqa: E402
+from kcapture.transforms import apply, invert, look_at  # noqa: E402
+
+N_SENSORS, N_PEOPLE, FPS = 10, 6, 30.0
+_BODY = np.random.default_rng(0).normal(0.0, 0.15, (25, 3)) + [0.0, 1.0, 0.0]
+
+
+def studio_rig(n: int = N_SENSORS) -> Rig:
+    """n sensors on a 4 m ring at 1.2 m height, all looking at the middle of the room."""
+    sensors = {}
+    for i in range(n):
+        a = 2 * np.pi * i / n
+        eye = np.array([4.0 * np.sin(a), 1.2, 4.0 * np.cos(a)])
+        T = look_at(eye, np.array([0.0, 1.0, 0.0]))
+        sensors[f"k{i}"] = SensorCalib(f"k{i}", i, T, time_offset=0.0)
+    # World = k0's camera space, as in the paper.
+    T0_inv = invert(sensors["k0"].T_world_from_sensor)
+    sensors = {k: SensorCalib(s.name, s.sensor_id, T0_inv @ s.T_world_from_sensor)
+               for k, s in sensors.items()}
+    return Rig("k0", sensors)
+
+
+def people(t: float) -> np.ndarray:
+    """(6, 25, 3) room metres: six people on a 2 x 3 grid, swaying."""
+    grid = np.array([[x, 0.0, z] for x in (-1.2, 0.0, 1.2) for z in (-0.6, 0.6)])
+    sway = 0.2 * np.sin(0.7 * t + np.arange(N_PEOPLE))[:, None] * [1.0, 0.0, 0.0]
+    return grid[:, None, :] + sway[:, None, :] + _BODY
+
+
+def studio_schedule(rig: Rig, duration: float, seed: int = 0) -> list[tuple[float, bytes]]:
+    """(send time s, datagram) of every sensor, capture at 30 Hz with a phase + 2-15 ms latency."""
+    rng = np.random.default_rng(seed)
+    T_world_from_room = studio_rig_room(rig)
+    out = []
+    for s in rig.sensors.values():
+        T_sensor_from_room = invert(s.T_world_from_sensor) @ T_world_from_room
+        phase = rng.uniform(0, 1 / FPS)
+        for i in range(int(duration * FPS)):
+            t = phase + i / FPS
+            pos = apply(T_sensor_from_room, people(t))
+            f = Frame(s.sensor_id, i, round(t * 1e6), tracking_ids=np.arange(N_PEOPLE, dtype=np.uint64) + 1,
+                      positions=pos, states=np.full((N_PEOPLE, 25), 2, np.uint8))
+            out.append((t + rng.uniform(0.002, 0.015), encode(f)))
+    return sorted(out, key=lambda x: x[0])
+
+
+def studio_rig_room(rig: Rig) -> np.ndarray:
+    """T_world_from_room: the room origin (middle, floor) seen in k0's camera space."""
+    return invert(look_at(np.array([0.0, 1.2, 4.0]), np.array([0.0, 1.0, 0.0])))
+
+
+def rate_schedule(rate: float, seconds: float, n_sensors: int = N_SENSORS) -> list[tuple[float, bytes]]:
+    """6-body datagrams from n sensors at `rate` datagrams/s in total; timestamps at rate/n Hz."""
+    per = rate / n_sensors
+    template = encode(Frame(0, 0, 0, tracking_ids=np.arange(N_PEOPLE, dtype=np.uint64) + 1,
+                            positions=np.tile(_BODY + [0.0, 0.0, 2.5], (N_PEOPLE, 1, 1)),
+                            states=np.full((N_PEOPLE, 25), 2, np.uint8)))
+    out = []
+    for i in range(int(seconds * per)):
+        for k in range(n_sensors):
+            out.append(((i + k / n_sensors) / per, rewrite_header(template, k, i, round(i * 1e6 / per))))
+    return out
+
+
+def _send(address, kind, arg, seconds, start_at, result):
+    """Child process: build the schedule, wait for start_at (time.time), send paced in small batches."""
+    schedule = studio_schedule(studio_rig(), seconds) if kind == "studio" else rate_schedule(arg, seconds)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 * 1024 * 1024)
+    while time.time() < start_at:
+        time.sleep(0.001)
+    t0 = time.monotonic()
+    i, n = 0, len(schedule)
+    while i < n:
+        now = time.monotonic() - t0
+        while i < n and schedule[i][0] <= now:
+            sock.sendto(schedule[i][1], address)
+            i += 1
+        time.sleep(0.0005)
+    result.put((n, time.monotonic() - t0))
+    sock.close()
+
+
+class _NullFuser:
+    def step(self, frame: int, t: float, views) -> FusedFrame:
+        return FusedFrame(frame, t, [])
+
+
+class _DevNullSink:
+    def __init__(self):
+        from kcapture.fused import frame_to_json
+
+        self._json = frame_to_json
+        self._f = open(os.devnull, "w")
+
+    def write(self, frame):
+        self._f.write(self._json(frame) + "\n")
+
+    def close(self):
+        self._f.close()
+
+
+def _start_sender(address, kind, arg, seconds):
+    result = mp.Queue()
+    start_at = time.time() + (2.0 if kind == "studio" else 1.0)  # time to build the schedule
+    proc = mp.Process(target=_send, args=(address, kind, arg, seconds, start_at, result), daemon=True)
+    proc.start()
+    return proc, result, start_at
+
+
+def run_studio(duration: float, fusion: str) -> dict:
+    rig = studio_rig()
+    config = AlignerConfig()
+    sink = _DevNullSink()
+    collector = Collector(rig, make_fuser(fusion, rig), [sink], config, clock=time.monotonic)
+    sock = open_socket("127.0.0.1", 0)
+    proc, result, start_at = _start_sender(sock.getsockname(), "studio", None, duration)
+    stop = threading.Event()
+    sent_box = {}
+
+    def watch():
+        sent_box["v"] = result.get()
+        time.sleep(config.inactive_after_s + 0.3)
+        stop.set()
+
+    threading.Thread(target=watch, daemon=True).start()
+    serve(collector, sock, stop)
+    collector.flush()
+    proc.join()
+    sock.close()
+    sink.close()
+    st = collector.stats()
+    sent, elapsed = sent_box["v"]
+    return {"sent": sent, "received": st.datagrams, "dropped_by_collector": sent - st.datagrams,
+            "fused": st.fused, "reasons": st.ticks_by_reason, "latency_p50_ms": st.latency_p50_s * 1e3,
+            "latency_p99_ms": st.latency_p99_s * 1e3, "beyond_wait_p50_ms": st.processing_p50_s * 1e3,
+            "beyond_wait_p99_ms": st.processing_p99_s * 1e3, "send_s": elapsed,
+            "dropped_in_pipeline": st.dropped_total}
+
+
+def _bare_loop(sock, stop, count):
+    sock.settimeout(0.002)
+    while not stop.is_set():
+        try:
+            sock.recvfrom(4096)
+            count[0] += 1
+        except TimeoutError:
+            pass
+
+
+def run_rate(rate: float, receiver: str, seconds: float = 2.0) -> dict:
+    sock = open_socket("127.0.0.1", 0)
+    proc, result, _ = _start_sender(sock.getsockname(), "rate", rate, seconds)
+    stop = threading.Event()
+    count = [0]
+    if receiver == "bare":
+        th = threading.Thread(target=_bare_loop, args=(sock, stop, count))
+        got = lambda: count[0]  # noqa: E731
+    else:
+        rig = studio_rig()
+        collector = Collector(rig, _NullFuser(), [], AlignerConfig(fps=rate / N_SENSORS, latency_s=0.05))
+        th = threading.Thread(target=serve, args=(collector, sock, stop))
+        got = lambda: collector.datagrams  # noqa: E731
+    th.start()
+    sent, elapsed = result.get()
+    end = time.monotonic()
+    while got() < sent and time.monotonic() - end < 2.0:
+        time.sleep(0.005)
+    drain = time.monotonic() - end
+    stop.set()
+    th.join()
+    proc.join()
+    sock.close()
+    received = got()
+    return {"rate": rate, "sent_rate": sent / elapsed, "sent": sent, "received": received,
+            "dropped": sent - received, "drain_s": drain,
+            "sustained": received == sent and drain < 0.2 and sent / elapsed > 0.95 * rate}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=30.0, help="studio run length, s (default 30)")
+    p.add_argument("--fusion", default="mean", help="fusion mode for the studio run (default mean)")
+    p.add_argument("--rates", default="5000,10000,20000,30000,40000,60000",
+                   help="datagram rates to try, comma-separated")
+    args = p.parse_args(argv)
+    print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}", flush=True)
+
+    s = run_studio(args.duration, args.fusion)
+    print(f"\n1. studio: {N_SENSORS} sensors x {N_PEOPLE} bodies at {FPS:g} Hz for {args.duration:g} s, "
+          f"fusion {args.fusion}, output JSON lines to /dev/null")
+    print(f"   datagrams sent {s['sent']}, received {s['received']}, dropped by the collector "
+          f"{s['dropped_by_collector']}; fused frames {s['fused']} {s['reasons']}")
+    print(f"   latency from the last packet a tick needed: p50 {s['latency_p50_ms']:.2f} ms, "
+          f"p99 {s['latency_p99_ms']:.2f} ms")
+    print(f"   beyond the alignment wait: p50 {s['beyond_wait_p50_ms']:.2f} ms, "
+          f"p99 {s['beyond_wait_p99_ms']:.2f} ms")
+
+    print("\n2. highest sustained datagram rate (6-body datagrams, 10 sensors, 2 s per rate)")
+    print(f"   {'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} sustained")
+    best = {"bare": 0.0, "collector": 0.0}
+    for rate in (float(r) for r in args.rates.split(",")):
+        for receiver in ("bare", "collector"):
+            r = run_rate(rate, receiver)
+            print(f"   {rate:8.0f} {receiver:>9} {r['sent_rate']:8.0f} {r['dropped']:8d} {r['drain_s']:8.3f} "
+                  f"{'yes' if r['sustained'] else 'no'}", flush=True)
+            if r["sustained"]:
+                best[receiver] = max(best[receiver], rate)
+    ratio = best["collector"] / best["bare"] if best["bare"] else float("nan")
+    print(f"\n   highest sustained: baseline (bare recvfrom) {best['bare']:.0f}/s, collector "
+          f"{best['collector']:.0f}/s, ratio {ratio:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
