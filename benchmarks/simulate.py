@@ -98,10 +98,61 @@ def rates(seeds: range) -> None:
               f"end joints {' / '.join(f'{v:.1f}' for v in end)} %, union {np.mean(unions) * 100:.1f} %")
 
 
+def _jitter_mm(joints: np.ndarray, fps: float) -> tuple[float, float]:
+    """RMS (mm) of joints (F, 25, 3) about their 1 s moving mean: (torso, end joints)."""
+    from scipy.ndimage import uniform_filter1d
+
+    residual = joints - uniform_filter1d(joints, int(round(fps)), axis=0, mode="nearest")
+    rms = np.sqrt((residual ** 2).sum(-1).mean(0)) * 1000
+    return float(rms[[0, 1, 2, 20]].mean()), float(rms[list(END_JOINTS)].mean())
+
+
+def real_data_comparison() -> None:
+    """Standing jitter and two-view disagreement: KinectMultiTrack's real logs against the simulator."""
+    from kcapture.kinectmultitrack import read_multitrack, view_distance
+    from kcapture.simulator import SimRig, SimSensor
+    from kcapture.transforms import look_at
+
+    data = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "kinect2x_kinectmultitrack"
+    if not data.is_dir():
+        print("real data not present: skipping the comparison with KinectMultiTrack")
+        return
+    for path, label, angle in ((sorted(data.glob("*Kinect_0*.csv"))[0], "parallel", 0.0),
+                               (sorted(data.glob("*Kinect_1*.csv"))[0], "45 deg", 45.0)):
+        real = read_multitrack(path).select(1)
+        view = real.joints[:, 0]
+        ok = np.isfinite(view).all(axis=(1, 2))
+        torso, end = _jitter_mm(view[ok], 30.0)
+        # The simulator: a person standing 2.4 m from two sensors `angle` apart, true rig.
+        config = SimConfig(motions=("stand",), duration=10.0, seed=0)
+        sensors = []
+        for i, a in enumerate((0.0, np.radians(angle))):
+            eye = np.array([2.4 * np.sin(a) + (0.6 if angle == 0 and i else 0.0), 1.0, 2.4 * np.cos(a)])
+            intr = build_rig(config).sensors[i].intrinsics
+            sensors.append(SimSensor(f"k{i}", i, look_at(eye, np.array([eye[0] * (angle == 0), 0.9, 0.0])),
+                                     intr))
+        rig = SimRig(sensors, "k0", invert(sensors[0].T_room_from_sensor))
+        take = simulate_take(config, rig)
+        world, raw = [], []
+        for s in sensors:
+            pos = np.stack([f.positions[0] for f in take.frames[s.name]])
+            raw.append(pos)
+            tracked = take.true_states[s.name][:, 0] == TrackingState.Tracked
+            world.append(np.where(tracked[..., None], apply(rig.T_world_from_sensor(s.name), pos), np.nan))
+        n = min(len(w) for w in world)
+        sim_torso, sim_end = _jitter_mm(raw[0], 30.0)
+        real_d = view_distance(real.joints) * 100
+        sim_d = view_distance(np.stack([w[:n] for w in world], 1)) * 100
+        print(f"standing, two sensors {label}: view distance real {real_d:.1f} cm (with its calibration "
+              f"residual), simulated {sim_d:.1f} cm; jitter (rms about 1 s mean) torso / end joints "
+              f"real {torso:.1f} / {end:.1f} mm, simulated {sim_torso:.1f} / {sim_end:.1f} mm")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer frames and seeds, no command run")
     args = parser.parse_args()
+    real_data_comparison()
     occlusion(30 if args.quick else 120)
     take_speed()
     rates(range(2) if args.quick else range(5))

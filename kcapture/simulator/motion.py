@@ -14,7 +14,7 @@ import numpy as np
 
 from kcapture.skeleton import N_JOINTS, Joint
 
-MOTIONS: Final = ("calib", "walk", "turn", "arms", "squat", "pass")
+MOTIONS: Final = ("calib", "walk", "turn", "arms", "squat", "pass", "stand")
 HEIGHT_RANGE_M: Final = (1.50, 1.95)
 CROSSFADE_S: Final = 1.5  # blend between consecutive motions
 _DEG: Final = np.pi / 180.0
@@ -201,6 +201,14 @@ def _squat(tau: np.ndarray, d: float, a: _Actor) -> dict[str, np.ndarray]:
     return out
 
 
+def _stand(tau: np.ndarray, d: float, a: _Actor) -> dict[str, np.ndarray]:
+    """Standing nearly still, facing +Z: a slow sway of a centimetre or two, arms relaxed."""
+    sway = 2 * np.pi * tau / 5.0 + a.index
+    return {"x": a.lateral + 0.015 * np.sin(sway), "z": 0.01 * np.sin(0.7 * sway),
+            "lean": 2 * _DEG * np.sin(0.5 * sway), "sh_abd_l": 8 * _DEG + 0 * tau,
+            "sh_abd_r": 8 * _DEG + 0 * tau, "elbow_l": 12 * _DEG + 0 * tau, "elbow_r": 12 * _DEG + 0 * tau}
+
+
 def _abs_sin_integral(theta: np.ndarray) -> np.ndarray:
     """Integral of |cos| from 0 to theta (odd in theta)."""
     th = np.abs(theta)
@@ -223,7 +231,7 @@ def _pass(tau: np.ndarray, d: float, a: _Actor) -> dict[str, np.ndarray]:
 
 
 _MOTION_FUNCS: Final = {"calib": _calib, "walk": _walk, "turn": _turn, "arms": _arms,
-                        "squat": _squat, "pass": _pass}
+                        "squat": _squat, "pass": _pass, "stand": _stand}
 
 
 def check_motions(motions) -> tuple[str, ...]:
