@@ -24,7 +24,7 @@ def guess_kind(path: Path) -> str:
         return "recording"
     if name.endswith((".jsonl", ".json")):
         return "fused"
-    if name.startswith("board"):
+    if name.startswith("board") or name.endswith("_board.yaml"):  # board.yaml, world_board.yaml
         return "board"
     if name.startswith("rig"):
         return "rig"
