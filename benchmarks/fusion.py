@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import timeit
 from dataclasses import replace
 
 import numpy as np
@@ -24,6 +25,7 @@ from kcapture.fusion.robust import RobustFuser, RobustOptions
 from kcapture.rig import Rig, SensorCalib
 from kcapture.simulator import SimConfig, build_rig, simulate_take
 from kcapture.skeleton import N_JOINTS
+from kcapture.sync import estimate_dmax, track_from_frames
 from kcapture.transforms import apply
 
 ABLATIONS = ("leftright", "weight_state", "weight_distance", "weight_angle", "weight_border",
@@ -87,7 +89,11 @@ def accuracy(config: SimConfig, ablations: bool) -> dict[str, SourceReport]:
     sim_rig = build_rig(config)
     take = simulate_take(config, sim_rig)
     tick_list = ticks(take, sim_rig)
-    rig = sim_rig.to_rig()
+    # The paper's dmax (eq. 7) from a separate calibration motion, as calibrate-sync would learn it.
+    calib = simulate_take(config, sim_rig, motions=("calib",), duration=20.0, seed=config.seed + 100)
+    rig = sim_rig.to_rig().with_dmax({
+        name: estimate_dmax(track_from_frames(calib.frames[name]), config.fps).dmax
+        for name in sim_rig.names})
     intrinsics = {s.name: s.intrinsics for s in sim_rig.sensors}
     print(f"\n{config.layout}, {config.n_sensors} sensors, {config.n_people} people, "
           f"{'+'.join(config.motions)}, {config.duration:.0f} s, seed {config.seed} "
@@ -123,11 +129,9 @@ def _random_problem(rng, S: int, G: int):
     return joints, states, prev, rng.uniform(0.02, 0.2, (S, N_JOINTS))
 
 
-def _time(fn, repeat: int) -> float:
-    start = time.perf_counter()
-    for _ in range(repeat):
-        fn()
-    return (time.perf_counter() - start) / repeat
+def _time(fn, number: int) -> float:
+    """Seconds per call: the best of 5 runs of `number` calls (the machine is shared)."""
+    return min(timeit.repeat(fn, number=number, repeat=5)) / number
 
 
 def _views(rng, S: int, G: int, t: float, base: np.ndarray) -> list[SensorView]:
@@ -151,8 +155,8 @@ def speed() -> None:
         problem = _random_problem(rng, S, G)
         fast, loop = paper_fuse(*problem), paper_fuse_loop(*problem)
         diff = float(np.nanmax(np.abs(fast.joints - loop.joints)))
-        t_loop = _time(lambda p=problem: paper_fuse_loop(*p), 20)
-        t_fast = _time(lambda p=problem: paper_fuse(*p), 500)
+        t_loop = _time(lambda p=problem: paper_fuse_loop(*p), 5)
+        t_fast = _time(lambda p=problem: paper_fuse(*p), 200)
         print(f"{S:>2} x {G:<13} {1000 * t_loop:9.3f} {1000 * t_fast:10.4f} {t_loop / t_fast:7.0f} "
               f"{1 / t_fast:9.0f} {diff:9.1e}")
     print("\nwhole Fuser.step (association, fusion, and for robust left/right, filter, body model)")
@@ -162,16 +166,21 @@ def speed() -> None:
         base[:, :, 1] = np.linspace(0.1, 1.7, N_JOINTS)
         base[:, :, 0] = 1.2 * (np.arange(G) - G / 2)[:, None]
         rig = Rig("k0", {v.name: SensorCalib(v.name, v.sensor_id, v.T_world_from_sensor)
-                         for v in _views(rng, S, G, 0.0, base)})
+                         for v in _views(rng, S, G, 0.0, base)},
+                  dmax={f"k{s}": np.full(N_JOINTS, 0.1) for s in range(S)})
         times = []
-        for fuser in (PaperFuser(rig), RobustFuser(rig), MeanFuser(rig)):
-            seq = [_views(rng, S, G, k / 30, base) for k in range(90)]
+        seq = [_views(rng, S, G, k / 30, base) for k in range(150)]
+        for make in (PaperFuser, RobustFuser, MeanFuser):
+            fuser = make(rig)
             for k in range(30):
                 fuser.step(k, k / 30, seq[k])
-            start = time.perf_counter()
-            for k in range(30, 90):
-                fuser.step(k, k / 30, seq[k])
-            times.append((time.perf_counter() - start) / 60)
+            best = np.inf
+            for rep in range(4):  # best of 4 runs of 30 steps, the fuser's state carried on
+                start = time.perf_counter()
+                for k in range(30 + 30 * rep, 60 + 30 * rep):
+                    fuser.step(k, k / 30, seq[k])
+                best = min(best, (time.perf_counter() - start) / 30)
+            times.append(best)
         print(f"{S:>2} x {G:<13} {1000 * times[0]:9.3f} {1000 * times[1]:10.3f} {1000 * times[2]:9.3f}")
 
 
