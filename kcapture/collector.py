@@ -14,6 +14,8 @@ from __future__ import annotations
 import logging
 import math
 import socket
+import struct
+import sys
 import threading
 import time
 from collections import Counter
@@ -262,28 +264,71 @@ def open_socket(host: str, port: int) -> socket.socket:
     return sock
 
 
+# Linux: the kernel stamps each datagram on arrival (CLOCK_REALTIME, struct timespec of two int64).
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_TIMESPEC = struct.Struct("qq")
+
+
+def _enable_kernel_stamps(sock: socket.socket) -> bool:
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def _kernel_arrival_us(ancillary, realtime_minus_mono_ns: int) -> int | None:
+    for level, kind, payload in ancillary:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(payload)
+            return (sec * 1_000_000_000 + nsec - realtime_minus_mono_ns) // 1000
+    return None
+
+
 def serve(collector: Collector, sock: socket.socket, stop: threading.Event | None = None,
           frames: int | None = None, duration_s: float | None = None,
           on_status: Callable[[], None] | None = None, status_every_s: float = 0.5,
           poll_s: float = 0.002) -> None:
     """Receive on `sock` until `stop` is set, `frames` fused frames were written or `duration_s`
     passed. `on_status` is called about every `status_every_s` (the status line).
-    Ctrl-C propagates; the caller flushes and closes."""
+
+    Arrival times are the kernel's receive stamps where available (Linux), so time spent queued in
+    the socket while a tick is being fused counts in the latency; they never go back before an
+    earlier arrival or poll, so a replay of the recorded arrivals takes the same decisions.
+    Ctrl-C propagates; the caller flushes and closes.
+    """
     stop = stop or threading.Event()
     sock.settimeout(poll_s)
+    stamps = _enable_kernel_stamps(sock)
+    offset_ns = time.time_ns() - time.monotonic_ns()
     start = last_status = time.monotonic()
-    recv = sock.recvfrom
+    floor_us = 0
     while not stop.is_set():
         try:
-            data, addr = recv(MAX_DATAGRAM + 1)
-            collector.feed(data, now_us(), addr[0])
+            if stamps:
+                data, ancillary, _, addr = sock.recvmsg(MAX_DATAGRAM + 1, 64)
+                arrival = now_us()
+                kernel = _kernel_arrival_us(ancillary, offset_ns)
+                if kernel is not None:
+                    arrival = min(arrival, kernel)
+            else:
+                data, addr = sock.recvfrom(MAX_DATAGRAM + 1)
+                arrival = now_us()
+            floor_us = max(floor_us, arrival)
+            collector.feed(data, floor_us, addr[0])
         except TimeoutError:
-            collector.poll(time.monotonic())
+            now = time.monotonic()
+            floor_us = max(floor_us, int(now * 1e6))
+            collector.poll(floor_us * 1e-6)
         if frames is not None and collector.fused >= frames:
             return
         now = time.monotonic()
         if duration_s is not None and now - start >= duration_s:
             return
-        if on_status is not None and now - last_status >= status_every_s:
+        if now - last_status >= status_every_s:
             last_status = now
-            on_status()
+            offset_ns = time.time_ns() - time.monotonic_ns()  # follows NTP adjustments
+            if on_status is not None:
+                on_status()
