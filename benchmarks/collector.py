@@ -148,7 +148,8 @@ def run_studio(duration: float, fusion: str) -> dict:
     rig = studio_rig()
     config = AlignerConfig()
     sink = _DevNullSink()
-    collector = Collector(rig, make_fuser(fusion, rig), [sink], config, clock=time.monotonic)
+    fuser = _NullFuser() if fusion == "none" else make_fuser(fusion, rig)
+    collector = Collector(rig, fuser, [sink], config, clock=time.monotonic)
     sock = open_socket("127.0.0.1", 0)
     proc, result, start_at = _start_sender(sock.getsockname(), "studio", None, duration)
     stop = threading.Event()
@@ -222,15 +223,19 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}", flush=True)
 
-    s = run_studio(args.duration, args.fusion)
     print(f"\n1. studio: {N_SENSORS} sensors x {N_PEOPLE} bodies at {FPS:g} Hz for {args.duration:g} s, "
-          f"fusion {args.fusion}, output JSON lines to /dev/null")
-    print(f"   datagrams sent {s['sent']}, received {s['received']}, dropped by the collector "
-          f"{s['dropped_by_collector']}; fused frames {s['fused']} {s['reasons']}")
-    print(f"   latency from the last packet a tick needed: p50 {s['latency_p50_ms']:.2f} ms, "
-          f"p99 {s['latency_p99_ms']:.2f} ms")
-    print(f"   beyond the alignment wait: p50 {s['beyond_wait_p50_ms']:.2f} ms, "
-          f"p99 {s['beyond_wait_p99_ms']:.2f} ms")
+          f"output JSON lines to /dev/null; baseline: the same collector with a no-op fuser")
+    runs = {}
+    for fusion in ("none", args.fusion):
+        s = runs[fusion] = run_studio(args.duration, fusion)
+        print(f"   fusion {fusion}: datagrams sent {s['sent']}, received {s['received']}, dropped by the "
+              f"collector {s['dropped_by_collector']}; fused frames {s['fused']} {s['reasons']}")
+        print(f"     latency from the last packet a tick needed: p50 {s['latency_p50_ms']:.2f} ms, "
+              f"p99 {s['latency_p99_ms']:.2f} ms; beyond the alignment wait: p50 "
+              f"{s['beyond_wait_p50_ms']:.2f} ms, p99 {s['beyond_wait_p99_ms']:.2f} ms", flush=True)
+    base, full = runs["none"], runs[args.fusion]
+    print(f"   beyond-the-wait p99, fusion {args.fusion} / no-op fuser: "
+          f"{full['beyond_wait_p99_ms'] / base['beyond_wait_p99_ms']:.1f}x")
 
     print("\n2. highest sustained datagram rate (6-body datagrams, 10 sensors, 2 s per rate)")
     print(f"   {'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} sustained")
