@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 import yaml
 
-from kcapture.camera import read_intrinsics
+from kcapture.board import read_board
+from kcapture.camera import project, read_intrinsics
 from kcapture.cli import main
+from kcapture.detection import detect_board, load_gray
 from kcapture.protocol import decode
 from kcapture.recording import read_recording
 from kcapture.rig import read_rig
@@ -127,3 +129,16 @@ def test_images_and_their_board_poses(tmp_path, capsys):
     T_world_from_board = np.array(scene["T_world_from_board"])
     # For the main sensor (world = its camera space), T_cv_from_board = T_cv_from_sensor @ T_world_from_board.
     np.testing.assert_allclose(T_cv_from_board, np.diag([-1.0, -1, 1, 1]) @ T_world_from_board, atol=1e-9)
+    # The board views agree with their truth: detected corners on the projection of the true pose.
+    intr = read_intrinsics(out / "truth" / "k0.yaml")
+    board = read_board(out / "board.yaml")
+    errors = []
+    for rel, T in poses.items():
+        if T is None or not rel.startswith("intrinsics/"):
+            continue
+        det = detect_board(load_gray(out / "k0" / rel), board)
+        T = np.array(T)
+        projected = project(intr, det.object_points @ T[:3, :3].T + T[:3, 3])
+        errors.append(np.linalg.norm(det.image_points - projected, axis=1))
+    errors = np.concatenate(errors)
+    assert len(errors) >= 6 and errors.mean() < 0.2
