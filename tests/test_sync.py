@@ -193,7 +193,8 @@ def test_calibrate_sync_command_writes_offsets_and_dmax(tmp_path, capsys):
     write_rig(tmp_path / "rig.yaml", rig.replace_sensor("k0", time_offset=-100.0))
     assert main(["calibrate-sync", "--session", str(tmp_path), "--rig", str(tmp_path / "rig.yaml"),
                  "--prior", "rig"]) == 1  # k2's clock is 50 s from the prior: the window misses it
-    assert "of the prior" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "k2 against k0" in err and "of the prior" in err
     out = tmp_path / "out" / "rig.yaml"
     assert main(["calibrate-sync", "--session", str(tmp_path), "--rig", str(tmp_path / "rig.yaml"),
                  "--out", str(out)]) == 0

@@ -46,6 +46,7 @@ def read_track(path: Path):
 def run(args: argparse.Namespace) -> int:
     import math
 
+    from kcapture.errors import CalibrationError
     from kcapture.rig import read_rig, write_rig
     from kcapture.session import read_session
     from kcapture.skeleton import JOINT_NAMES
@@ -69,17 +70,23 @@ def run(args: argparse.Namespace) -> int:
     main_offset = rig.sensors[main].time_offset
     results, dmax = {}, {}
     for name in rig.names:
-        dmax[name] = estimate_dmax(tracks[name], fps)
+        try:
+            dmax[name] = estimate_dmax(tracks[name], fps)
+        except CalibrationError as e:
+            raise CalibrationError(f"{name}: {e}") from e
         if name == main:
             continue
         prior = rig.sensors[name].time_offset
         if args.prior == "arrival":
             guess = prior_from_arrivals(tracks[main], tracks[name], main_offset)
             prior = guess if math.isfinite(guess) else prior
-        results[name] = estimate_offset(
-            tracks[main], tracks[name], rig.sensors[main].T_world_from_sensor,
-            rig.sensors[name].T_world_from_sensor, main_offset=main_offset, prior=prior,
-            f_max_s=args.f_max_s, fps=fps)
+        try:
+            results[name] = estimate_offset(
+                tracks[main], tracks[name], rig.sensors[main].T_world_from_sensor,
+                rig.sensors[name].T_world_from_sensor, main_offset=main_offset, prior=prior,
+                f_max_s=args.f_max_s, fps=fps)
+        except CalibrationError as e:
+            raise CalibrationError(f"{name} against {main}: {e}") from e
     for name, r in results.items():
         rig = rig.replace_sensor(name, time_offset=r.time_offset)
     rig = rig.with_dmax({name: d.dmax for name, d in dmax.items()})
