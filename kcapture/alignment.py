@@ -284,6 +284,12 @@ class Aligner:
 
     def _step(self, now: float) -> list[Tick]:
         self._now = max(self._now, now)
+        main = self._tracks[self.main]
+        clock = now - self._lag_est - self.config.latency_s
+        if self._active(main, now):  # the common case, without a pass over every sensor
+            self._materialise(max(main.latest_t, clock))
+            if not self._pending:
+                return []
         inactive_after = self.config.inactive_after_s
         active = [tr for tr in self._tracks.values() if not tr.dropped and tr.last_arrival is not None
                   and now <= tr.last_arrival + inactive_after]  # as _active()
@@ -291,10 +297,8 @@ class Aligner:
             ticks = [self._emit(now, "idle") for _ in range(len(self._pending))]
             self._restart = True
             return ticks
-        main = self._tracks[self.main]
-        horizon = main.latest_t if main in active else max(tr.latest_t for tr in active)
-        horizon = max(horizon, now - self._lag_est - self.config.latency_s)
-        self._materialise(horizon)
+        if main not in active:
+            self._materialise(max(max(tr.latest_t for tr in active), clock))
         half = self.config.period / 2
         ticks = []
         while self._pending:
