@@ -7,6 +7,7 @@ or interrupted run leaves nothing half written under the target's name.
 from __future__ import annotations
 
 import io
+import logging
 import os
 import shutil
 import sys
@@ -32,6 +33,7 @@ N_INTRINSIC_VIEWS: Final = 28
 CALIB_DURATION_S: Final = 15.0
 GAP_S: Final = 2.0  # between the calibration motion and the take, on the same clocks
 N_DEPTH: Final = 3
+log = logging.getLogger(__name__)
 
 
 class _Progress:
@@ -166,6 +168,12 @@ def _write_all(root: Path, config: SimConfig, images: bool, progress: bool, n_vi
     bar.step("truth")
     if images:
         _write_images(root, config, sim_rig, T_room_from_board, n_views, bar)
+    for name in names:
+        sent = len(take.frames[name]) + len(calib.frames[name])
+        kept = counts[f"{name}/take"] + counts[f"{name}/calib_motion"]
+        log.info("%s: take %d datagrams (Tracked %.1f %% of joint-frames), calib_motion %d, lost %d",
+                 name, counts[f"{name}/take"], 100 * float(np.mean(take.true_states[name] == 2)),
+                 counts[f"{name}/calib_motion"], sent - kept)
     return session
 
 
