@@ -190,7 +190,8 @@ def test_calibrate_sync_command_writes_offsets_and_dmax(tmp_path, capsys):
 
     offsets = {"k0": -100.0, "k1": -100.0 + 0.0412, "k2": -50.3561}
     rig = write_synthetic_session(tmp_path, offsets, np.random.default_rng(11))
-    write_rig(tmp_path / "rig.yaml", rig.replace_sensor("k0", time_offset=-100.0))
+    rig = rig.replace_sensor("k0", time_offset=-100.0).replace_sensor("k1", time_offset=-100.0)
+    write_rig(tmp_path / "rig.yaml", rig)
     assert main(["calibrate-sync", "--session", str(tmp_path), "--rig", str(tmp_path / "rig.yaml"),
                  "--prior", "rig"]) == 1  # k2's clock is 50 s from the prior: the window misses it
     err = capsys.readouterr().err
