@@ -20,26 +20,41 @@ import numpy as np
 
 from kcapture.errors import FormatError
 from kcapture.skeleton import JOINT_NAMES, N_JOINTS
+from kcapture.sync import Track
 
 MISSING: Final = -9999.0
-_META: Final = ("Scenario_Id", "Tracker_Time", "Kinect_Id")
+_META: Final = ("Scenario_Id", "Tracker_Time", "Skeleton_Time", "Kinect_Id")
+SKELETON_TICK_S: Final = 1e-7  # Skeleton_Time is the Kinect's RelativeTime, in 100 ns ticks
 SCENARIOS: Final = {1: "standing", 2: "stepping", 3: "walking", 6: "obstacle"}
 
 
 @dataclass(frozen=True, eq=False)
 class MultiTrack:
     """Paired views of one log: scenario (F,) int; t (F,) server seconds; joints (F, V, 25, 3) metres
-    in SDK JointType order, NaN where missing or where a view has no row at that tick; sensors (V,) the
+    in SDK JointType order, NaN where missing or where a view has no row at that tick; sensor_t (F, V)
+    each view's own capture clock (Skeleton_Time) in seconds, NaN where no row; sensors (V,) the
     Kinect_Id of each view, in order of first appearance."""
 
     scenario: np.ndarray
     t: np.ndarray
     joints: np.ndarray
+    sensor_t: np.ndarray
     sensors: tuple[str, ...]
 
     def select(self, scenario: int) -> MultiTrack:
         keep = self.scenario == scenario
-        return MultiTrack(self.scenario[keep], self.t[keep], self.joints[keep], self.sensors)
+        return MultiTrack(self.scenario[keep], self.t[keep], self.joints[keep], self.sensor_t[keep],
+                          self.sensors)
+
+    def view_track(self, view: int) -> Track:
+        """One view as a sync.Track on its own clock (repeated Skeleton_Times dropped), every joint
+        with a value taken as Tracked (the log has no states), the server tick as arrival time."""
+        rows = np.flatnonzero(np.isfinite(self.sensor_t[:, view]))
+        t, first = np.unique(self.sensor_t[rows, view], return_index=True)
+        rows = rows[first]
+        joints = self.joints[rows, view][:, None]
+        states = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
+        return Track(t, joints, states, np.ones((len(rows), 1), np.uint64), self.t[rows])
 
 
 def read_multitrack(path: str | os.PathLike) -> MultiTrack:
@@ -61,7 +76,7 @@ def read_multitrack(path: str | os.PathLike) -> MultiTrack:
         raise FormatError(f"{path}: missing column(s) {', '.join(missing[:5])}")
     joint_cols = np.array([col[f"{j}_{axis}"] for j in JOINT_NAMES for axis in "XYZ"])
     sensors: dict[str, int] = {}
-    ticks: dict[tuple[int, int], dict[int, np.ndarray]] = {}
+    ticks: dict[tuple[int, int], dict[int, tuple[float, np.ndarray]]] = {}
     for n, row in enumerate(rows[1:], 2):
         row = [c.strip() for c in row]
         if not any(row):
@@ -69,17 +84,20 @@ def read_multitrack(path: str | os.PathLike) -> MultiTrack:
         try:
             key = (int(row[col["Scenario_Id"]]), int(row[col["Tracker_Time"]]))
             values = np.array([float(row[i]) for i in joint_cols]).reshape(N_JOINTS, 3)
+            sensor_t = int(row[col["Skeleton_Time"]]) * SKELETON_TICK_S
         except (IndexError, ValueError) as e:
             raise FormatError(f"{path}:{n}: malformed row ({e})") from e
         view = sensors.setdefault(row[col["Kinect_Id"]], len(sensors))
-        ticks.setdefault(key, {})[view] = np.where(values == MISSING, np.nan, values)
+        ticks.setdefault(key, {})[view] = (sensor_t, np.where(values == MISSING, np.nan, values))
     keys = sorted(ticks)
     joints = np.full((len(keys), len(sensors), N_JOINTS, 3), np.nan)
+    sensor_times = np.full((len(keys), len(sensors)), np.nan)
     for i, key in enumerate(keys):
-        for view, values in ticks[key].items():
-            joints[i, view] = values
+        for view, (sensor_t, values) in ticks[key].items():
+            sensor_times[i, view], joints[i, view] = sensor_t, values
     return MultiTrack(np.array([k[0] for k in keys], np.int64),
-                      np.array([k[1] for k in keys], np.float64) * 1e-3, joints, tuple(sensors))
+                      np.array([k[1] for k in keys], np.float64) * 1e-3, joints, sensor_times,
+                      tuple(sensors))
 
 
 def view_distance(joints: np.ndarray) -> float:
@@ -95,3 +113,15 @@ def mean_fusion(joints: np.ndarray) -> np.ndarray:
     ok = np.isfinite(joints).all(-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(ok, joints, 0.0).sum(1) / ok.sum(1)
+
+
+def paired_distance(a: Track, b: Track, time_offset: float, fps: float = 30.0) -> tuple[float, int]:
+    """Mean per-joint distance (m) between the first bodies of two tracks in one frame, each frame of
+    `a` paired with the frame of `b` nearest to it once b's clock is shifted by `time_offset` (s; a's
+    time = b's time + time_offset), within half a frame; returns (distance, frames paired)."""
+    target = a.t - time_offset
+    i = np.clip(np.searchsorted(b.t, target), 1, len(b.t) - 1)
+    i = np.where(np.abs(b.t[i - 1] - target) < np.abs(b.t[i] - target), i - 1, i)
+    ok = np.abs(b.t[i] - target) <= 0.5 / fps
+    d = np.linalg.norm(a.joints[ok, 0] - b.joints[i[ok], 0], axis=-1)
+    return float(d[np.isfinite(d)].mean()), int(ok.sum())

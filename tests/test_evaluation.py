@@ -185,13 +185,14 @@ def test_multitrack_reader_maps_alphabetical_columns_to_sdk_order(tmp_path):
 
     names = sorted(JOINT_NAMES)
     header = ["Study_Id", "Kinect_Config", "Scenario_Id", "Tracker_Time", "Person_Id", "Skeleton_Id",
-              "Kinect_Id"] + [f"{n}_{a}" for n in names for a in "XYZ"]
+              "Skeleton_Time", "Kinect_Id"] + [f"{n}_{a}" for n in names for a in "XYZ"]
     rows = []
     for tick, ip, offset in ((100, "10.0.0.2", 0.0), (100, "10.0.0.1", 1.0), (133, "10.0.0.2", 2.0)):
         values = [JOINT_NAMES.index(n) + offset + 0.1 * k for n in names for k in range(3)]
         if ip == "10.0.0.1":
             values[0] = -9999  # AnkleLeft_X of the second view missing
-        rows.append(["1", "0", "3", str(tick), "0", "0", ip] + [repr(v) for v in values])
+        skeleton_time = str(tick * 10000 + 7)
+        rows.append(["1", "0", "3", str(tick), "0", "0", skeleton_time, ip] + [repr(v) for v in values])
     (tmp_path / "log.csv").write_text("\n".join(", ".join(r) for r in [header] + rows) + "\n")
     m = read_multitrack(tmp_path / "log.csv")
     assert m.sensors == ("10.0.0.2", "10.0.0.1")
@@ -200,6 +201,9 @@ def test_multitrack_reader_maps_alphabetical_columns_to_sdk_order(tmp_path):
     np.testing.assert_allclose(m.joints[0, 1, 3], [4.0, 4.1, 4.2])  # Head = 3
     assert np.isnan(m.joints[0, 1, 14, 0]) and not np.isnan(m.joints[0, 1, 14, 1])  # AnkleLeft = 14
     assert np.isnan(m.joints[1, 1]).all()  # no row of the second view at tick 133
+    np.testing.assert_allclose(m.sensor_t[:, 0], [0.1000007, 0.1330007])  # 100 ns ticks
+    track = m.view_track(1)
+    assert len(track) == 1 and track.states[0, 0, 14] == 0 and track.states[0, 0, 15] == 2
 
 
 # The README's mean per-joint distance between the two real views (cm): standing, stepping, walking.
@@ -254,3 +258,20 @@ def test_eval_on_a_simulated_session_truth_as_fused_and_compare(tmp_path, capsys
         assert 0.3 < rows[name]["rate"] < 1.0 and 0.0 < rows[name]["mpjpe_m"] < 0.5
     # A fused joint is Tracked when any sensor tracks it: the union beats each single sensor.
     assert rows["mean"]["rate"] >= max(rows["k0"]["rate"], rows["k1"]["rate"]) - 0.01
+
+
+@pytest.mark.parametrize("study", sorted(MULTITRACK_DISTANCES))
+def test_eq3_on_real_two_kinect_walking_pairs_frames_closer_than_the_server(shared_data, study):
+    from kcapture.kinectmultitrack import paired_distance, read_multitrack
+    from kcapture.sync import estimate_offset, prior_from_arrivals
+
+    (path,) = (shared_data / "kinect2x_kinectmultitrack").glob(f"{study}_*.csv")
+    walking = read_multitrack(path).select(3)
+    a, b = walking.view_track(0), walking.view_track(1)
+    prior = prior_from_arrivals(a, b)  # the server's pairing: each view's clock against its ticks
+    r = estimate_offset(a, b, np.eye(4), np.eye(4), prior=prior, f_max_s=0.5)
+    by_server, n_server = paired_distance(a, b, prior)
+    by_eq3, n_eq3 = paired_distance(a, b, r.time_offset)
+    assert n_eq3 > 0.95 * n_server
+    # Real sensors, no truth: the offset eq. 3 finds pairs the views 3 % closer than the server did.
+    assert by_eq3 < 0.97 * by_server
