@@ -2,19 +2,28 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 import yaml
+from scipy.spatial import cKDTree
 
 from kcapture.board import read_board
-from kcapture.camera import project, read_intrinsics
+from kcapture.camera import depth_to_points, project, read_intrinsics
 from kcapture.cli import main
 from kcapture.detection import detect_board, load_gray
 from kcapture.protocol import decode
 from kcapture.recording import read_recording
 from kcapture.rig import read_rig
 from kcapture.session import read_session
-from kcapture.transforms import check_transform, invert
+from kcapture.transforms import (
+    T_sensor_from_cv,
+    apply,
+    check_transform,
+    invert,
+    make_transform,
+    rotation_from_axis_angle,
+)
 
 SHORT = ["--duration", "3", "--calib-duration", "3", "--quiet"]
 
@@ -142,3 +151,18 @@ def test_images_and_their_board_poses(tmp_path, capsys):
         errors.append(np.linalg.norm(det.image_points - projected, axis=1))
     errors = np.concatenate(errors)
     assert len(errors) >= 6 and errors.mean() < 0.2
+    # The depth frames agree with the true rig: shared surfaces of k0 and k1 meet within millimetres.
+    rig = read_rig(out / "truth" / "rig.yaml")
+    clouds = {}
+    for name in ("k0", "k1"):
+        depth_m = cv2.imread(str(out / name / "extrinsics" / "depth.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+        points = depth_to_points(read_intrinsics(out / "truth" / f"{name}.yaml"), depth_m).reshape(-1, 3)
+        points = points[np.isfinite(points).all(axis=1)]
+        clouds[name] = apply(rig.sensors[name].T_world_from_sensor @ T_sensor_from_cv, points)
+
+    def shared_median(T_tilt):
+        dist, _ = cKDTree(apply(T_tilt, clouds["k1"])).query(clouds["k0"], distance_upper_bound=0.05)
+        return float(np.median(dist[np.isfinite(dist)]))
+
+    tilt = make_transform(rotation_from_axis_angle(np.array([1.0, 0, 0]), np.radians(1.0)), np.zeros(3))
+    assert shared_median(np.eye(4)) < 0.008 < shared_median(tilt)
