@@ -234,3 +234,24 @@ def test_layouts_see_the_capture_area(layout, n):
         assert abs(s.intrinsics.fx - 365.5) < 10 and s.intrinsics.image_size == (512, 424)
     fx = [s.intrinsics.fx for s in rig.sensors]
     assert len(set(fx)) == n  # every unit has its own factory calibration
+
+
+def test_three_people_in_a_ring_of_four():
+    """People hide each other from single sensors; a ring of four still sees nearly everyone."""
+    config = SimConfig(layout="ring", n_sensors=4, n_people=3, motions=("pass",), duration=10.0, seed=2)
+    rig = build_rig(config)
+    take = simulate_take(config, rig)
+    t0 = take.capture_world_t["k0"]
+    union = np.zeros(take.true_states["k0"].shape, dtype=bool)
+    seen = np.zeros(take.reported["k0"].shape, dtype=bool)
+    for name in rig.names:
+        idx = np.clip(np.searchsorted(take.capture_world_t[name], t0), 0, len(t0) - 1)
+        tracked = take.true_states[name] == TrackingState.Tracked
+        assert tracked.mean() < 0.8  # each sensor alone loses a lot to the others' bodies
+        union |= tracked[idx]
+        seen |= take.reported[name][idx]
+        frames = take.frames[name]
+        assert max(f.body_count for f in frames) == 3
+        for f in frames:  # one TrackingId per body in a frame
+            assert len(set(f.tracking_ids.tolist())) == f.body_count
+    assert union.mean() >= 0.95 and seen.mean() >= 0.99
