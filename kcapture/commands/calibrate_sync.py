@@ -43,60 +43,72 @@ def read_track(path: Path):
     return track_from_frames(frames, arrivals), counts
 
 
-def run(args: argparse.Namespace) -> int:
+def sync_session(session, rig, take: str = "calib_motion", f_max_s: float = 1.0,
+                 prior: str = "arrival"):
+    """Time offsets and dmax of every sensor from a session's `take` recordings (the library form of
+    the command, for `kcapture run` and scripts). Returns (rig with time_offset and fusion.dmax set,
+    {name: OffsetResult} of the non-main sensors, {name: DmaxResult}, main sensor name, frames of the
+    main sensor). Malformed datagrams are skipped and reported on stderr; CalibrationError names the
+    sensor that failed."""
     import math
 
     from kcapture.errors import CalibrationError
-    from kcapture.rig import read_rig, write_rig
-    from kcapture.session import read_session
-    from kcapture.skeleton import JOINT_NAMES
     from kcapture.sync import estimate_dmax, estimate_offset, prior_from_arrivals
 
-    session = read_session(args.session)
-    rig = read_rig(args.rig)
+    if prior not in ("arrival", "rig"):
+        raise ValueError(f"prior: expected arrival or rig, got {prior!r}")
     main = rig.world if rig.world in rig.sensors else session.main
-    missing = [n for n in rig.names if not session.recording(n, args.take).is_file()]
+    missing = [n for n in rig.names if not session.recording(n, take).is_file()]
     if missing:
-        raise ValueError(f"no {args.take} recording for {', '.join(missing)} in {session.root}")
+        raise ValueError(f"no {take} recording for {', '.join(missing)} in {session.root}")
     tracks = {}
     for name in rig.names:
-        track, counts = read_track(session.recording(name, args.take))
+        track, counts = read_track(session.recording(name, take))
         bad = {k: v for k, v in counts.items() if k != "ok"}
         if bad:
             print(f"{name}: skipped malformed datagrams: "
                   f"{', '.join(f'{k} {v}' for k, v in bad.items())}", file=sys.stderr)
         tracks[name] = track
-    fps = session.fps
     main_offset = rig.sensors[main].time_offset
     results, dmax = {}, {}
     for name in rig.names:
         try:
-            dmax[name] = estimate_dmax(tracks[name], fps)
+            dmax[name] = estimate_dmax(tracks[name], session.fps)
         except CalibrationError as e:
             raise CalibrationError(f"{name}: {e}") from e
         if name == main:
             continue
-        prior = rig.sensors[name].time_offset
-        if args.prior == "arrival":
+        centre = rig.sensors[name].time_offset
+        if prior == "arrival":
             guess = prior_from_arrivals(tracks[main], tracks[name], main_offset)
-            prior = guess if math.isfinite(guess) else prior
+            centre = guess if math.isfinite(guess) else centre
         try:
             results[name] = estimate_offset(
                 tracks[main], tracks[name], rig.sensors[main].T_world_from_sensor,
-                rig.sensors[name].T_world_from_sensor, main_offset=main_offset, prior=prior,
-                f_max_s=args.f_max_s, fps=fps)
+                rig.sensors[name].T_world_from_sensor, main_offset=main_offset, prior=centre,
+                f_max_s=f_max_s, fps=session.fps)
         except CalibrationError as e:
             raise CalibrationError(f"{name} against {main}: {e}") from e
     for name, r in results.items():
         rig = rig.replace_sensor(name, time_offset=r.time_offset)
     rig = rig.with_dmax({name: d.dmax for name, d in dmax.items()})
+    return rig, results, dmax, main, len(tracks[main])
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.rig import read_rig, write_rig
+    from kcapture.session import read_session
+    from kcapture.skeleton import JOINT_NAMES
+
+    rig, results, dmax, main, n_main = sync_session(read_session(args.session), read_rig(args.rig),
+                                                    args.take, args.f_max_s, args.prior)
     out = args.out or args.rig
     write_rig(out, rig)
 
     print("time offsets (world time = sensor time + time_offset)")
     print(f"{'sensor':<8}{'offset ms':>11}{'shift':>7}{'subframe':>10}{'pairs':>7}{'swapped':>9}"
           f"{'rms mm':>8}{'agree':>7}")
-    print(f"{main:<8}{main_offset * 1e3:>11.2f}   (main sensor, {len(tracks[main])} frames)")
+    print(f"{main:<8}{rig.sensors[main].time_offset * 1e3:>11.2f}   (main sensor, {n_main} frames)")
     for name, r in results.items():
         print(f"{name:<8}{r.time_offset * 1e3:>11.2f}{r.shift_frames:>7d}{r.subframe:>+10.2f}"
               f"{r.pairs:>7d}{r.swapped:>9d}{r.rms_m * 1e3:>8.1f}{r.agreement:>7.2f}")
