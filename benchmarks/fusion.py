@@ -44,8 +44,10 @@ def ticks(take, sim_rig):
             k = n if name == main else int(np.argmin(np.abs(cap[name] - t)))
             f = take.frames[name][k]
             T = rig.sensors[name].T_world_from_sensor
-            views.append(SensorView(f.sensor_id, name, float(cap[name][k]), f.tracking_ids,
-                                    apply(T, f.positions), f.states, T))
+            joints = apply(T, f.positions)
+            joints[f.states == 0] = np.nan  # as the collector hands them over (collector.tick_views)
+            views.append(SensorView(f.sensor_id, name, float(cap[name][k]), f.tracking_ids, joints,
+                                    f.states, T))
         out.append((n, float(t), views))
     return out
 

@@ -54,8 +54,9 @@ def front_back_rig(n: int = 2, radius: float = 2.5) -> Rig:
 
 
 def observe(rig: Rig, truth: np.ndarray, t: float, rng, noise_m: float = 0.0, mirror: bool = True,
-            tracking_id: int = 5) -> list[SensorView]:
-    """Each sensor's view of one person (world frame), labels swapped for a sensor behind it."""
+            tracking_id: int = 5, lost: float = 0.0) -> list[SensorView]:
+    """Each sensor's view of one person (world frame), labels swapped for a sensor behind it; a
+    fraction `lost` of the joints NotTracked, NaN as the collector hands them over."""
     facing = np.cross(truth[Joint.ShoulderLeft] - truth[Joint.ShoulderRight], [0.0, 1.0, 0.0])
     views = []
     for s in rig.sensors.values():
@@ -63,8 +64,10 @@ def observe(rig: Rig, truth: np.ndarray, t: float, rng, noise_m: float = 0.0, mi
         to_sensor = s.T_world_from_sensor[:3, 3] - truth[Joint.SpineMid]
         if mirror and facing @ to_sensor < 0:
             seen = seen[MIRROR_INDEX]
+        states = np.where(rng.random(N_JOINTS) < lost, 0, 2).astype(np.uint8)
+        seen[states == 0] = np.nan
         views.append(SensorView(s.sensor_id, s.name, t, np.array([tracking_id + s.sensor_id], np.uint64),
-                                seen[None], np.full((1, N_JOINTS), 2, np.uint8), s.T_world_from_sensor))
+                                seen[None], states[None], s.T_world_from_sensor))
     return views
 
 
@@ -94,9 +97,10 @@ def test_leftright_corrects_back_views_while_turning():
         for start in (0.0, np.pi):  # facing away from sensor 0, then towards it
             fuser = RobustFuser(rig, opts)
             tr_s = [place(body, 0.0, 3.0, start + 2 * np.pi * k / 120) for k in range(240)]
-            frames = [fuser.step(k, k / 30, observe(rig, tr, k / 30, rng, 0.01)) for k, tr in enumerate(tr_s)]
-            err = _errors(frames, tr_s)
-            ends = err[:, [Joint.HandLeft, Joint.HandRight, Joint.FootLeft, Joint.FootRight]].mean(1)
+            frames = [fuser.step(k, k / 30, observe(rig, tr, k / 30, rng, 0.01, lost=0.1))
+                      for k, tr in enumerate(tr_s)]
+            err = _errors(frames, tr_s)  # NaN where no sensor tracks a joint: judged on the others
+            ends = np.nanmean(err[:, [Joint.HandLeft, Joint.HandRight, Joint.FootLeft, Joint.FootRight]], 1)
             results[name, start] = (ends > 0.1).mean()
     for start in (0.0, np.pi):
         assert results["all", start] < 0.02  # hands and feet on the right side nearly always
@@ -224,8 +228,10 @@ def _sim_ticks(take, sim_rig):
         for name in sim_rig.names:
             k = int(np.argmin(np.abs(cap[name] - t)))
             f, T = take.frames[name][k], rig.sensors[name].T_world_from_sensor
-            views.append(SensorView(f.sensor_id, name, float(cap[name][k]), f.tracking_ids,
-                                    apply(T, f.positions), f.states, T))
+            joints = apply(T, f.positions)
+            joints[f.states == 0] = np.nan  # NotTracked joints reach the fuser as NaN
+            views.append(SensorView(f.sensor_id, name, float(cap[name][k]), f.tracking_ids, joints,
+                                    f.states, T))
         out.append((n, float(t), views))
     return rig, out
 

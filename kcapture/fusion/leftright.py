@@ -24,7 +24,7 @@ from typing import Final
 import numpy as np
 
 from kcapture.fusion.association import planar
-from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState, facing_direction
+from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState
 
 HYSTERESIS: Final = 0.3  # |cos| band around side-on in which a sensor keeps its last decision
 FACING_GAIN: Final = 0.5  # weight of this tick's normals in the facing update
@@ -50,6 +50,18 @@ def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(n > 1e-9, v / n, np.nan)
+
+
+def torso_normals(joints: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """Torso normal per sensor as labelled, in the floor plane: the mean left-to-right axis of the
+    shoulders and of the hips (either alone when the other is missing) crossed with up, the
+    convention of `skeleton.facing_direction`. joints (S, 25, 3) -> (S, 3) unit; NaN without either pair."""
+    lateral = np.stack([joints[:, Joint.ShoulderLeft] - joints[:, Joint.ShoulderRight],
+                        joints[:, Joint.HipLeft] - joints[:, Joint.HipRight]])
+    ok = np.isfinite(lateral).all(-1)
+    with np.errstate(invalid="ignore"):
+        mean = np.where(ok[..., None], lateral, 0.0).sum(0) / ok.sum(0)[:, None]
+    return _unit(planar(np.cross(mean, up), up))
 
 
 def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray) -> np.ndarray:
@@ -90,9 +102,8 @@ class LeftRight:
         see the person; states (S, 25). Returns joints, states (swapped copies) and back (S,) bool.
         """
         S = len(sensor_ids)
-        seen = np.isfinite(joints).all(-1).all(-1)
-        normals = _unit(planar(facing_direction(joints), up))
-        normals[~seen] = np.nan
+        seen = np.isfinite(joints).all(-1).any(-1)
+        normals = torso_normals(joints, up)
         weight = 1.0 + (states[:, _TORSO_LR] == TrackingState.Tracked).sum(-1)
         feet = feet_direction(joints[seen], states[seen], up) if self.use_feet else np.full(3, np.nan)
         feet_ok = bool(np.linalg.norm(feet) > FEET_MIN_M) if np.isfinite(feet).all() else False
