@@ -216,13 +216,21 @@ def run_rate(rate: float, receiver: str, seconds: float = 2.0) -> dict:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--duration", type=float, default=30.0, help="studio run length, s (default 30)")
+    p.add_argument("--duration", type=float, default=30.0,
+                   help="studio run length, s (default 30; 0 skips it)")
     p.add_argument("--fusion", default="mean", help="fusion mode for the studio run (default mean)")
     p.add_argument("--rates", default="5000,10000,20000,30000,40000,60000",
                    help="datagram rates to try, comma-separated")
     args = p.parse_args(argv)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}", flush=True)
 
+    if args.duration > 0:
+        studio(args)
+    rates(args)
+    return 0
+
+
+def studio(args) -> None:
     print(f"\n1. studio: {N_SENSORS} sensors x {N_PEOPLE} bodies at {FPS:g} Hz for {args.duration:g} s, "
           f"output JSON lines to /dev/null; baseline: the same collector with a no-op fuser")
     runs = {}
@@ -237,6 +245,9 @@ def main(argv=None) -> int:
     print(f"   beyond-the-wait p99, fusion {args.fusion} / no-op fuser: "
           f"{full['beyond_wait_p99_ms'] / base['beyond_wait_p99_ms']:.1f}x")
 
+
+
+def rates(args) -> None:
     print("\n2. highest sustained datagram rate (6-body datagrams, 10 sensors, 2 s per rate)")
     print(f"   {'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} sustained")
     best = {"bare": 0.0, "collector": 0.0}
@@ -250,7 +261,6 @@ def main(argv=None) -> int:
     ratio = best["collector"] / best["bare"] if best["bare"] else float("nan")
     print(f"\n   highest sustained: baseline (bare recvfrom) {best['bare']:.0f}/s, collector "
           f"{best['collector']:.0f}/s, ratio {ratio:.2f}")
-    return 0
 
 
 if __name__ == "__main__":
