@@ -272,7 +272,8 @@ def test_simulated_front_back_robust_beats_single_sensors_and_paper():
     assert robust.mpjpe.overall <= 0.6 * best
     assert robust.mpjpe.overall <= 0.75 * paper.mpjpe.overall
     assert robust.swap_rate < 0.02 < paper.swap_rate
-    assert robust.tracking.rate > max(reports[n].tracking.rate for n in sim_rig.names)
+    single_rate = max(reports[n].tracking.rate for n in sim_rig.names)
+    assert robust.tracking.rate > single_rate + 0.05 and paper.tracking.rate > single_rate + 0.05
     assert robust.id_switches == 0
 
 
