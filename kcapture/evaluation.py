@@ -217,6 +217,14 @@ class SourceReport:
     truth_jitter: float  # the same of the truth at the source's times (the motion's own share)
     bone_std: float  # mean over the bones of the std of their length, m
     id_switches: int
+    persons: int  # truth persons present in the source's time span
+    duration_s: float  # the source's time span, s
+
+    @property
+    def id_switches_per_person_minute(self) -> float:
+        if not (self.persons and self.duration_s > 0):
+            return float("nan")
+        return self.id_switches / self.persons / (self.duration_s / 60.0)
 
 
 def evaluate(name: str, t: np.ndarray, ids: np.ndarray, joints: np.ndarray, states: np.ndarray,
@@ -243,7 +251,8 @@ def evaluate(name: str, t: np.ndarray, ids: np.ndarray, joints: np.ndarray, stat
         name=name, frames=len(t), tracking=tracking_count(ps, present), mpjpe=err,
         swap_rate=swaps / judged if judged else float("nan"), swaps=swaps,
         jitter=_finite_mean(jit), truth_jitter=_finite_mean(truth_jit), bone_std=_finite_mean(bone),
-        id_switches=int(matching.id_switches.sum()))
+        id_switches=int(matching.id_switches.sum()), persons=int(present.any(0).sum()),
+        duration_s=float(t[-1] - t[0]) if len(t) else 0.0)
 
 
 def _finite_mean(values) -> float:

@@ -110,6 +110,10 @@ def test_matching_counts_an_id_switch_and_gates_strangers():
     np.testing.assert_array_equal(m.body_id[15:], np.tile([8, 7], (15, 1)))
     np.testing.assert_array_equal(m.id_switches, [1, 1])
     assert not (m.body == 2).any()  # the body 5 m away is nobody
+    states = np.full(joints.shape[:3], 2, np.uint8)
+    r = evaluate("fused", t, ids, joints, states, t, truth, present)
+    assert (r.id_switches, r.persons) == (2, 2)
+    assert r.id_switches_per_person_minute == pytest.approx(1 / (29 / FPS / 60))
 
 
 def test_evaluate_pools_persons_and_reports_every_metric():

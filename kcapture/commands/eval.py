@@ -149,4 +149,6 @@ def report_to_dict(r) -> dict:
             "mpjpe_end_m": num(r.mpjpe.end_joints),
             "mpjpe_per_joint_m": [num(v) for v in r.mpjpe.per_joint], "swap_rate": num(r.swap_rate),
             "jitter_m_s2": num(r.jitter), "truth_jitter_m_s2": num(r.truth_jitter),
-            "bone_std_m": num(r.bone_std), "id_switches": r.id_switches}
+            "bone_std_m": num(r.bone_std), "id_switches": r.id_switches, "persons": r.persons,
+            "duration_s": num(r.duration_s),
+            "id_switches_per_person_minute": num(r.id_switches_per_person_minute)}
