@@ -161,9 +161,10 @@ class RobustFuser:
         self.leftright = LeftRight()
         self.bones = BoneModel()
         self._filters: dict[int, JointKalman] = {}
+        self._kinect = Intrinsics.kinect_default()
 
     def _intrinsics(self, name: str) -> Intrinsics:
-        return self.intrinsics.get(name) or Intrinsics.kinect_default()
+        return self.intrinsics.get(name) or self._kinect
 
     def step(self, frame: int, t: float, views: list[SensorView]) -> FusedFrame:
         o = self.options
@@ -191,14 +192,12 @@ class RobustFuser:
             weights = reject_outliers(joints, weights, predicted if o.filter else
                                       np.full_like(predicted, np.nan), o.outlier_gate_m)
         total = weights.sum(0)
-        tracked_used = (weights > 0) & (states == TrackingState.Tracked)
-        tracked_w = (weights * tracked_used).sum(0)
-        n_tracked = tracked_used.sum(0)
+        n_tracked = ((weights > 0) & (states == TrackingState.Tracked)).sum(0)
         with np.errstate(invalid="ignore", divide="ignore"):
             measured = np.einsum("sgj,sgjk->gjk", weights, np.where(present[..., None], joints, 0.0)) \
                 / total[..., None]
         measured[total <= 0] = np.nan
-        state = np.where(tracked_w > 0, TrackingState.Tracked,
+        state = np.where(n_tracked > 0, TrackingState.Tracked,
                          np.where(total > 0, TrackingState.Inferred, TrackingState.NotTracked))
         bodies = []
         for g, grp in enumerate(groups):
