@@ -167,10 +167,13 @@ def _detect_chessboard(gray: np.ndarray, board: Board) -> Detection:
     import cv2
 
     nx, ny = board.inner_corners
-    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
     scale = min(1.0, CHESSBOARD_MAX_SIDE_PX / max(gray.shape))
     small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    found, corners = cv2.findChessboardCornersSB(small, (nx, ny), flags=flags)
+    # OpenCV's histogram equalisation rescues some photos but loses a small board on a dark frame
+    found, corners = cv2.findChessboardCornersSB(small, (nx, ny), flags=flags | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not found:
+        found, corners = cv2.findChessboardCornersSB(small, (nx, ny), flags=flags)
     if not found:
         return Detection(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)))
     pts = corners.reshape(-1, 2).astype(np.float64)
