@@ -185,18 +185,26 @@ def _bare_loop(sock, stop, count):
             pass
 
 
+def _cpu_timed(target, cpu, *args):
+    """Run target(*args) and store the CPU seconds its thread used in cpu[0] (independent of the
+    other jobs on the machine, unlike wall time)."""
+    start = time.thread_time()
+    target(*args)
+    cpu[0] = time.thread_time() - start
+
+
 def run_rate(rate: float, receiver: str, seconds: float = 2.0) -> dict:
     sock = open_socket("127.0.0.1", 0)
     proc, result, _ = _start_sender(sock.getsockname(), "rate", rate, seconds)
     stop = threading.Event()
-    count = [0]
+    count, cpu = [0], [0.0]
     if receiver == "bare":
-        th = threading.Thread(target=_bare_loop, args=(sock, stop, count))
+        th = threading.Thread(target=_cpu_timed, args=(_bare_loop, cpu, sock, stop, count))
         got = lambda: count[0]  # noqa: E731
     else:
         rig = studio_rig()
         collector = Collector(rig, _NullFuser(), [], AlignerConfig(fps=rate / N_SENSORS, latency_s=0.05))
-        th = threading.Thread(target=serve, args=(collector, sock, stop))
+        th = threading.Thread(target=_cpu_timed, args=(serve, cpu, collector, sock, stop))
         got = lambda: collector.datagrams  # noqa: E731
     th.start()
     sent, elapsed = result.get()
@@ -210,7 +218,7 @@ def run_rate(rate: float, receiver: str, seconds: float = 2.0) -> dict:
     sock.close()
     received = got()
     return {"rate": rate, "sent_rate": sent / elapsed, "sent": sent, "received": received,
-            "dropped": sent - received, "drain_s": drain,
+            "dropped": sent - received, "drain_s": drain, "cpu_us": cpu[0] / max(received, 1) * 1e6,
             "sustained": received == sent and drain < 0.2 and sent / elapsed > 0.95 * rate}
 
 
@@ -249,18 +257,25 @@ def studio(args) -> None:
 
 def rates(args) -> None:
     print("\n2. highest sustained datagram rate (6-body datagrams, 10 sensors, 2 s per rate)")
-    print(f"   {'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} sustained")
+    print(f"   {'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} "
+          f"{'CPU us/dgram':>12} sustained")
     best = {"bare": 0.0, "collector": 0.0}
+    cpu: dict[str, list[float]] = {"bare": [], "collector": []}
     for rate in (float(r) for r in args.rates.split(",")):
         for receiver in ("bare", "collector"):
             r = run_rate(rate, receiver)
             print(f"   {rate:8.0f} {receiver:>9} {r['sent_rate']:8.0f} {r['dropped']:8d} {r['drain_s']:8.3f} "
-                  f"{'yes' if r['sustained'] else 'no'}", flush=True)
+                  f"{r['cpu_us']:12.1f} {'yes' if r['sustained'] else 'no'}", flush=True)
             if r["sustained"]:
                 best[receiver] = max(best[receiver], rate)
+                cpu[receiver].append(r["cpu_us"])
     ratio = best["collector"] / best["bare"] if best["bare"] else float("nan")
     print(f"\n   highest sustained: baseline (bare recvfrom) {best['bare']:.0f}/s, collector "
           f"{best['collector']:.0f}/s, ratio {ratio:.2f}")
+    if cpu["bare"] and cpu["collector"]:
+        b, c = float(np.median(cpu["bare"])), float(np.median(cpu["collector"]))
+        print(f"   CPU per datagram (median of the sustained runs): baseline {b:.1f} us, collector "
+              f"{c:.1f} us (ratio {c / b:.1f}); one free core would sustain about {1e6 / c:,.0f} datagrams/s")
 
 
 if __name__ == "__main__":
