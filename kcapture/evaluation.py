@@ -259,3 +259,65 @@ def _finite_mean(values) -> float:
     a = np.asarray(values, np.float64)
     a = a[np.isfinite(a)]
     return float(a.mean()) if a.size else float("nan")
+
+
+@dataclass(frozen=True, eq=False)
+class ViewStats:
+    """Figures of one source that need no truth: frames, mean bodies per frame, the Tracked share of the
+    reported bodies' joints, jitter (m/s^2) and bone-length std (m), both averaged over body ids."""
+
+    name: str
+    frames: int
+    bodies_per_frame: float
+    tracked_share: float
+    jitter: float
+    bone_std: float
+
+
+def view_stats(name: str, t: np.ndarray, ids: np.ndarray, joints: np.ndarray,
+               states: np.ndarray) -> ViewStats:
+    """ViewStats of a source (shapes as in the module docstring); joints not Tracked are left out of
+    jitter and bone lengths."""
+    t = check_shape(t, (None,), "t")
+    joints = check_shape(joints, (len(t), None, N_JOINTS, 3), "joints")
+    has = ids >= 0
+    tracked = np.where((states == TrackingState.Tracked)[..., None], joints, np.nan)
+    jit, bone = [], []
+    for body_id in np.unique(ids[has]):
+        rows, cols = np.nonzero(ids == body_id)
+        track = np.full((len(t), N_JOINTS, 3), np.nan)
+        track[rows] = tracked[rows, cols]
+        jit.append(jitter(t, track))
+        bone.append(_finite_mean(bone_length_std(track)))
+    reported = int(has.sum())
+    share = float((states[has] == TrackingState.Tracked).mean()) if reported else float("nan")
+    return ViewStats(name, len(t), reported / len(t) if len(t) else 0.0, share, _finite_mean(jit),
+                     _finite_mean(bone))
+
+
+def view_distance(a: tuple, b: tuple, period: float, gate_m: float = MATCH_GATE_M) -> tuple[float, int]:
+    """Mean per-joint distance (m) between two sources, each (t, ids, joints, states): every frame of a
+    paired with b's frame nearest in time (within half a `period`), bodies matched per frame
+    (Hungarian, gated), over the joints both track. Returns (distance, body pairs compared)."""
+    t_a, ids_a, joints_a, states_a = a
+    t_b, ids_b, joints_b, states_b = b
+    if len(t_a) == 0 or len(t_b) == 0:
+        return float("nan"), 0
+    i = _nearest(t_b, t_a)
+    ok = np.abs(t_b[i] - t_a) <= 0.5 * period
+    ja = np.where((states_a == TrackingState.Tracked)[..., None], joints_a, np.nan)[ok]
+    jb = np.where((states_b == TrackingState.Tracked)[..., None], joints_b, np.nan)[i[ok]]
+    present = ids_b[i[ok]] >= 0
+    matching = match_bodies(ids_a[ok], ja, np.where(present[..., None, None], jb, np.nan), present, gate_m)
+    pa, _ = person_tracks(matching, ja, states_a[ok])
+    d = np.linalg.norm(pa - jb, axis=-1)
+    finite = np.isfinite(d)
+    return (float(d[finite].mean()) if finite.any() else float("nan")), int((matching.body >= 0).sum())
+
+
+def _nearest(t_sorted: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Index of the entry of t_sorted (N,) nearest to each of t (M,)."""
+    if len(t_sorted) == 1:
+        return np.zeros(len(t), np.int64)
+    i = np.clip(np.searchsorted(t_sorted, t), 1, len(t_sorted) - 1)
+    return np.where(np.abs(t_sorted[i - 1] - t) <= np.abs(t_sorted[i] - t), i - 1, i)

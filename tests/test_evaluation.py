@@ -279,3 +279,30 @@ def test_eq3_on_real_two_kinect_walking_pairs_frames_closer_than_the_server(shar
     assert n_eq3 > 0.95 * n_server
     # Real sensors, no truth: the offset eq. 3 finds pairs the views 3 % closer than the server did.
     assert by_eq3 < 0.97 * by_server
+
+
+def test_eval_across_views_measures_sensor_agreement_without_truth(tmp_path, capsys):
+    import json
+
+    from test_sync import write_synthetic_session
+
+    from kcapture.cli import main
+
+    # k2 captures at the same instants as k0, so the two differ by their noise alone.
+    write_synthetic_session(tmp_path, {"k0": 0.0, "k1": 0.0321, "k2": -0.2}, np.random.default_rng(4),
+                            phases=(0.0, 0.011, 0.0))
+    (tmp_path / "truth" / "calib_joints.npz").unlink()  # no truth needed
+    out = tmp_path / "views.json"
+    assert main(["eval", "--session", str(tmp_path), "--take", "calib_motion", "--across-views",
+                 "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    rows = {r["name"]: r for r in json.loads(out.read_text())}
+    assert rows["k0"]["bodies_per_frame"] == 1.0
+    assert rows["k0"]["tracked_share"] == pytest.approx(0.95, abs=0.02)  # 5 % Inferred by construction
+    # White noise of 1 cm per axis: the second difference has sqrt(6) sigma per axis.
+    white = np.sqrt(6) * 0.01 * FPS ** 2 * 2 * np.sqrt(2 / np.pi)
+    assert rows["k2"]["jitter"] == pytest.approx(white, rel=0.1)
+    table = {line.split()[0]: line.split()[1:] for line in printed.splitlines()[-3:]}
+    # Two sensors with 1 cm noise per axis each disagree by sigma sqrt(2) * 2 sqrt(2 / pi) on average.
+    assert float(table["k0"][2]) == pytest.approx(1e3 * 0.01 * np.sqrt(2) * 2 * np.sqrt(2 / np.pi), rel=0.1)
+    assert float(table["k0"][1]) > 100  # k1 is behind the person: its labels are mirrored

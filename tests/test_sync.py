@@ -151,9 +151,10 @@ def test_track_from_frames_sorts_and_drops_duplicates():
     np.testing.assert_array_equal(track.joints[2, 0], frames[2].positions[0])
 
 
-def write_synthetic_session(root, offsets, rng):
+def write_synthetic_session(root, offsets, rng, phases=(0.0, 0.011, 0.022)):
     """A session folder with calib_motion recordings of the synthetic motion (main, behind, side),
-    a malformed datagram in each; returns the rig with true extrinsics and zero time offsets."""
+    a malformed datagram in each, capture phases (s) per sensor; truth/rig.yaml and
+    truth/calib_joints.npz; returns the rig with true extrinsics and zero time offsets."""
     from kcapture.protocol import encode
     from kcapture.recording import write_recording
     from kcapture.rig import Rig, SensorCalib, write_rig
@@ -162,7 +163,7 @@ def write_synthetic_session(root, offsets, rng):
     poses = {"k0": MAIN, "k1": BEHIND, "k2": SIDE}
     sensors = {}
     for i, (name, T) in enumerate(poses.items()):
-        track = sensor_track(T, offsets[name], rng, duration=8.0, phase=0.011 * i, drop=0.05,
+        track = sensor_track(T, offsets[name], rng, duration=8.0, phase=phases[i], drop=0.05,
                              mirrored=name == "k1")
         records = [(int(round(a * 1e6)), encode(Frame(i, s, int(round(t * 1e6)), tracking_ids=ids,
                                                       positions=j, states=st)))

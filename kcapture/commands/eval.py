@@ -13,10 +13,14 @@ def register(sub) -> None:
         description="Print the paper's Table 2 layout (Tracked, lost, rate) for each single sensor and "
                     "the fused output, with MPJPE (overall, end joints), the left/right swap rate, "
                     "jitter (mean acceleration), bone-length variation and id switches, against "
-                    "SESSION/truth. --compare fuses the session's recordings with each mode named.")
+                    "SESSION/truth. --compare fuses the session's recordings with each mode named. "
+                    "--across-views needs no truth: the sources' agreement with each other, "
+                    "Tracked share, jitter and bone-length variation (for real captures).")
     p.add_argument("--fused", type=Path, help="fused JSON lines to evaluate")
-    p.add_argument("--truth", type=Path, required=True, metavar="SESSION",
-                   help="simulated session folder with truth/")
+    p.add_argument("--truth", "--session", dest="session", type=Path, required=True, metavar="SESSION",
+                   help="session folder (with truth/ unless --across-views)")
+    p.add_argument("--across-views", action="store_true",
+                   help="compare the sources with each other instead of with the truth")
     p.add_argument("--take", default="take", help="take name (default take; calib_motion also works)")
     p.add_argument("--rig", type=Path, help="rig.yaml for the sensors and --compare "
                                             "(default SESSION/truth/rig.yaml)")
@@ -68,19 +72,19 @@ def sensor_arrays(track, calib):
 def run(args: argparse.Namespace) -> int:
     from kcapture.commands.calibrate_sync import read_track
     from kcapture.errors import KcaptureError
-    from kcapture.evaluation import evaluate, fused_arrays
+    from kcapture.evaluation import evaluate, fused_arrays, view_stats
     from kcapture.fused import read_fused
     from kcapture.rig import read_rig
     from kcapture.session import read_session
 
     modes = [m.strip() for m in (args.compare or "").split(",") if m.strip()]
-    if args.fused is None and not modes:
+    if args.fused is None and not modes and (args.no_sensors or not args.across_views):
         raise ValueError("nothing to evaluate: give --fused FILE or --compare MODES")
-    session = read_session(args.truth)
-    truth = read_truth(truth_path(session, args.take))
+    session = read_session(args.session)
+    truth = None if args.across_views else read_truth(truth_path(session, args.take))
     need_rig = modes or not args.no_sensors
     rig = read_rig(args.rig or session.truth_dir / "rig.yaml") if need_rig else None
-    reports = []
+    sources = []  # (name, (t, ids, joints, states))
     if not args.no_sensors:
         for name, calib in rig.sensors.items():
             path = session.recording(name, args.take)
@@ -88,9 +92,9 @@ def run(args: argparse.Namespace) -> int:
                 print(f"{name}: no recording {path}, skipped", file=sys.stderr)
                 continue
             track, _ = read_track(path)
-            reports.append(evaluate(name, *sensor_arrays(track, calib), *truth))
+            sources.append((name, sensor_arrays(track, calib)))
     if args.fused is not None:
-        reports.append(evaluate(args.fused.stem, *fused_arrays(list(read_fused(args.fused))), *truth))
+        sources.append((args.fused.stem, fused_arrays(list(read_fused(args.fused)))))
     if modes:
         try:
             from kcapture.offline import fuse_session
@@ -98,19 +102,53 @@ def run(args: argparse.Namespace) -> int:
             raise KcaptureError(f"--compare needs the offline fuser ({e})") from e
         for mode in modes:
             print(f"fusing {args.take} with {mode} ...", file=sys.stderr)
-            frames = fuse_session(session, rig, take=args.take, fusion=mode)
-            reports.append(evaluate(mode, *fused_arrays(frames), *truth))
+            sources.append((mode, fused_arrays(fuse_session(session, rig, take=args.take, fusion=mode))))
+    if args.across_views:
+        stats = [view_stats(name, *arrays) for name, arrays in sources]
+        print(format_across_views(stats, sources, 1.0 / session.fps))
+        if args.json:
+            write_json(args.json, [{k: v for k, v in vars(st).items()} for st in stats])
+        return 0
+    reports = [evaluate(name, *arrays, *truth) for name, arrays in sources]
     print(format_table(reports))
     if args.per_joint:
         print()
         print(format_per_joint(reports))
     if args.json:
-        import json
-
-        from kcapture.fileio import atomic_write_text
-
-        atomic_write_text(args.json, json.dumps([report_to_dict(r) for r in reports], indent=1) + "\n")
+        write_json(args.json, [report_to_dict(r) for r in reports])
     return 0
+
+
+def write_json(path: Path, rows: list) -> None:
+    import json
+    import math
+
+    from kcapture.fileio import atomic_write_text
+
+    def clean(v):
+        return None if isinstance(v, float) and not math.isfinite(v) else v
+
+    rows = [{k: clean(v) for k, v in row.items()} for row in rows]
+    atomic_write_text(path, json.dumps(rows, indent=1) + "\n")
+
+
+def format_across_views(stats, sources, period: float) -> str:
+    """Per source: frames, bodies per frame, Tracked share, jitter, bone sd; then the mean per-joint
+    distance (mm) between every two sources over the joints both track."""
+    from kcapture.evaluation import view_distance
+
+    lines = [f"{'source':<12}{'frames':>7}{'bodies':>8}{'Tracked %':>10}{'jitter':>8}{'bone sd mm':>11}"]
+    for st in stats:
+        lines.append(f"{st.name:<12}{st.frames:>7d}{st.bodies_per_frame:>8.2f}{100 * st.tracked_share:>10.1f}"
+                     f"{st.jitter:>8.2f}{1e3 * st.bone_std:>11.1f}")
+    lines += ["", "mean distance between sources, mm (Tracked joints of matched bodies)",
+              f"{'':<12}" + "".join(f"{name:>12}" for name, _ in sources)]
+    for name_a, a in sources:
+        row = []
+        for name_b, b in sources:
+            row.append(f"{'-':>12}" if name_a == name_b else f"{1e3 * view_distance(a, b, period)[0]:>12.1f}")
+        lines.append(f"{name_a:<12}" + "".join(row))
+    return "\n".join(lines)
 
 
 def format_table(reports) -> str:
