@@ -226,11 +226,6 @@ class Aligner:
                                  self._active(tr, self._now))
                 for name, tr in self._tracks.items()}
 
-    @property
-    def lag_estimate_s(self) -> float:
-        """Smallest recent (arrival - world time) over the sensors: maps world time to collector time."""
-        return self._lag_est
-
     # ---- clock ----
 
     def _world_time(self, tr: _Track, frame: Frame, arrival_s: float) -> float:

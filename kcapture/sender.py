@@ -12,7 +12,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 
-from kcapture.protocol import HEADER_SIZE, MAGIC, Frame, encode, seq_delta
+from kcapture.protocol import HEADER_SIZE, MAGIC, encode, seq_delta
 
 _SENSOR_ID = struct.Struct("<H")  # header offset 6
 _SEQ_TS = struct.Struct("<IQ")  # header offset 8: seq u32, timestamp_us u64
@@ -70,12 +70,6 @@ def replay_schedule(records: list[tuple[int, bytes]], sensor_id: int | None = No
         if not loop:
             return
         lap += 1
-
-
-def frame_schedule(items: Iterable[tuple[float, Frame]]) -> Iterator[tuple[float, bytes]]:
-    """Encode (send time s, Frame) pairs, e.g. from the simulator's live stream."""
-    for t, frame in items:
-        yield t, encode(frame)
 
 
 def send_paced(schedule: Iterable[tuple[float, bytes]], address: tuple[str, int],
