@@ -1,4 +1,4 @@
-"""Metrics of skeleton streams against ground truth: pure functions on arrays.
+"""Metrics of skeleton streams against ground truth, or against each other: pure functions on arrays.
 
 A source (the fused output, or one sensor mapped to world) is given as frames of bodies:
 t (F,) world seconds; ids (F, B) body ids (-1 where a frame has fewer than B bodies);
@@ -12,6 +12,8 @@ Metrics (the paper's Table 2 and the failure cases it names):
 - left/right swap rate: frames whose lateral joints lie closer to the mirrored truth than to the truth;
 - jitter: mean magnitude of the joints' acceleration (second difference over time), m/s^2;
 - bone-length variation: standard deviation of each bone's length over time, m.
+Without truth (`view_stats`, `view_distance`): the Tracked share, jitter and bone-length variation of
+each source, and the mean distance between two sources' matched bodies.
 """
 
 from __future__ import annotations
