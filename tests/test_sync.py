@@ -230,3 +230,21 @@ def test_calibrate_sync_on_simulated_session_recovers_true_offsets(tmp_path, lay
     errors_ms = [1e3 * (rig.sensors[n].time_offset - truth.sensors[n].time_offset) for n in truth.names]
     assert max(abs(e) for e in errors_ms) < 3.0, errors_ms
     assert set(rig.dmax) == set(truth.names)
+
+
+def test_offset_invariants_world_change_and_swapped_roles():
+    from kcapture.transforms import make_transform, rotation_from_axis_angle
+
+    rng = np.random.default_rng(21)
+    offset = 0.2345
+    main = sensor_track(MAIN, 0.0, rng, duration=8.0, drop=0.05)
+    other = sensor_track(SIDE, offset, rng, duration=8.0, phase=0.009, drop=0.05)
+    r = estimate_offset(main, other, MAIN, SIDE)
+    # Another world frame (the same rigid change applied to both sensors) changes nothing.
+    T_new_from_world = make_transform(rotation_from_axis_angle(np.array([0.3, 1.0, -0.2]), 1.1), [2, -1, 5])
+    moved = estimate_offset(main, other, T_new_from_world @ MAIN, T_new_from_world @ SIDE)
+    assert moved.time_offset == pytest.approx(r.time_offset, abs=1e-9)
+    # With the roles swapped, the other sensor's clock is the reference: the offset changes sign.
+    back = estimate_offset(other, main, SIDE, MAIN, prior=-r.time_offset)
+    assert back.time_offset == pytest.approx(-r.time_offset, abs=0.002)
+    assert abs(r.time_offset - offset) < 0.003
