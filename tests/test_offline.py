@@ -77,3 +77,23 @@ def test_fuse_reports_a_missing_take(tmp_path, capsys):
                "calib_motion", "--out", str(tmp_path / "x.jsonl")])
     assert rc == 1
     assert "calib_motion" in capsys.readouterr().err and not (tmp_path / "x.jsonl").exists()
+
+
+def test_fuse_session_of_a_simulated_session_follows_the_truth(tmp_path):
+    from kcapture.rig import read_rig
+    from kcapture.simulator import SimConfig
+    from kcapture.simulator import write_session as write_simulated_session
+
+    session = write_simulated_session(tmp_path / "sim", SimConfig(duration=4.0, loss=0.1), images=False,
+                                      progress=False)
+    rig = read_rig(session.truth_dir / "rig.yaml")
+    frames = fuse_session(session, rig, fusion="robust")
+    truth = np.load(session.truth_dir / "joints.npz")
+    errors = []
+    for f in frames:
+        i = int(np.argmin(np.abs(truth["t"] - f.t)))
+        if f.bodies and abs(truth["t"][i] - f.t) < 0.02:
+            ok = f.bodies[0].state == 2
+            errors.append(np.linalg.norm(f.bodies[0].joints[ok] - truth["joints"][i, 0][ok], axis=-1).mean())
+    assert len(errors) > 0.6 * len(truth["t"])
+    assert np.median(errors) < 0.06  # robust fusion of the simulated tracker (2-3 cm noise, a back view)
