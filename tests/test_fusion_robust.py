@@ -285,3 +285,33 @@ def test_simulated_ring_three_people_keep_ids():
     best = min(reports[n].mpjpe.overall for n in sim_rig.names)
     assert reports["robust"].id_switches <= 1
     assert reports["robust"].mpjpe.overall <= 0.6 * best
+
+
+def test_real_two_kinect_logs_steadier_than_the_mean(shared_data):
+    """Real Kinect v2 pairs (KinectMultiTrack, parallel sensors, already in one frame, no sensor
+    poses or states): robust without its pose-based parts halves the jitter of the plain mean and
+    keeps bone lengths at least as steady. The truth used: a person's bones do not change length."""
+    from kcapture.evaluation import bone_length_std, jitter
+    from kcapture.kinectmultitrack import mean_fusion, read_multitrack
+
+    log = read_multitrack(next((shared_data / "kinect2x_kinectmultitrack").glob("Study_10_Kinect_0_*.csv")))
+    rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
+    options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False)
+    for scenario in (2, 3):  # stepping, walking
+        take = log.select(scenario)
+        fuser = RobustFuser(rig, options)
+        fused = np.full((len(take.t), N_JOINTS, 3), np.nan)
+        for i, t in enumerate(take.t):
+            views = []
+            for v in range(2):
+                joints = take.joints[i, v]
+                if np.isfinite(joints).any():
+                    states = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
+                    views.append(SensorView(v, f"k{v}", t, np.array([1], np.uint64), joints[None],
+                                            states[None], np.eye(4)))
+            bodies = fuser.step(i, t, views).bodies
+            if bodies:
+                fused[i] = bodies[0].joints
+        plain = mean_fusion(take.joints)
+        assert jitter(take.t, fused) < 0.6 * jitter(take.t, plain)
+        assert np.nanmean(bone_length_std(fused)) < np.nanmean(bone_length_std(plain))
