@@ -61,28 +61,28 @@ class JsonlSink:
             self._part = self.path.with_name(self.path.name + ".part")
             self._f = open(self._part, "w", encoding="utf-8")
         self.lines = 0
-        self._broken = False
+        self.broken = False  # stdout was closed by its reader
 
     def write(self, frame: FusedFrame) -> None:
-        if self._broken:
+        if self.broken:
             return
         try:
             self._f.write(frame_to_json(frame) + "\n")
             if self.stdout:
                 self._f.flush()
         except BrokenPipeError:
-            self._broken = True
+            self.broken = True
             log.warning("jsonl: stdout closed, no more output")
             return
         self.lines += 1
 
     def close(self) -> None:
         if self.stdout:
-            if not self._broken:
+            if not self.broken:
                 try:
                     self._f.flush()
                 except BrokenPipeError:
-                    self._broken = True
+                    self.broken = True
             return
         if not self._f.closed:
             self._f.flush()

@@ -162,11 +162,16 @@ def _serve_until_ctrl_c(collector, sock, stop, args, status) -> bool:
         interrupted.set()
         stop.set()
 
+    def on_status():
+        status.update()
+        if all(getattr(sink, "broken", False) for sink in collector.sinks):
+            stop.set()  # e.g. `kcapture run | head`: nobody reads the output any more
+
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGINT, on_sigint)
     try:
-        serve(collector, sock, stop, frames=args.frames, duration_s=args.duration, on_status=status.update)
+        serve(collector, sock, stop, frames=args.frames, duration_s=args.duration, on_status=on_status)
     except KeyboardInterrupt:
         interrupted.set()
     finally:
