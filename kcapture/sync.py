@@ -30,6 +30,7 @@ DEFAULT_F_MAX_S: Final = 1.0  # search window of eq. 3, seconds either side of t
 CLIP_M: Final = 0.3  # a joint farther than this from its partner counts as this far (outliers)
 NOISE_FLOOR_M: Final = 0.005  # joint noise is never taken below this when weighting joints
 MIN_JOINTS: Final = 5  # Tracked joints both skeletons must share for a frame pair to count
+_LOCAL: Final = 4  # shifts either side of pass 1's best that the weighted pass 2 re-examines
 _LATERAL: Final = np.array([j for pair in MIRROR_PAIRS for j in pair])
 
 
@@ -100,9 +101,9 @@ class OffsetResult:
     shift_frames: the best whole-frame shift of eq. 3 relative to the prior; whole_frame_offset: the
     offset that shift means (s), eq. 3's answer before refinement; subframe: the parabola's
     correction in frames (within +-1); shifts (K,) and costs (K,) m^2: the cost curve of eq. 3 over the
-    search window; pairs: frame pairs in the refined estimate; swapped: how many of them matched
-    better with left/right swapped; rms_m: root of the cost at the best shift; agreement: fraction of
-    main frames whose own eq. 3 minimum lies within one frame of the global one.
+    search window (joints weighted equally); pairs: frame pairs in the refined estimate; swapped: how
+    many of them matched better with left/right swapped; rms_m: root of the cost at the best shift;
+    agreement: fraction of main frames whose own eq. 3 minimum lies within one frame of the global one.
     """
 
     time_offset: float
@@ -198,34 +199,43 @@ def estimate_offset(main: Track, other: Track, T_world_from_main: np.ndarray,
                                                         weights, labellings)
         return cost, swapped, np.where(ok, w0 - on.t[np.maximum(idx, 0)], np.nan), d2
 
-    def curve_for(weights: np.ndarray):
-        per_frame = np.stack([costs_at(int(k), weights)[0] for k in shifts])  # (K, M)
+    def curve_for(ks: np.ndarray, weights: np.ndarray):
+        per_frame = np.stack([costs_at(int(k), weights)[0] for k in ks])  # (K, M)
         counts = np.isfinite(per_frame).sum(1)
         with np.errstate(invalid="ignore", divide="ignore"):
             curve = np.nansum(per_frame, 1) / counts
         return per_frame, np.where(counts >= 10, curve, np.nan)
 
-    # Pass 1 with equal weights finds the best shift; the joints' residuals there estimate each joint's
-    # noise, and pass 2 weights the joints by its inverse (the maximum-likelihood cost under Gaussian
-    # noise), so that noisy end joints do not drown the steadier torso.
-    weights = np.ones(N_JOINTS)
-    for _ in range(2):
-        per_frame, curve = curve_for(weights)
-        if not np.isfinite(curve).any():
-            raise CalibrationError(f"no shift within +-{f_max_s:g} s of the prior {prior:+.3f} s gives 10 "
-                                   f"frame pairs sharing {MIN_JOINTS} Tracked joints ({len(main)} main, "
-                                   f"{len(other)} other frames)")
-        best = int(np.nanargmin(curve))
+    # Pass 1 with equal weights over the whole window finds the best shift; the joints' residuals there
+    # estimate each joint's noise, and pass 2 (near the best shift) weights the joints by its inverse
+    # (the maximum-likelihood cost under Gaussian noise), so noisy end joints do not drown the torso.
+    per_frame, curve = curve_for(shifts, np.ones(N_JOINTS))
+    if not np.isfinite(curve).any():
+        raise CalibrationError(f"no shift within +-{f_max_s:g} s of the prior {prior:+.3f} s gives 10 "
+                               f"frame pairs sharing {MIN_JOINTS} Tracked joints ({len(main)} main, "
+                               f"{len(other)} other frames)")
+    def check_edge(best: int) -> None:
         if best in (0, len(shifts) - 1):
             raise CalibrationError(f"the best shift lies on the edge of the +-{f_max_s:g} s search window "
                                    f"({shifts[best] * period + prior:+.3f} s); widen the window or fix the "
                                    "prior")
+
+    best = int(np.nanargmin(curve))
+    weights = np.ones(N_JOINTS)
+    for _ in range(2):
+        check_edge(best)
         d2 = costs_at(int(shifts[best]), weights)[3]
         seen = np.isfinite(d2).sum(0)
         with np.errstate(invalid="ignore", divide="ignore"):
             noise = np.nansum(d2, 0) / seen
         weights = np.where(seen >= 10, 1.0 / np.maximum(noise, NOISE_FLOOR_M ** 2), 0.0)
         weights = weights / weights.max() if weights.max() > 0 else np.ones(N_JOINTS)
+        near = np.arange(max(best - _LOCAL, 0), min(best + _LOCAL, len(shifts) - 1) + 1)
+        local = curve_for(shifts[near], weights)[1]
+        if not np.isfinite(local).any():
+            break
+        best = int(near[np.nanargmin(local)])
+    check_edge(best)
     # Refine on the main frames that have partners at all three shifts around the best one.
     trio = [costs_at(int(shifts[best + d]), weights) for d in (-1, 0, 1)]
     both = np.all([np.isfinite(c) for c, _, _, _ in trio], axis=0)
