@@ -116,20 +116,15 @@ class LeftRight:
         else:
             self._update_facing(p, t, normals, weight, up)
         dots = normals @ p.facing
-        centre = np.nanmean(joints[seen][:, :, :], axis=(0, 1)) if seen.any() else np.zeros(3)
+        centre = np.nanmean(joints[seen], axis=(0, 1)) if seen.any() else np.zeros(3)
         geo = _unit(planar(sensor_pos - centre, up)) @ p.facing
         h = self.hysteresis
-        back = np.zeros(S, bool)
-        for s, sid in enumerate(sensor_ids):
-            if not seen[s]:
-                continue
-            if np.isfinite(dots[s]) and abs(dots[s]) > h:
-                back[s] = dots[s] < 0
-            elif abs(geo[s]) > h:
-                back[s] = geo[s] < 0
-            else:
-                back[s] = bool(p.back.get(sid, geo[s] < 0))
-            p.back[sid] = bool(back[s])
+        last = np.array([p.back.get(sid, np.nan) for sid in sensor_ids], np.float64)
+        with np.errstate(invalid="ignore"):
+            fallback = np.where(np.isnan(last), geo < 0, last > 0.5)
+            back = np.where(np.abs(dots) > h, dots < 0, np.where(np.abs(geo) > h, geo < 0, fallback))
+        back &= seen
+        p.back.update({sid: bool(b) for sid, b, ok in zip(sensor_ids, back, seen) if ok})
         if feet_ok:
             agree = float(p.facing @ _unit(feet))
             p.feet_score = FEET_DECAY * p.feet_score - agree
