@@ -248,3 +248,24 @@ def test_offset_invariants_world_change_and_swapped_roles():
     back = estimate_offset(other, main, SIDE, MAIN, prior=-r.time_offset)
     assert back.time_offset == pytest.approx(-r.time_offset, abs=0.002)
     assert abs(r.time_offset - offset) < 0.003
+
+
+def test_calibrate_sync_from_one_recording_of_all_sensors(tmp_path, capsys):
+    from kcapture.cli import main
+    from kcapture.protocol import encode
+    from kcapture.recording import read_recording, write_recording
+    from kcapture.rig import read_rig
+
+    offsets = {"k0": -5.0, "k1": -5.0 + 0.0173, "k2": -5.4321}  # the rig's main offset stays 0
+    write_synthetic_session(tmp_path, offsets, np.random.default_rng(8))
+    records = [r for name in offsets for r in read_recording(tmp_path / name / "calib_motion.kcrec")]
+    records.append((records[0][0], encode(Frame(9, 0, 5))))  # a sensor id the rig does not know
+    write_recording(tmp_path / "all.kcrec", sorted(records, key=lambda r: r[0]))
+    out = tmp_path / "synced.yaml"
+    assert main(["calibrate-sync", "--recording", str(tmp_path / "all.kcrec"), "--rig",
+                 str(tmp_path / "rig.yaml"), "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "bad_length 3" in err and "sensor ids not in the rig: 9" in err
+    rig = read_rig(out)
+    for name in ("k1", "k2"):
+        assert abs(rig.sensors[name].time_offset - (offsets[name] - offsets["k0"])) < 0.003
