@@ -74,38 +74,28 @@ class RobustOptions:
 
 
 def weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Component-wise weighted median over axis 0, interpolated between the weight centres (so two
-    points give their weighted mean). values (K, ..., 3), weights (K, ...) >= 0 -> (..., 3);
-    NaN where all weights are 0."""
+    """Component-wise weighted median over axis 0: the value at which the cumulative weight first
+    reaches half, except that two points give their weighted mean (a median of two is no choice).
+    values (K, ..., 3), weights (K, ...) >= 0 -> (..., 3); NaN where all weights are 0."""
     return _weighted_median(values, weights[None])[0]
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Weighted medians of values (K, ..., 3) over K for M weight sets (M, K, ...) -> (M, ..., 3),
     sorting the values once."""
-    x = np.where(np.isfinite(values), values, np.inf)
-    order = np.argsort(x, axis=0)
-    xs = np.take_along_axis(x, order, 0)[None]
+    x = np.where(np.isfinite(values), values, 0.0)
+    order = np.argsort(np.where(np.isfinite(values), values, np.inf), axis=0)  # (K, ..., 3)
+    xs = np.take_along_axis(x, order, 0)
     w = np.broadcast_to(weights[..., None], weights.shape + (3,))
-    ws = np.take_along_axis(w, np.broadcast_to(order[None], w.shape), 1)
+    ws = np.take_along_axis(w, np.broadcast_to(order[None], w.shape), 1)  # (M, K, ..., 3)
     cum = np.cumsum(ws, axis=1)
-    centre = cum - 0.5 * ws
-    half = 0.5 * cum[:, -1:]
-    valid = ws > 0
-    k = np.argmax((centre >= half) & valid, axis=1)[:, None]
-    K = ws.shape[1]
-    index = np.where(valid, np.arange(K).reshape((1, K) + (1,) * (ws.ndim - 2)), -1)
-    prev = np.maximum.accumulate(index, axis=1)
-    km = np.take_along_axis(prev, np.maximum(k - 1, 0), 1)
-    km = np.where(k > 0, km, -1)
-    safe = np.maximum(km, 0)
-    xs = np.broadcast_to(xs, ws.shape)
-    x1, c1 = np.take_along_axis(xs, k, 1)[:, 0], np.take_along_axis(centre, k, 1)[:, 0]
-    x0, c0 = np.take_along_axis(xs, safe, 1)[:, 0], np.take_along_axis(centre, safe, 1)[:, 0]
+    total = cum[:, -1]
+    k = np.argmax(cum >= 0.5 * total[:, None], axis=1)  # (M, ..., 3)
+    median = np.take_along_axis(np.broadcast_to(xs[None], ws.shape), k[:, None], 1)[:, 0]
     with np.errstate(invalid="ignore", divide="ignore"):
-        f = np.clip((half[:, 0] - c0) / (c1 - c0), 0.0, 1.0)
-        out = np.where(km[:, 0] < 0, x1, x0 + f * (x1 - x0))
-    return np.where(half[:, 0] > 0, out, np.nan)
+        mean = np.einsum("mk...,k...->m...", ws, xs) / total
+    two = (weights > 0).sum(1)[..., None] == 2
+    return np.where(total > 0, np.where(two, mean, median), np.nan)
 
 
 def reject_outliers(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarray,
