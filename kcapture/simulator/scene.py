@@ -75,7 +75,8 @@ def board_mesh(board: Board, T_room_from_board: np.ndarray) -> o3d.geometry.Tria
 def make_room(rng: np.random.Generator, board: Board | None = None,
               T_room_from_board: np.ndarray | None = None, n_boxes: int = 6,
               sensors_T_room_from_sensor: list | None = None) -> o3d.geometry.TriangleMesh:
-    """Floor, four walls, `n_boxes` furniture boxes and optionally the world board (a thin box).
+    """Floor, four walls, `n_boxes` pieces of furniture (boxes and drums) and optionally the world
+    board (a thin box).
 
     With the sensors' poses given (list of (4, 4)), the boxes stand where most sensors see them, at
     1.3-2.2 m from the room origin, clear of the board and of the sensors' view of it, at least 1.2 m
@@ -95,9 +96,17 @@ def make_room(rng: np.random.Generator, board: Board | None = None,
         if T_room_from_board is None:
             raise ValueError("make_room: a board needs its T_room_from_board")
         parts.append(board_mesh(board, T_room_from_board))
-    for centre, size, yaw in _furniture(rng, n_boxes, sensors_T_room_from_sensor, board, T_room_from_board):
-        T = _translation(centre[0], 0.0, centre[1], yaw) @ _translation(-size[0] / 2, 0, -size[2] / 2)
-        parts.append(_box(tuple(size), T))
+    furniture = _furniture(rng, n_boxes, sensors_T_room_from_sensor, board, T_room_from_board)
+    for i, (centre, size, yaw) in enumerate(furniture):
+        if i % 3 != 2:  # a round table or bin: curved surfaces fix the directions flat faces leave free
+            radius = float(size[[0, 2]].min() / 2)
+            drum = o3d.geometry.TriangleMesh.create_cylinder(radius, float(size[1]), resolution=48)
+            drum.transform(_translation(centre[0], size[1] / 2, centre[1])
+                           @ np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]]))
+            parts.append(drum)
+        else:
+            T = _translation(centre[0], 0.0, centre[1], yaw) @ _translation(-size[0] / 2, 0, -size[2] / 2)
+            parts.append(_box(tuple(size), T))
     room = o3d.geometry.TriangleMesh()
     for part in parts:
         room += part
@@ -106,46 +115,57 @@ def make_room(rng: np.random.Generator, board: Board | None = None,
 
 def _furniture(rng: np.random.Generator, n_boxes: int, sensor_poses: list | None, board: Board | None,
                T_room_from_board: np.ndarray | None) -> list[tuple[np.ndarray, np.ndarray, float]]:
-    """(centre (x, z), size (3,), yaw) of each furniture box, in the room frame."""
-    sizes = rng.uniform([0.4, 0.5, 0.4], [0.9, 1.3, 0.8], size=(n_boxes, 3))
-    yaws = rng.uniform(-np.pi, np.pi, n_boxes)
+    """(centre (x, z), size (3,), yaw) of each furniture box, in the room frame.
+
+    With sensors, a box faces the room origin (so neighbouring sensors see the same face), stands
+    where most sensors have it in view, and hides no part of the board from any sensor.
+    """
     if not sensor_poses:
+        sizes = rng.uniform([0.4, 0.6, 0.4], [0.8, 1.4, 0.8], size=(n_boxes, 3))
         angles = 2 * np.pi * (np.arange(n_boxes) + rng.uniform(0.1, 0.9, n_boxes)) / max(n_boxes, 1)
         radii = rng.uniform(2.4, 2.9, n_boxes)
         centres = np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)
-        return list(zip(centres, sizes, yaws))
+        return list(zip(centres, sizes, -angles + rng.normal(0, 0.2, n_boxes)))
     poses = [check_transform(T, "T_room_from_sensor") for T in sensor_poses]
-    n_cand = 400
-    angles, radii = rng.uniform(-np.pi, np.pi, n_cand), np.sqrt(rng.uniform(1.3 ** 2, 2.2 ** 2, n_cand))
+    n_cand = 600
+    sizes = rng.uniform([0.4, 0.5, 0.4], [0.8, 1.4, 0.8], size=(n_cand, 3))
+    reach = 0.75 * sizes[:, [0, 2]].max(axis=1)  # footprint radius
+    angles, radii = rng.uniform(-np.pi, np.pi, n_cand), np.sqrt(rng.uniform(1.2 ** 2, 2.2 ** 2, n_cand))
     cand = np.stack([radii * np.cos(angles), radii * np.sin(angles)], axis=1)
     score = np.zeros(n_cand)
     keep = np.ones(n_cand, dtype=bool)
-    for T in poses:
-        offset = np.column_stack([cand[:, 0], np.full(n_cand, 0.5), cand[:, 1]]) - T[:3, 3]
-        local = offset @ T[:3, :3]  # sensor frame: +Z forward, +X left
-        dist = np.linalg.norm(local, axis=1)
-        seen = (local[:, 2] > 0) & (np.abs(local[:, 0]) < 0.55 * local[:, 2]) & (dist < 4.0)
-        score += seen
-        keep &= np.hypot(offset[:, 0], offset[:, 2]) > 1.2
-        if T_room_from_board is not None:  # not between the sensor and the board
-            to_board = T_room_from_board[:3, 3] - T[:3, 3]
-            to_board, offset_xz = to_board[[0, 2]], offset[:, [0, 2]]
-            along = offset_xz @ to_board / np.linalg.norm(to_board)
-            across = np.abs(offset_xz @ [-to_board[1], to_board[0]]) / np.linalg.norm(to_board)
-            keep &= (along > np.linalg.norm(to_board)) | (across > 1.8)
+    board_pts = None
     if board is not None and T_room_from_board is not None:
         lo, hi = board_extent(board)
+        gx, gy = np.meshgrid(np.linspace(lo[0], hi[0], 5), np.linspace(lo[1], hi[1], 5))
+        grid = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+        board_pts = grid @ T_room_from_board[:3, :3].T + T_room_from_board[:3, 3]
         local = (np.column_stack([cand[:, 0], np.zeros(n_cand), cand[:, 1]]) - T_room_from_board[:3, 3]) \
             @ T_room_from_board[:3, :3]
         gap = np.maximum(np.maximum(lo[:2] - local[:, :2], local[:, :2] - hi[:2]), 0)
-        keep &= np.linalg.norm(gap, axis=1) > 0.7
-    chosen: list[np.ndarray] = []
+        keep &= np.linalg.norm(gap, axis=1) > 0.5
+    for T in poses:
+        offset = np.column_stack([cand[:, 0], np.full(n_cand, 0.5), cand[:, 1]]) - T[:3, 3]
+        local = offset @ T[:3, :3]  # sensor frame: +Z forward, +X left
+        in_view = (local[:, 2] > 0) & (np.abs(local[:, 0]) < 0.6 * local[:, 2])
+        score += in_view & (np.linalg.norm(local, axis=1) < 4.0)
+        keep &= np.hypot(offset[:, 0], offset[:, 2]) > 1.2
+        if board_pts is not None:  # furniture on a sight line hides the board; allow a corner of it
+            hidden = np.zeros(n_cand)
+            for p in board_pts:
+                seg = (p - T[:3, 3])[[0, 2]]
+                t = np.clip(((cand - T[[0, 2], 3]) @ seg) / (seg @ seg), 0, 1)
+                near = np.linalg.norm(cand - (T[[0, 2], 3] + t[:, None] * seg), axis=1) < reach
+                hidden += near & (T[1, 3] + t * (p[1] - T[1, 3]) < sizes[:, 1] + 0.05)
+            keep &= hidden <= 2
+    chosen: list[int] = []
     for i in np.argsort(-(score + rng.uniform(0, 0.5, n_cand))):
         if len(chosen) == n_boxes:
             break
-        if keep[i] and all(np.linalg.norm(cand[i] - c) > 1.1 for c in chosen):
-            chosen.append(cand[i])
-    return list(zip(chosen, sizes, yaws))
+        if keep[i] and all(np.linalg.norm(cand[i] - cand[c]) > 1.1 for c in chosen):
+            chosen.append(i)
+    yaws = [-np.arctan2(cand[i, 1], cand[i, 0]) + rng.uniform(-0.45, 0.45) for i in chosen]
+    return list(zip(cand[chosen], sizes[chosen], yaws))
 
 
 def world_board_pose(sensors_T_room_from_sensor: list, board: Board | None = None) -> np.ndarray:

@@ -1,0 +1,364 @@
+"""Extrinsic calibration: each sensor's pose from the world-origin board (the paper's sec. 4.1), refined
+by depth ICP between the sensors (`kcapture.icp`).
+
+Marker stage: ChArUco corners in `extrinsics/ir.png` -> PnP (IPPE and SQPnP starts, Levenberg-Marquardt
+refinement, with the distortion) -> `T_cv_from_board` -> `T_board_from_sensor` through `T_cv_from_sensor`.
+The world is the main sensor's camera space (the paper's `A_n = K_0 K_n^-1`) or the board frame.
+All transforms (4, 4) float64, metres.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from kcapture.board import Board
+from kcapture.camera import Intrinsics, depth_to_points
+from kcapture.errors import CalibrationError
+from kcapture.transforms import T_cv_from_sensor, check_transform, invert, transform_difference
+
+PLANE_SIGMA_PX: Final = 0.5  # corner noise assumed when weighing image against depth
+PLANE_SIGMA_M: Final = 0.003  # depth noise of the board plane at a few metres
+PLANE_MAX_EXTRA_PX: Final = 0.5  # the depth-plane refinement is kept if the reprojection grows less
+PLANE_MIN_POINTS: Final = 200
+
+
+@dataclass(frozen=True)
+class MarkerPose:
+    """The world board seen by one sensor.
+
+    T_cv_from_board : (4, 4). reprojection_px : RMS corner reprojection error. plane : None, or a note
+    on the depth-plane refinement ("kept" or "rejected" with the numbers).
+    """
+
+    T_cv_from_board: np.ndarray
+    reprojection_px: float
+    n_corners: int
+    plane_refined: bool = False
+    plane_note: str = ""
+
+    @property
+    def T_board_from_sensor(self) -> np.ndarray:
+        return invert(self.T_cv_from_board) @ T_cv_from_sensor
+
+
+def _to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    import cv2
+
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))[0]
+    T[:3, 3] = np.ravel(tvec)
+    return T
+
+
+def _rms_px(obj: np.ndarray, img: np.ndarray, intr: Intrinsics, T: np.ndarray) -> float:
+    import cv2
+
+    rvec = cv2.Rodrigues(T[:3, :3])[0]
+    proj, _ = cv2.projectPoints(obj, rvec, T[:3, 3], intr.K, intr.dist_array)
+    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+
+
+def solve_board_pose(object_points: np.ndarray, image_points: np.ndarray,
+                     intr: Intrinsics) -> tuple[np.ndarray, float]:
+    """`T_cv_from_board` (4, 4) and RMS reprojection (px) of a planar board: the best of the IPPE and
+    SQPnP solutions, refined by Levenberg-Marquardt, with the distortion.
+
+    object_points : (N, 3) board metres, z = 0; image_points : (N, 2) pixels. N >= 4.
+    """
+    import cv2
+
+    obj = np.ascontiguousarray(object_points, np.float64).reshape(-1, 3)
+    img = np.ascontiguousarray(image_points, np.float64).reshape(-1, 2)
+    if len(obj) < 4:
+        raise CalibrationError(f"PnP needs at least 4 corners, got {len(obj)}")
+    candidates = []
+    for flag in (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP):
+        n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, intr.K, intr.dist_array, flags=flag)
+        candidates += [_to_T(r, t) for r, t in zip(rvecs[:n], tvecs[:n])]
+    candidates = [T for T in candidates if T[2, 3] > 0]
+    if not candidates:
+        raise CalibrationError("PnP found no solution with the board in front of the camera")
+    T0 = min(candidates, key=lambda T: _rms_px(obj, img, intr, T))
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, intr.K, intr.dist_array,
+                                      cv2.Rodrigues(T0[:3, :3])[0], T0[:3, 3].reshape(3, 1).copy())
+    T = _to_T(rvec, tvec)
+    return T, _rms_px(obj, img, intr, T)
+
+
+def board_plane_points(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarray,
+                       depth_m: np.ndarray, inset: float = 0.1) -> np.ndarray:
+    """(N, 3) OpenCV-frame depth points inside the board's printed area (shrunk by `inset` of a
+    square), selected through the marker pose."""
+    pts = depth_to_points(intr, depth_m).reshape(-1, 3)
+    ok = np.isfinite(pts).all(axis=1)
+    local = (pts[ok] - T_cv_from_board[:3, 3]) @ T_cv_from_board[:3, :3]
+    w, h = board.size_m
+    m = inset * board.square_length
+    inside = ((local[:, 0] > m) & (local[:, 0] < w - m) & (local[:, 1] > m) & (local[:, 1] < h - m)
+              & (np.abs(local[:, 2]) < 0.05))
+    return pts[ok][inside]
+
+
+def refine_with_depth_plane(pose: MarkerPose, object_points: np.ndarray, image_points: np.ndarray,
+                            intr: Intrinsics, board: Board, depth_m: np.ndarray) -> MarkerPose:
+    """Refine the marker pose jointly on the corners and on the board plane seen in depth.
+
+    Minimises (reprojection / 0.5 px)^2 + (depth point to board plane / 3 mm)^2. The result is kept
+    when the depth plane fits better and the reprojection RMS grows by less than 0.5 px (the image and
+    the depth agree); otherwise the marker pose is returned unchanged, with the reason in plane_note.
+    """
+    import cv2
+    from scipy.optimize import least_squares
+
+    plane_pts = board_plane_points(board, intr, pose.T_cv_from_board, depth_m)
+    if len(plane_pts) < PLANE_MIN_POINTS:
+        return MarkerPose(pose.T_cv_from_board, pose.reprojection_px, pose.n_corners, False,
+                          f"depth plane not used: {len(plane_pts)} board points in depth")
+    rng = np.random.default_rng(0)
+    if len(plane_pts) > 3000:
+        plane_pts = plane_pts[rng.choice(len(plane_pts), 3000, replace=False)]
+    obj = np.ascontiguousarray(object_points, np.float64).reshape(-1, 3)
+    img = np.ascontiguousarray(image_points, np.float64).reshape(-1, 2)
+
+    def plane_residual(T: np.ndarray) -> np.ndarray:
+        return (plane_pts - T[:3, 3]) @ T[:3, 2]  # signed distance to the board's z = 0 plane
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        proj, _ = cv2.projectPoints(obj, x[:3], x[3:], intr.K, intr.dist_array)
+        T = _to_T(x[:3], x[3:])
+        return np.concatenate([(proj.reshape(-1, 2) - img).ravel() / PLANE_SIGMA_PX,
+                               plane_residual(T) / PLANE_SIGMA_M])
+
+    x0 = np.concatenate([cv2.Rodrigues(pose.T_cv_from_board[:3, :3])[0].ravel(), pose.T_cv_from_board[:3, 3]])
+    sol = least_squares(residuals, x0, loss="huber", f_scale=3.0)
+    T = _to_T(sol.x[:3], sol.x[3:])
+    rms = _rms_px(obj, img, intr, T)
+    before = float(np.sqrt(np.mean(plane_residual(pose.T_cv_from_board) ** 2)))
+    after = float(np.sqrt(np.mean(plane_residual(T) ** 2)))
+    note = (f"plane rms {before * 1000:.1f} -> {after * 1000:.1f} mm, reprojection "
+            f"{pose.reprojection_px:.2f} -> {rms:.2f} px")
+    if after < before and rms < pose.reprojection_px + PLANE_MAX_EXTRA_PX:
+        return MarkerPose(T, rms, pose.n_corners, True, "depth plane kept: " + note)
+    return MarkerPose(pose.T_cv_from_board, pose.reprojection_px, pose.n_corners, False,
+                      "depth plane rejected: " + note)
+
+
+def _stretch(image: np.ndarray, high_percentile: float) -> np.ndarray:
+    """(h, w) uint8: clip between the 0.5th and `high_percentile` percentiles, square-root gamma."""
+    lo, hi = np.percentile(image, (0.5, high_percentile))
+    x = np.clip((image.astype(np.float64) - lo) / max(hi - lo, 1e-9), 0.0, 1.0) ** 0.5
+    return np.round(255.0 * x).astype(np.uint8)
+
+
+def _detect_lenient(gray: np.ndarray, board: Board):
+    """ChArUco corners interpolated from a single adjacent marker too (OpenCV's minMarkers = 1): on a
+    board far and foreshortened, often only one row of markers next to a corner decodes."""
+    import cv2
+
+    from kcapture.detection import MIN_CORNERS, Detection
+
+    params = cv2.aruco.DetectorParameters()
+    params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
+    charuco = cv2.aruco.CharucoParameters()
+    charuco.minMarkers = 1
+    cv_board = board.cv_board()
+    corners, ids, _, marker_ids = cv2.aruco.CharucoDetector(cv_board, charuco, params).detectBoard(gray)
+    if ids is None or len(ids) < MIN_CORNERS:
+        return None
+    obj, img = cv_board.matchImagePoints(corners, ids)
+    obj = obj.reshape(-1, 3).astype(np.float64)
+    spread = np.linalg.svd(obj[:, :2] - obj[:, :2].mean(axis=0), compute_uv=False)
+    if spread[1] < 1e-3 * spread[0]:  # all on one line: no pose
+        return None
+    return Detection(ids.ravel().astype(int), img.reshape(-1, 2).astype(np.float64), obj, False,
+                     0 if marker_ids is None else len(marker_ids))
+
+
+def detect_world_board(path, board: Board):
+    """Detect `board` in an IR image file, trying the plain contrast normalisation and denoised,
+    harder-clipped ones (a far board in dark, noisy IR beside bright near surfaces), each with the
+    standard detector and with corners interpolated from one marker; the detection with most corners
+    wins. Raises BoardNotFound (the plain image's reason) when none is usable."""
+    import cv2
+
+    from kcapture.detection import BoardNotFound, detect_board, normalize_contrast, read_image
+
+    raw = read_image(path)
+    if raw.ndim == 3:
+        raw = cv2.cvtColor(raw, cv2.COLOR_BGR2GRAY)
+    images = [normalize_contrast(raw)]
+    for sigma in (0.7, 1.2):
+        blurred = cv2.GaussianBlur(raw.astype(np.float32), (0, 0), sigma)
+        images += [_stretch(blurred, 99.5), _stretch(blurred, 97.0)]
+    found, first_error = [], None
+    for gray in images:
+        try:
+            found.append(detect_board(gray, board))
+        except BoardNotFound as e:
+            first_error = first_error or e
+        if board.type == "charuco":
+            lenient = _detect_lenient(gray, board)
+            if lenient is not None:
+                found.append(lenient)
+    if not found:
+        raise first_error
+    return max(found, key=lambda d: d.n_corners)
+
+
+def read_depth(path, intr: Intrinsics) -> np.ndarray:
+    """A uint16 millimetre depth PNG as (h, w) float64 metres (NaN = no depth); FormatError naming
+    the file when it is not a single-channel 16-bit image of the intrinsics' size."""
+    from kcapture.detection import read_image
+    from kcapture.errors import FormatError
+    from kcapture.icp import depth_mm_to_m
+
+    img = read_image(path)
+    w, h = intr.image_size
+    if img.dtype != np.uint16 or img.shape != (h, w):
+        raise FormatError(f"{path}: expected {w}x{h} uint16 depth in millimetres, got "
+                          f"{'x'.join(map(str, img.shape[1::-1]))} {img.dtype}")
+    return depth_mm_to_m(img)
+
+
+def world_poses(board_from_sensor: dict[str, np.ndarray], world: str, main: str) -> dict[str, np.ndarray]:
+    """`T_world_from_sensor` per sensor from `T_board_from_sensor`; world is "board" or the main sensor."""
+    if world == "board":
+        return {n: check_transform(T, n) for n, T in board_from_sensor.items()}
+    if main not in board_from_sensor:
+        raise CalibrationError(f"{main}: the main sensor must see the board for --world main")
+    T_main_from_board = invert(board_from_sensor[main])
+    return {n: T_main_from_board @ T for n, T in board_from_sensor.items()}
+
+
+# --- ICP stage ----------------------------------------------------------------------------------------
+
+MIN_PAIR_OVERLAP: Final = 0.15  # fraction of a cloud within 1.4 voxel of the other at the start
+MIN_FITNESS: Final = 0.3  # ICP overlap below this is not trusted
+MAX_CORRECTION_DEG: Final = 3.0  # a marker pose is never this wrong; ICP that moves it so far slipped
+MAX_CORRECTION_M: Final = 0.2
+WORSE_RMSE_RATIO: Final = 1.05
+
+
+@dataclass(frozen=True)
+class SensorExtrinsics:
+    """One sensor's outcome: the start (marker or coarse) and final `T_world_from_sensor` (4, 4)."""
+
+    name: str
+    T_start: np.ndarray
+    T_final: np.ndarray
+    source: str  # "marker" | "icp"
+    start: str  # "marker" | "coarse"
+    icp: dict | None = None  # fitness, inlier_rmse (m), correction_deg, correction_mm
+    warning: str | None = None
+
+    @property
+    def correction(self) -> tuple[float, float]:
+        """(degrees, metres) between the start and the final pose."""
+        return transform_difference(self.T_start, self.T_final)
+
+
+@dataclass(frozen=True)
+class IcpStageResult:
+    sensors: dict[str, SensorExtrinsics]
+    pairs: dict[tuple[str, str], object]  # (source, target) -> icp.IcpResult, T_target_from_source
+
+
+def _guard(result, correction: tuple[float, float], check_correction: bool) -> str | None:
+    if result.fitness < MIN_FITNESS:
+        return f"ICP overlap fitness {result.fitness:.2f} is below {MIN_FITNESS}"
+    worse = result.inlier_rmse > WORSE_RMSE_RATIO * result.initial_rmse
+    if worse and result.fitness <= result.initial_fitness:
+        return (f"ICP inlier RMSE got worse ({result.initial_rmse * 1000:.1f} -> "
+                f"{result.inlier_rmse * 1000:.1f} mm)")
+    deg, m = correction
+    if check_correction and (deg > MAX_CORRECTION_DEG or m > MAX_CORRECTION_M):
+        return (f"ICP correction of {deg:.1f} deg and {m * 1000:.0f} mm is implausible "
+                f"(limits {MAX_CORRECTION_DEG} deg, {MAX_CORRECTION_M * 1000:.0f} mm)")
+    return None
+
+
+def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], start_kind: dict[str, str],
+              main: str, voxel_m: float | None = None,
+              log: Callable[[str], None] = lambda s: None) -> IcpStageResult:
+    """Refine `T_world_from_sensor` of every sensor by ICP between overlapping depth clouds.
+
+    clouds : name -> (N, 3) sensor-frame metres; T_start : name -> (4, 4) start poses (marker or
+    coarse, per start_kind). Two sensors: the other registered onto the main. Three or more: every
+    overlapping pair registered, then a pose graph with the main fixed. Guards keep a marker pose,
+    with a warning, when ICP is not trusted; a coarse-start sensor failing them raises CalibrationError.
+    """
+    from kcapture import icp
+
+    voxel_m = voxel_m or icp.DEFAULT_VOXEL_M
+    names = list(clouds)
+    if main not in names:
+        raise CalibrationError(f"{main}: the main sensor has no depth cloud")
+    pairs: dict[tuple[str, str], icp.IcpResult] = {}
+    candidates = ([(n, main) for n in names if n != main] if len(names) == 2 else
+                  [(a, b) for i, a in enumerate(names) for b in names[i + 1:]])
+    for src, tgt in candidates:
+        T_init = invert(T_start[tgt]) @ T_start[src]
+        overlap = max(icp.overlap_fitness(clouds[src], clouds[tgt], T_init, voxel_m),
+                      icp.overlap_fitness(clouds[tgt], clouds[src], invert(T_init), voxel_m))
+        if overlap < MIN_PAIR_OVERLAP and len(names) > 2:
+            log(f"icp {src} -> {tgt}: overlap {overlap:.2f} at the start, pair skipped")
+            continue
+
+        def progress(i, stage, src=src, tgt=tgt):
+            log(f"icp {src} -> {tgt}: stage {i + 1} voxel {stage.voxel_m * 100:.1f} cm, fitness "
+                f"{stage.fitness:.2f}, inlier rmse {stage.inlier_rmse * 1000:.1f} mm")
+
+        pairs[(src, tgt)] = icp.multiscale_icp(clouds[src], clouds[tgt], T_init, voxel_m, progress=progress)
+
+    good = {}
+    for key, res in pairs.items():
+        reason = _guard(res, (0.0, 0.0), check_correction=False)
+        if reason is None:
+            good[key] = res
+        else:
+            log(f"icp {key[0]} -> {key[1]}: rejected, {reason}")
+    if len(names) == 2:
+        other = next(n for n in names if n != main)
+        T_new = {main: T_start[main]}
+        if (other, main) in good:
+            T_new[other] = T_start[main] @ good[(other, main)].T_target_from_source
+    else:
+        index = {n: i for i, n in enumerate(names)}
+        edges = [icp.PoseGraphEdge(index[s], index[t], r) for (s, t), r in good.items()]
+        linked = {main} | {n for key in good for n in key}
+        poses = icp.optimize_pose_graph([T_start[n] for n in names], edges, reference=index[main],
+                                        max_correspondence_m=icp.DISTANCE_FACTOR * voxel_m / 4)
+        T_new = {n: poses[index[n]] for n in names if n in linked}
+        log(f"pose graph: {len(names)} sensors, {len(edges)} edges, {names[index[main]]} fixed")
+    sensors = {}
+    for n in names:
+        own = [r for key, r in pairs.items() if n in key]
+        best = max(own, key=lambda r: r.fitness) if own else None
+        if n == main:
+            sensors[n] = SensorExtrinsics(n, T_start[n], T_start[n], start_kind[n], start_kind[n])
+            continue
+        reason = "no overlapping sensor passed the ICP guards" if n not in T_new else None
+        T_final = T_new.get(n, T_start[n])
+        correction = transform_difference(T_start[n], T_final)
+        if reason is None and best is not None:
+            reason = _guard(best, correction, check_correction=start_kind[n] == "marker")
+        info = None if best is None else {
+            "fitness": best.fitness, "inlier_rmse": best.inlier_rmse,
+            "correction_deg": correction[0], "correction_mm": correction[1] * 1000.0}
+        if reason is not None:
+            if start_kind[n] == "coarse":
+                raise CalibrationError(f"{n}: cannot see the board and ICP from its coarse pose failed: "
+                                       f"{reason}")
+            sensors[n] = SensorExtrinsics(n, T_start[n], T_start[n], "marker", "marker", info,
+                                          f"{n}: ICP not used, marker pose kept: {reason}")
+        else:
+            sensors[n] = SensorExtrinsics(n, T_start[n], T_final, "icp", start_kind[n], info)
+    return IcpStageResult(sensors, pairs)
+
+
+__all__ = ["MarkerPose", "solve_board_pose", "detect_world_board", "read_depth", "refine_with_depth_plane",
+           "board_plane_points", "world_poses", "icp_stage", "IcpStageResult", "SensorExtrinsics"]

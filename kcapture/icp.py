@@ -1,0 +1,232 @@
+"""Depth point clouds and their registration: multi-scale point-to-plane ICP and a pose graph (Open3D).
+
+Clouds are (N, 3) float64 metres in a sensor's Kinect camera space (X left, Y up, Z forward). ICP
+returns `T_target_from_source`. The algorithmic template is Open3D's reconstruction system: every
+setting derives from one voxel size v (scales v, v/2, v/4; iterations 50, 30, 14; correspondence
+distance 1.4 x the scale), and each registration returns an information matrix for the pose graph.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Final
+
+import numpy as np
+
+from kcapture.camera import Intrinsics, depth_to_points
+from kcapture.errors import CalibrationError
+from kcapture.transforms import T_sensor_from_cv, apply, check_shape, check_transform
+
+MAX_DEPTH_M: Final = 4.5  # Kinect v2 range; farther returns are noise
+MIN_DEPTH_M: Final = 0.5
+EDGE_JUMP_RATIO: Final = 0.03  # a pixel whose 4-neighbour depth differs by > 3 % is an edge pixel
+DEFAULT_VOXEL_M: Final = 0.08  # scales 8, 4, 2 cm: the first captures a few cm and a degree or two
+ITERATIONS: Final = (50, 30, 14)
+DISTANCE_FACTOR: Final = 1.4  # correspondence distance / voxel size
+MIN_POINTS: Final = 200
+
+
+@dataclass(frozen=True)
+class IcpStage:
+    """One scale of the multi-scale ICP: voxel size (m), overlap fitness, inlier RMSE (m)."""
+
+    voxel_m: float
+    fitness: float
+    inlier_rmse: float
+
+
+@dataclass(frozen=True)
+class IcpResult:
+    """A registration `T_target_from_source` (4, 4) with its diagnostics.
+
+    fitness : fraction of source points with a target point within the final correspondence distance.
+    inlier_rmse : RMS point-to-point distance of those inliers, metres.
+    information : (6, 6) information matrix of the final alignment, for pose-graph weighting.
+    initial_fitness, initial_rmse : the same measures at the start, at the finest scale.
+    """
+
+    T_target_from_source: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    information: np.ndarray
+    initial_fitness: float
+    initial_rmse: float
+    stages: tuple[IcpStage, ...] = ()
+
+
+def depth_mm_to_m(depth_mm: np.ndarray) -> np.ndarray:
+    """uint16 millimetres -> float64 metres, NaN where the sensor reported 0 (no depth)."""
+    d = np.asarray(depth_mm)
+    if d.ndim != 2:
+        raise ValueError(f"depth: expected a (height, width) image, got shape {d.shape}")
+    return np.where(d > 0, d.astype(np.float64) / 1000.0, np.nan)
+
+
+def average_depth(frames_m: Sequence[np.ndarray]) -> np.ndarray:
+    """Per-pixel median of static depth frames (each (h, w) metres, NaN invalid); NaN where fewer
+    than half of the frames have depth."""
+    stack = np.stack([check_shape(f, frames_m[0].shape, "depth") for f in frames_m])
+    enough = np.isfinite(stack).sum(axis=0) * 2 >= len(frames_m)
+    with warnings.catch_warnings():  # all-NaN pixels: nanmedian warns and gives NaN, as wanted
+        warnings.simplefilter("ignore", RuntimeWarning)
+        median = np.nanmedian(stack, axis=0)
+    return np.where(enough, median, np.nan)
+
+
+def drop_edges(depth_m: np.ndarray, ratio: float = EDGE_JUMP_RATIO) -> np.ndarray:
+    """NaN at pixels next to a depth discontinuity (flying pixels) or next to missing depth."""
+    padded = np.pad(depth_m, 1, mode="edge")
+    h, w = depth_m.shape
+    bad = ~np.isfinite(depth_m)
+    for dy, dx in ((0, 1), (2, 1), (1, 0), (1, 2)):
+        neighbour = padded[dy:dy + h, dx:dx + w]
+        with np.errstate(invalid="ignore"):
+            bad |= ~np.isfinite(neighbour) | (np.abs(neighbour - depth_m) > ratio * depth_m)
+    return np.where(bad, np.nan, depth_m)
+
+
+def depth_to_cloud(intr: Intrinsics, depth_m: np.ndarray, max_depth_m: float = MAX_DEPTH_M,
+                   edge_ratio: float = EDGE_JUMP_RATIO) -> np.ndarray:
+    """(N, 3) points in the Kinect sensor frame from a (h, w) depth image in metres (NaN invalid).
+
+    Back-projects through the intrinsics with distortion; edge pixels, missing depth and depth outside
+    0.5-`max_depth_m` are dropped.
+    """
+    d = drop_edges(depth_m, edge_ratio)
+    with np.errstate(invalid="ignore"):
+        d = np.where((d >= MIN_DEPTH_M) & (d <= max_depth_m), d, np.nan)
+    pts_cv = depth_to_points(intr, d).reshape(-1, 3)
+    pts_cv = pts_cv[np.isfinite(pts_cv).all(axis=1)]
+    return apply(T_sensor_from_cv, pts_cv)
+
+
+def _cloud(points: np.ndarray):
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, np.float64)))
+
+
+def _downsample(cloud, voxel: float):
+    import open3d as o3d
+
+    down = cloud.voxel_down_sample(voxel)
+    down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.0 * voxel, max_nn=30))
+    return down
+
+
+def voxel_scales(voxel_m: float, n: int = 3) -> tuple[float, ...]:
+    """v, v/2, v/4 ... for `n` scales."""
+    return tuple(voxel_m / 2 ** i for i in range(n))
+
+
+def multiscale_icp(source: np.ndarray, target: np.ndarray, T_init: np.ndarray,
+                   voxel_m: float = DEFAULT_VOXEL_M, iterations: Sequence[int] = ITERATIONS,
+                   robust: bool = True,
+                   progress: Callable[[int, IcpStage], None] | None = None) -> IcpResult:
+    """Register `source` onto `target` ((N, 3) metres each) from `T_init` = T_target_from_source.
+
+    Point-to-plane ICP at voxel sizes v, v/2, v/4 with correspondence distance 1.4 x the voxel and,
+    with `robust`, a Tukey kernel of the same width. `progress(i, stage)` is called after each scale.
+    Raises CalibrationError when a downsampled cloud has fewer than 200 points.
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    T = check_transform(T_init, "T_init").copy()
+    src = _cloud(check_shape(source, (None, 3), "source"))
+    tgt = _cloud(check_shape(target, (None, 3), "target"))
+    stages = []
+    initial = None
+    for i, (voxel, n_iter) in enumerate(zip(voxel_scales(voxel_m, len(iterations)), iterations)):
+        s, t = _downsample(src, voxel), _downsample(tgt, voxel)
+        if min(len(s.points), len(t.points)) < MIN_POINTS:
+            raise CalibrationError(f"ICP at voxel {voxel * 100:.1f} cm: {len(s.points)} source and "
+                                   f"{len(t.points)} target points, need {MIN_POINTS}")
+        distance = DISTANCE_FACTOR * voxel
+        if i == len(iterations) - 1:
+            initial = reg.evaluate_registration(s, t, distance, T)
+        estimation = (reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=distance)) if robust
+                      else reg.TransformationEstimationPointToPlane())
+        result = reg.registration_icp(s, t, distance, T, estimation,
+                                      reg.ICPConvergenceCriteria(1e-6, 1e-6, int(n_iter)))
+        T = np.asarray(result.transformation, dtype=np.float64).copy()
+        stage = IcpStage(voxel, float(result.fitness), float(result.inlier_rmse))
+        stages.append(stage)
+        if progress is not None:
+            progress(i, stage)
+    information = np.asarray(reg.get_information_matrix_from_point_clouds(s, t, distance, T))
+    return IcpResult(T, stages[-1].fitness, stages[-1].inlier_rmse, information,
+                     float(initial.fitness), float(initial.inlier_rmse), tuple(stages))
+
+
+def overlap_fitness(source: np.ndarray, target: np.ndarray, T_target_from_source: np.ndarray,
+                    voxel_m: float = DEFAULT_VOXEL_M) -> float:
+    """Fraction of the source (downsampled at `voxel_m`) within 1.4 voxel of the target."""
+    import open3d as o3d
+
+    s = _cloud(source).voxel_down_sample(voxel_m)
+    t = _cloud(target).voxel_down_sample(voxel_m)
+    if len(s.points) == 0 or len(t.points) == 0:
+        return 0.0
+    res = o3d.pipelines.registration.evaluate_registration(s, t, DISTANCE_FACTOR * voxel_m,
+                                                           check_transform(T_target_from_source))
+    return float(res.fitness)
+
+
+def point_to_point_icp(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, voxel_m: float,
+                       max_iteration: int = 50) -> IcpResult:
+    """Open3D's textbook single-scale point-to-point ICP (the baseline of benchmarks/icp.py)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    s, t = _cloud(source).voxel_down_sample(voxel_m), _cloud(target).voxel_down_sample(voxel_m)
+    distance = DISTANCE_FACTOR * voxel_m
+    T_init = check_transform(T_init, "T_init")
+    initial = reg.evaluate_registration(s, t, distance, T_init)
+    result = reg.registration_icp(s, t, distance, T_init, reg.TransformationEstimationPointToPoint(),
+                                  reg.ICPConvergenceCriteria(max_iteration=max_iteration))
+    T = np.asarray(result.transformation, dtype=np.float64).copy()
+    information = np.asarray(reg.get_information_matrix_from_point_clouds(s, t, distance, T))
+    return IcpResult(T, float(result.fitness), float(result.inlier_rmse), information,
+                     float(initial.fitness), float(initial.inlier_rmse),
+                     (IcpStage(voxel_m, float(result.fitness), float(result.inlier_rmse)),))
+
+
+@dataclass(frozen=True)
+class PoseGraphEdge:
+    """A registered pair: `result.T_target_from_source` between node indices source and target."""
+
+    source: int
+    target: int
+    result: IcpResult
+
+
+def optimize_pose_graph(T_world_from_node: Sequence[np.ndarray], edges: Sequence[PoseGraphEdge],
+                        reference: int = 0, max_correspondence_m: float = 0.03) -> list[np.ndarray]:
+    """Globally consistent `T_world_from_node` (4, 4) for every node from pairwise registrations.
+
+    Open3D `PoseGraph` + `global_optimization` (Levenberg-Marquardt), the `reference` node fixed,
+    edges weighted by their information matrices. Node i's start pose is `T_world_from_node[i]`.
+    """
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    graph = reg.PoseGraph()
+    for T in T_world_from_node:
+        graph.nodes.append(reg.PoseGraphNode(check_transform(T, "T_world_from_node")))
+    for e in edges:
+        graph.edges.append(reg.PoseGraphEdge(e.source, e.target, e.result.T_target_from_source,
+                                             e.result.information, uncertain=False))
+    option = reg.GlobalOptimizationOption(max_correspondence_distance=max_correspondence_m,
+                                          edge_prune_threshold=0.25, reference_node=reference)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        reg.global_optimization(graph, reg.GlobalOptimizationLevenbergMarquardt(),
+                                reg.GlobalOptimizationConvergenceCriteria(), option)
+    return [np.asarray(n.pose, dtype=np.float64).copy() for n in graph.nodes]
+
+
+__all__ = ["IcpResult", "IcpStage", "PoseGraphEdge", "depth_mm_to_m", "average_depth", "drop_edges",
+           "depth_to_cloud", "multiscale_icp", "overlap_fitness", "point_to_point_icp",
+           "optimize_pose_graph", "voxel_scales", "DEFAULT_VOXEL_M", "MAX_DEPTH_M"]
