@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "kcapture.commands.simulate",
     "kcapture.commands.make_board",
     "kcapture.commands.calibrate_intrinsics",
+    "kcapture.commands.calibrate_extrinsics",
     "kcapture.commands.calibrate_sync",
     "kcapture.commands.eval",
     "kcapture.commands.render",
