@@ -315,3 +315,32 @@ def test_real_two_kinect_logs_steadier_than_the_mean(shared_data):
         plain = mean_fusion(take.joints)
         assert jitter(take.t, fused) < 0.6 * jitter(take.t, plain)
         assert np.nanmean(bone_length_std(fused)) < np.nanmean(bone_length_std(plain))
+
+
+def test_leftright_decides_per_sensor_and_keeps_the_decision_when_ambiguous():
+    from kcapture.fusion.leftright import LeftRight
+
+    rig = front_back_rig(2)  # k0 at z = 0.5, k1 at z = 5.5, both looking at (0, 1, 3)
+    rng = np.random.default_rng(6)
+    truth = place(standing_body(), 0.0, 3.0, np.pi)  # facing -z: towards k0, its back to k1
+    views = observe(rig, truth, 0.0, rng, 0.005)
+    joints = np.stack([v.joints[0] for v in views])
+    states = np.stack([v.states[0] for v in views])
+    sensor_pos = np.stack([s.T_world_from_sensor[:3, 3] for s in rig.sensors.values()])
+    lr = LeftRight()
+    up = np.array([0.0, 1.0, 0.0])
+    fixed, _, back = lr.correct(1, 0.0, [0, 1], sensor_pos, joints, states, up)
+    assert back.tolist() == [False, True]
+    np.testing.assert_allclose(fixed, np.stack([truth, truth]), atol=0.03)
+    # Turning to side-on, a little past it towards k1 (so k0 now sees the back, from its labels),
+    # with no torso in k1's view: neither k1's normal nor the geometry (|cos| < hysteresis)
+    # decides, so k1 keeps its back decision.
+    for k in range(1, 21):
+        yaw = np.pi - (np.pi / 2 + 0.05) * k / 20
+        views = observe(rig, place(standing_body(), 0.0, 3.0, yaw), k / 30, rng, 0.005)
+        joints = np.stack([v.joints[0] for v in views])
+        joints[1, [Joint.ShoulderLeft, Joint.ShoulderRight, Joint.HipLeft, Joint.HipRight]] = np.nan
+        _, _, back = lr.correct(1, k / 30, [0, 1], sensor_pos, joints, states, up)
+        assert back[1]
+    assert back[0]
+    assert abs(lr.facing(1) @ [0.0, 0.0, 1.0]) < 0.3

@@ -26,7 +26,7 @@ import numpy as np
 from kcapture.fusion.association import planar
 from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState
 
-HYSTERESIS: Final = 0.3  # |cos| band around side-on in which a sensor keeps its last decision
+HYSTERESIS: Final = 0.3  # |cos| under which a test is ambiguous: label test, then geometry, then last
 FACING_GAIN: Final = 0.5  # weight of this tick's normals in the facing update
 YAW_RATE_GAIN: Final = 0.3  # weight of this tick's turn in the yaw-rate estimate
 MAX_YAW_RATE: Final = 6.0  # rad/s, a fast pirouette
