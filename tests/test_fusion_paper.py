@@ -150,3 +150,23 @@ def test_identical_views_return_the_input():
         out = fuser.step(k, t, [_view(i, t, body + 0.01 * k, tid=10 + i) for i in range(3)])
         assert len(out.bodies) == 1
         np.testing.assert_allclose(out.bodies[0].joints, body + 0.01 * k, atol=1e-12)
+
+
+def test_sensor_order_does_not_matter_and_output_is_a_convex_combination():
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        S, G = int(rng.integers(2, 6)), int(rng.integers(1, 4))
+        joints = rng.normal(0, 1, (S, G, N_JOINTS, 3))
+        prev = joints + rng.normal(0, 0.05, joints.shape)
+        states = rng.integers(0, 3, (S, G, N_JOINTS)).astype(np.uint8)
+        dmax = rng.uniform(0.02, 0.2, (S, N_JOINTS))
+        res = paper_fuse(joints, states, prev, dmax)
+        perm = rng.permutation(S)
+        again = paper_fuse(joints[perm], states[perm], prev[perm], dmax[perm])
+        np.testing.assert_allclose(again.joints, res.joints, atol=1e-12, equal_nan=True)
+        used = res.alpha_star > 0
+        lo = np.where(used[..., None], joints, np.inf).min(0)
+        hi = np.where(used[..., None], joints, -np.inf).max(0)
+        ok = res.state > 0
+        assert np.all(res.joints[ok] >= lo[ok] - 1e-12) and np.all(res.joints[ok] <= hi[ok] + 1e-12)
+        np.testing.assert_allclose(res.alpha_star.sum(0)[ok], 1.0, atol=1e-12)

@@ -344,3 +344,24 @@ def test_leftright_decides_per_sensor_and_keeps_the_decision_when_ambiguous():
         assert back[1]
     assert back[0]
     assert abs(lr.facing(1) @ [0.0, 0.0, 1.0]) < 0.3
+
+
+def test_robust_does_not_depend_on_the_choice_of_world_frame():
+    """Moving the world (every view and sensor pose by one rigid transform) moves the output alike."""
+    rig = front_back_rig(3)
+    rng = np.random.default_rng(7)
+    T_new_from_world = np.eye(4)
+    T_new_from_world[:3, :3] = rotation_from_axis_angle(np.array([0.3, 1.0, -0.2]), 0.7)
+    T_new_from_world[:3, 3] = [1.0, -0.5, 2.0]
+    moved_rig = Rig("k0", {n: SensorCalib(n, s.sensor_id, T_new_from_world @ s.T_world_from_sensor)
+                           for n, s in rig.sensors.items()})
+    a, b = RobustFuser(rig), RobustFuser(moved_rig)
+    for k in range(45):
+        truth = place(standing_body(), 0.01 * k, 3.0, 0.05 * k)
+        views = observe(rig, truth, k / 30, rng, 0.01, lost=0.1)
+        moved = [SensorView(v.sensor_id, v.name, v.t, v.tracking_ids, apply(T_new_from_world, v.joints),
+                            v.states, T_new_from_world @ v.T_world_from_sensor) for v in views]
+        out_a, out_b = a.step(k, k / 30, views).bodies[0], b.step(k, k / 30, moved).bodies[0]
+        np.testing.assert_allclose(apply(T_new_from_world, out_a.joints), out_b.joints, atol=1e-6,
+                                   equal_nan=True)
+        np.testing.assert_array_equal(out_a.state, out_b.state)
