@@ -9,8 +9,10 @@ All transforms (4, 4) float64, metres.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Final
 
 import numpy as np
@@ -360,5 +362,124 @@ def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], sta
     return IcpStageResult(sensors, pairs)
 
 
-__all__ = ["MarkerPose", "solve_board_pose", "detect_world_board", "read_depth", "refine_with_depth_plane",
+# --- the whole stage on a session folder (thin I/O around the functions above) ------------------------
+
+
+@dataclass(frozen=True)
+class ExtrinsicsOutcome:
+    """The calibrated rig, the marker poses, the start poses (4, 4) and the ICP stage (or None)."""
+
+    rig: object  # kcapture.rig.Rig
+    markers: dict[str, MarkerPose]
+    T_start: dict[str, np.ndarray]
+    icp: IcpStageResult | None
+
+
+def find_intrinsics(name: str, session_root: Path, folder: Path | None) -> Path:
+    """A sensor's intrinsics file: `<folder>/<name>.yaml` when a folder is given, else
+    `<session>/calibration/<name>.yaml`, else `./calibration/<name>.yaml`."""
+    from kcapture.errors import FormatError
+
+    places = [Path(folder)] if folder is not None else [session_root / "calibration", Path("calibration")]
+    for place in places:
+        if (place / f"{name}.yaml").is_file():
+            return place / f"{name}.yaml"
+    raise FormatError(f"{name}: no intrinsics file {name}.yaml in {' or '.join(map(str, places))}")
+
+
+def depth_files(ext_dir: Path) -> list[Path]:
+    """`depth.png` and `depth_NNN.png` of an extrinsics folder."""
+    return ([ext_dir / "depth.png"] if (ext_dir / "depth.png").is_file() else []) + \
+        sorted(ext_dir.glob("depth_[0-9][0-9][0-9].png"))
+
+
+def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = False, world: str = "main",
+                      voxel_m: float | None = None, rig_path: Path = Path("calibration/rig.yaml"),
+                      log: Callable[[str], None] = lambda s: None) -> ExtrinsicsOutcome:
+    """Run the marker stage (and with `icp` the ICP stage) on a session; nothing is written.
+
+    Raises FormatError or CalibrationError naming the sensor and the file for bad input.
+    """
+    from kcapture import icp as icp_mod
+    from kcapture.board import read_board
+    from kcapture.camera import read_intrinsics
+    from kcapture.detection import BoardNotFound
+    from kcapture.errors import FormatError
+    from kcapture.rig import Rig, SensorCalib
+
+    board = read_board(session.world_board_path)
+    names = session.sensor_names
+    intr_paths = {n: find_intrinsics(n, session.root, intrinsics_dir) for n in names}
+    intr = {}
+    for n, path in intr_paths.items():
+        try:
+            intr[n] = read_intrinsics(path)
+        except FormatError as e:
+            raise FormatError(f"{n}: {e}") from e
+    markers: dict[str, MarkerPose] = {}
+    depth: dict[str, np.ndarray] = {}
+    for n in names:
+        ext = session.extrinsics_dir(n)
+        files = depth_files(ext)
+        if files:
+            try:
+                depth[n] = icp_mod.average_depth([read_depth(f, intr[n]) for f in files])
+            except FormatError as e:
+                raise FormatError(f"{n}: {e}") from e
+        elif icp:
+            raise FormatError(f"{n}: {ext / 'depth.png'}: file not found (needed by --icp)")
+        ir = ext / "ir.png"
+        try:
+            det = detect_world_board(ir, board)
+        except BoardNotFound as e:
+            if session.sensor(n).coarse_T_world_from_sensor is None:
+                raise CalibrationError(f"{n}: {ir}: board not found ({e.reason}) and no "
+                                       f"coarse_T_world_from_sensor in session.yaml") from e
+            log(f"{n}: board not found in {ir} ({e.reason}); starting ICP from the coarse pose")
+            continue
+        except FormatError as e:
+            raise FormatError(f"{n}: {e}") from e
+        T, rms = solve_board_pose(det.object_points, det.image_points, intr[n])
+        pose = MarkerPose(T, rms, det.n_corners)
+        if n in depth:
+            pose = refine_with_depth_plane(pose, det.object_points, det.image_points, intr[n], board,
+                                           depth[n])
+        markers[n] = pose
+        log(f"{n}: {det.n_corners} corners{' (mirrored image)' if det.mirrored else ''}, reprojection "
+            f"{pose.reprojection_px:.2f} px; {pose.plane_note}")
+    T_start = world_poses({n: m.T_board_from_sensor for n, m in markers.items()}, world, session.main)
+    start_kind = {n: "marker" for n in T_start}
+    for n in names:
+        if n not in T_start:  # a coarse pose is given in the main sensor's frame (the paper's world)
+            coarse = check_transform(session.sensor(n).coarse_T_world_from_sensor, f"{n}: coarse pose")
+            if world == "board" and session.main in T_start:
+                coarse = T_start[session.main] @ coarse
+            T_start[n], start_kind[n] = coarse, "coarse"
+    stage = None
+    if icp or "coarse" in start_kind.values():
+        for n in names:
+            if n not in depth:
+                raise FormatError(f"{n}: {session.extrinsics_dir(n) / 'depth.png'}: file not found "
+                                  f"(needed by ICP)")
+        clouds = {n: icp_mod.depth_to_cloud(intr[n], depth[n]) for n in names}
+        for n, c in clouds.items():
+            log(f"{n}: depth cloud of {len(c)} points")
+        stage = icp_stage(clouds, T_start, start_kind, session.main, voxel_m, log)
+        for r in stage.sensors.values():
+            if r.warning:
+                log(f"warning: {r.warning}")
+    sensors = {}
+    for s in session.sensors:
+        r = stage.sensors[s.id] if stage else None
+        rel = os.path.relpath(intr_paths[s.id].resolve(), Path(rig_path).resolve().parent)
+        sensors[s.id] = SensorCalib(
+            s.id, s.sensor_id, r.T_final if r else T_start[s.id], intrinsics=rel,
+            source=r.source if r else "marker", icp=r.icp if r and s.id != session.main else None,
+            reprojection_px=markers[s.id].reprojection_px if s.id in markers else None)
+    rig = Rig(session.main if world == "main" else "board", sensors)
+    return ExtrinsicsOutcome(rig, markers, T_start, stage)
+
+
+__all__ = ["calibrate_session", "ExtrinsicsOutcome", "find_intrinsics", "depth_files", "MarkerPose",
+           "solve_board_pose", "detect_world_board", "read_depth", "refine_with_depth_plane",
            "board_plane_points", "world_poses", "icp_stage", "IcpStageResult", "SensorExtrinsics"]

@@ -21,7 +21,7 @@ from kcapture.transforms import T_cv_from_sensor, T_sensor_from_cv, check_transf
 
 DEPTH_MIN_M: Final = 0.5  # Kinect v2 depth range (design.md)
 DEPTH_MAX_M: Final = 4.5
-BOARD_THICKNESS_M: Final = 0.006  # a board glued on a thin plate
+BOARD_THICKNESS_M: Final = 0.002  # a vinyl floor mat (a thicker plate leaves a step that biases ICP)
 ROOM_SIZE_M: Final = (7.0, 7.0)  # floor (x, z) extent, centred on the room origin
 ROOM_HEIGHT_M: Final = 2.8
 WALL_THICKNESS_M: Final = 0.1
