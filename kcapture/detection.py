@@ -23,6 +23,8 @@ MIN_CORNERS: Final = 6          # fewest corners for a view to constrain a homog
 CLIP_PERCENTILES: Final = (0.5, 99.5)  # contrast stretch that ignores glints and dead pixels
 IR_GAMMA: Final = 0.5           # brightens dark IR; square root also evens out shot noise
 IMAGE_SUFFIXES: Final = (".png", ".jpg", ".jpeg")
+CONSISTENCY_PX: Final = 0.3    # a ChArUco corner this far from its neighbours' homography is dropped ...
+CONSISTENCY_FACTOR: Final = 3.5  # ... when it is also this many times the view's median residual
 CHESSBOARD_MAX_SIDE_PX: Final = 1000  # findChessboardCornersSB runs on a copy no larger than this
 
 
@@ -44,6 +46,7 @@ class Detection:
     object_points : (N, 3) float64 metres in the board frame.
     mirrored : the image was mirrored left to right (decoded only after a flip).
     n_markers : ArUco markers decoded (0 for a chessboard).
+    n_dropped : ChArUco corners dropped as inconsistent with their neighbours.
     """
 
     ids: np.ndarray
@@ -51,6 +54,7 @@ class Detection:
     object_points: np.ndarray
     mirrored: bool = False
     n_markers: int = 0
+    n_dropped: int = 0
 
     @property
     def n_corners(self) -> int:
@@ -121,6 +125,7 @@ def detect_board(gray: np.ndarray, board: Board, min_corners: int = MIN_CORNERS)
                 # the flipped image is the un-mirrored one, so its pixel coordinates are the ones we give
                 det = Detection(flipped.ids, flipped.image_points, flipped.object_points, True,
                                 flipped.n_markers)
+        det = _drop_inconsistent(det, board)
     mirror_note = " (mirrored image)" if det.mirrored else ""
     if det.n_corners == 0:
         found = f"{det.n_markers} markers but no corners" if det.n_markers else "no board"
@@ -130,6 +135,39 @@ def detect_board(gray: np.ndarray, board: Board, min_corners: int = MIN_CORNERS)
     if _collinear(det.object_points):
         raise BoardNotFound(f"{det.n_corners} corners all on one line{mirror_note}", det.n_corners)
     return det
+
+
+def _drop_inconsistent(det: Detection, board: Board) -> Detection:
+    """Drop ChArUco corners that disagree with the homography of their 3 x 3 neighbourhood.
+
+    With the board seen at a slant, the black border of a marker can come within the cornerSubPix
+    window and pull a corner by up to a pixel; its neighbours then predict it far better than that.
+    A corner goes when its residual exceeds both CONSISTENCY_PX and CONSISTENCY_FACTOR times the
+    view's median residual (real photos, with their noise and lens distortion, have a higher median).
+    """
+    import cv2
+
+    nx, ny = board.inner_corners
+    index = {int(k): i for i, k in enumerate(det.ids)}
+    residual = np.full(len(det.ids), np.nan)
+    for i, k in enumerate(det.ids):
+        r, c = divmod(int(k), nx)
+        nb = [index[rr * nx + cc] for rr in range(r - 1, r + 2) for cc in range(c - 1, c + 2)
+              if (rr, cc) != (r, c) and 0 <= rr < ny and 0 <= cc < nx and rr * nx + cc in index]
+        if len(nb) < 5:
+            continue
+        H, _ = cv2.findHomography(det.object_points[nb, :2], det.image_points[nb], 0)
+        if H is not None:
+            p = H @ np.array([det.object_points[i, 0], det.object_points[i, 1], 1.0])
+            residual[i] = np.linalg.norm(p[:2] / p[2] - det.image_points[i])
+    if np.all(np.isnan(residual)):
+        return det
+    limit = max(CONSISTENCY_PX, CONSISTENCY_FACTOR * float(np.nanmedian(residual)))
+    keep = ~(residual > limit)
+    if keep.all():
+        return det
+    return Detection(det.ids[keep], det.image_points[keep], det.object_points[keep], det.mirrored,
+                     det.n_markers, int((~keep).sum()))
 
 
 def _collinear(points: np.ndarray) -> bool:
