@@ -5,14 +5,13 @@ The Kinect tracker assumes the person faces it, so a skeleton seen from behind c
 labels swapped, and its torso normal (`skeleton.facing_direction`, from shoulders and hips) then
 points back at the sensor: one sensor alone cannot tell. kcapture keeps one facing direction and
 yaw rate per person in the floor plane, predicted forward each tick and updated from the sensors'
-torso normals (weighted by how many of the shoulders and hips are Tracked) with their signs
-resolved by continuity, so the
-facing follows a person turning whatever the labels. Sensor n is then a back view when its raw
-normal points against the facing (label test, decided when |cos| > hysteresis); when its normal is
-unusable or ambiguous (side-on, occluded torso) the geometry decides: the facing against the
-direction to the sensor, when |cos| > hysteresis; otherwise the last decision stands. The one
-label-free cue, the feet (each foot joint lies ahead of its ankle, whatever the labels), sets the
-facing of a new person and flips it when it persistently disagrees; a new person without usable
+torso normals (Tracked shoulder and hip pairs count fully, pairs with an Inferred joint little),
+their signs resolved by continuity, and from the one label-free cue, the feet (each foot joint lies
+ahead of its ankle, whatever the labels). Sensor n is then a back view when its raw normal points
+against the facing (label test, decided when |cos| > hysteresis); when its normal is unusable or
+ambiguous (side-on, occluded torso) the geometry decides (the facing against the direction to the
+sensor, when |cos| > hysteresis); otherwise the last decision stands. The feet also set a new
+person's facing and flip it when it persistently points backwards; a new person without usable
 feet is taken as facing the sensor that tracks most of its joints.
 """
 
@@ -33,7 +32,9 @@ MAX_YAW_RATE: Final = 6.0  # rad/s, a fast pirouette
 FEET_MIN_M: Final = 0.04  # mean foot-ahead-of-ankle length (floor plane) that counts as a cue
 FEET_FLIP_SCORE: Final = 4.0  # accumulated disagreement with the feet that flips the facing
 FEET_DECAY: Final = 0.9
-_TORSO_LR: Final = (Joint.ShoulderLeft, Joint.ShoulderRight, Joint.HipLeft, Joint.HipRight)
+FEET_WEIGHT: Final = 0.5  # weight of each foot's forward direction in the facing update
+INFERRED_PAIR_WEIGHT: Final = 0.2  # a shoulder or hip pair with an Inferred joint, in the normal
+YAW_RATE_DECAY: Final = 0.8  # per tick without any facing measurement
 _FEET: Final = ((Joint.AnkleLeft, Joint.FootLeft), (Joint.AnkleRight, Joint.FootRight))
 
 
@@ -52,29 +53,37 @@ def _unit(v: np.ndarray) -> np.ndarray:
         return np.where(n > 1e-9, v / n, np.nan)
 
 
-def torso_normals(joints: np.ndarray, up: np.ndarray) -> np.ndarray:
-    """Torso normal per sensor as labelled, in the floor plane: the mean left-to-right axis of the
-    shoulders and of the hips (either alone when the other is missing) crossed with up, the
-    convention of `skeleton.facing_direction`. joints (S, 25, 3) -> (S, 3) unit; NaN without either pair."""
-    lateral = np.stack([joints[:, Joint.ShoulderLeft] - joints[:, Joint.ShoulderRight],
-                        joints[:, Joint.HipLeft] - joints[:, Joint.HipRight]])
-    ok = np.isfinite(lateral).all(-1)
-    with np.errstate(invalid="ignore"):
-        mean = np.where(ok[..., None], lateral, 0.0).sum(0) / ok.sum(0)[:, None]
-    return _unit(planar(np.cross(mean, up), up))
+def torso_normals(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
+    """Torso normal per sensor as labelled, in the floor plane, and its weight.
+
+    The left-to-right axes of the shoulders and of the hips (weight 1 for a pair both Tracked,
+    INFERRED_PAIR_WEIGHT for one with an Inferred joint, 0 for a missing one), averaged and crossed
+    with up, the convention of `skeleton.facing_direction`. joints (S, 25, 3), states (S, 25) ->
+    normals (S, 3) unit, NaN without a usable pair; weight (S,) in [0, 2]."""
+    pairs = ((Joint.ShoulderLeft, Joint.ShoulderRight), (Joint.HipLeft, Joint.HipRight))
+    lateral = np.stack([joints[:, a] - joints[:, b] for a, b in pairs])  # (2, S, 3)
+    st = np.stack([np.minimum(states[:, a], states[:, b]) for a, b in pairs])  # (2, S)
+    w = np.select([st == TrackingState.Tracked, st == TrackingState.Inferred],
+                  [1.0, INFERRED_PAIR_WEIGHT], 0.0)
+    w = np.where(np.isfinite(lateral).all(-1), w, 0.0)
+    total = w.sum(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(w[..., None] > 0, lateral * w[..., None], 0.0).sum(0) / total[:, None]
+    return _unit(planar(np.cross(mean, up), up)), total
 
 
 def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray) -> np.ndarray:
     """Label-free forward cue: sum over sensors of (foot - ankle), both sides, floor plane.
 
-    joints (S, 25, 3), states (S, 25) -> (3,), the mean per contributing foot (m); NaN if none."""
+    joints (S, 25, 3), states (S, 25) -> the mean per contributing foot (3,) m, NaN if none, and the
+    number of feet that contributed."""
     total, n = np.zeros(3), 0
     for ankle, foot in _FEET:
         ok = (states[:, ankle] == TrackingState.Tracked) & (states[:, foot] == TrackingState.Tracked)
         if ok.any():
             total += planar(joints[ok, foot] - joints[ok, ankle], up).sum(0)
             n += int(ok.sum())
-    return total / n if n else np.full(3, np.nan)
+    return (total / n if n else np.full(3, np.nan)), n
 
 
 class LeftRight:
@@ -103,10 +112,11 @@ class LeftRight:
         """
         S = len(sensor_ids)
         seen = np.isfinite(joints).all(-1).any(-1)
-        normals = torso_normals(joints, up)
-        weight = 1.0 + (states[:, _TORSO_LR] == TrackingState.Tracked).sum(-1)
-        feet = feet_direction(joints[seen], states[seen], up) if self.use_feet else np.full(3, np.nan)
-        feet_ok = bool(np.linalg.norm(feet) > FEET_MIN_M) if np.isfinite(feet).all() else False
+        normals, weight = torso_normals(joints, states, up)
+        feet, n_feet = (feet_direction(joints[seen], states[seen], up) if self.use_feet
+                        else (np.full(3, np.nan), 0))
+        feet_ok = bool(np.linalg.norm(feet) > FEET_MIN_M) if n_feet else False
+        feet_unit = _unit(feet) if feet_ok else None
         p = self._people.get(person)
         if p is None:
             p = self._new_person(normals, states, feet if feet_ok else None, t)
@@ -114,7 +124,7 @@ class LeftRight:
                 return joints, states, np.zeros(S, bool)
             self._people[person] = p
         else:
-            self._update_facing(p, t, normals, weight, up)
+            self._update_facing(p, t, normals, weight, feet_unit, min(n_feet, 2) * FEET_WEIGHT, up)
         dots = normals @ p.facing
         centre = np.nanmean(joints[seen], axis=(0, 1)) if seen.any() else np.zeros(3)
         geo = _unit(planar(sensor_pos - centre, up)) @ p.facing
@@ -125,8 +135,8 @@ class LeftRight:
             back = np.where(np.abs(dots) > h, dots < 0, np.where(np.abs(geo) > h, geo < 0, fallback))
         back &= seen
         p.back.update({sid: bool(b) for sid, b, ok in zip(sensor_ids, back, seen) if ok})
-        if feet_ok:
-            agree = float(p.facing @ _unit(feet))
+        if feet_unit is not None:
+            agree = float(p.facing @ feet_unit)
             p.feet_score = FEET_DECAY * p.feet_score - agree
             if p.feet_score > FEET_FLIP_SCORE:
                 p.facing = -p.facing
@@ -138,19 +148,21 @@ class LeftRight:
 
     @staticmethod
     def _update_facing(p: _Person, t: float, normals: np.ndarray, weight: np.ndarray,
-                       up: np.ndarray) -> None:
-        """Predict the facing with the yaw rate, then blend in the sign-resolved normals."""
+                       feet: np.ndarray | None, feet_weight: float, up: np.ndarray) -> None:
+        """Predict the facing with the yaw rate, then blend in the sign-resolved normals and the
+        feet's forward direction."""
         dt = max(t - p.t, 0.0)
         predicted = _rotate(p.facing, up, p.yaw_rate * dt)
-        ok = np.isfinite(normals).all(-1)
         p.t = t
-        if not ok.any():
-            p.facing = predicted
-            return
+        ok = np.isfinite(normals).all(-1) & (weight > 0)
         signs = np.where(normals[ok] @ predicted >= 0, 1.0, -1.0)
-        measured = _unit((normals[ok] * (signs * weight[ok])[:, None]).sum(0))
+        total = (normals[ok] * (signs * weight[ok])[:, None]).sum(0)
+        if feet is not None:
+            total = total + feet_weight * feet
+        measured = _unit(total)
         if not np.isfinite(measured).all():
             p.facing = predicted
+            p.yaw_rate *= YAW_RATE_DECAY
             return
         new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * measured)
         if dt > 0:
