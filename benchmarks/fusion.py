@@ -2,6 +2,7 @@
 on simulated takes, and eq. 4-11 vectorised against a plain per-joint loop.
 
 Run: .venv/bin/python benchmarks/fusion.py [--duration 60] [--seed 0] [--skip-ring] [--skip-speed]
+     [--no-ablations] [--spot-checks]
 
 Fusion only: each sensor's frames are mapped to world with the TRUE rig and paired with the main
 sensor's frames by nearest true world time, so calibration and time alignment play no part.
@@ -124,6 +125,29 @@ def accuracy(config: SimConfig, ablations: bool) -> dict[str, SourceReport]:
     return reports
 
 
+SPOT_CHECKS = (("front-back", 2, 1, ("calib", "walk", "turn")), ("arc", 3, 2, ("walk", "turn", "arms")),
+               ("front-back", 2, 2, ("pass", "turn")))
+
+
+def spot_checks(duration: float = 30.0, seeds=(1, 2)) -> None:
+    """Other layouts and seeds: best single sensor, paper and robust, one line each."""
+    print(f"\nspot checks, {duration:.0f} s takes (MPJPE mm, swap %, tracking rate %, id switches)")
+    for layout, n_sensors, n_people, motions in SPOT_CHECKS:
+        for seed in seeds:
+            config = SimConfig(layout, n_sensors, n_people, motions, duration, seed)
+            sim_rig = build_rig(config)
+            take = simulate_take(config, sim_rig)
+            tick_list = ticks(take, sim_rig)
+            best = min(single_sensor(take, sim_rig, name).mpjpe.overall for name in sim_rig.names)
+            rig = sim_rig.to_rig()
+            p, _ = run_fuser("paper", PaperFuser(rig), tick_list, take)
+            r, _ = run_fuser("robust", RobustFuser(rig), tick_list, take)
+            print(f"{layout:<10} {n_sensors} sensors {n_people} people {'+'.join(motions):<18} seed {seed}: "
+                  f"best single {1000 * best:5.0f}  paper {1000 * p.mpjpe.overall:5.0f} / "
+                  f"{100 * p.swap_rate:5.1f}  robust {1000 * r.mpjpe.overall:5.0f} / "
+                  f"{100 * r.swap_rate:5.2f} / {100 * r.tracking.rate:5.1f} / {r.id_switches}")
+
+
 def _random_problem(rng, S: int, G: int):
     joints = rng.normal(0.0, 1.0, (S, G, N_JOINTS, 3))
     prev = joints + rng.normal(0.0, 0.03, joints.shape)
@@ -193,11 +217,14 @@ def main() -> int:
     parser.add_argument("--skip-ring", action="store_true")
     parser.add_argument("--skip-speed", action="store_true")
     parser.add_argument("--no-ablations", action="store_true")
+    parser.add_argument("--spot-checks", action="store_true", help="also other layouts and seeds (30 s)")
     args = parser.parse_args()
     accuracy(SimConfig("front-back", 2, 1, ("calib", "walk", "turn"), args.duration, args.seed),
              not args.no_ablations)
     if not args.skip_ring:
         accuracy(SimConfig("ring", 4, 3, ("walk", "pass", "turn"), args.duration, args.seed), False)
+    if args.spot_checks:
+        spot_checks()
     if not args.skip_speed:
         speed()
     return 0
