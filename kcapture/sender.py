@@ -54,22 +54,37 @@ def replay_schedule(records: list[tuple[int, bytes]], sensor_id: int | None = No
     else:
         period = 1.0 / (rate * speed)
         offsets = [i * period for i in range(len(records))]
-    frames = [_SEQ_TS.unpack_from(d, 8) for _, d in records if _is_frame(d)]
-    seq_span = ts_span = 0
-    if frames:
-        seqs = [s for s, _ in frames]
-        ts = [t for _, t in frames]
-        seq_span = max(seq_delta(s, seqs[0]) for s in seqs) + 1
-        step_us = (max(ts) - min(ts)) / max(1, seq_span - 1)
-        ts_span = round(max(ts) - min(ts) + step_us) if seq_span > 1 else 33333
+    spans = _loop_spans(records)
     lap = 0
     while True:
         base = lap * (offsets[-1] + period)
         for off, (_, data) in zip(offsets, records):
-            yield base + off, rewrite_header(data, sensor_id, lap * seq_span, lap * ts_span)
+            if lap and _is_frame(data):
+                seq_span, ts_span = spans[_SENSOR_ID.unpack_from(data, 6)[0]]
+                data = rewrite_header(data, sensor_id, lap * seq_span, lap * ts_span)
+            elif sensor_id is not None:
+                data = rewrite_header(data, sensor_id)
+            yield base + off, data
         if not loop:
             return
         lap += 1
+
+
+def _loop_spans(records: list[tuple[int, bytes]]) -> dict[int, tuple[int, int]]:
+    """Per sensor id in the recording: (seq span, timestamp span in us) of one pass, so that the next
+    pass continues one frame after the last (a recording of `run --record` holds several sensors)."""
+    by_sensor: dict[int, list[tuple[int, int]]] = {}
+    for _, d in records:
+        if _is_frame(d):
+            by_sensor.setdefault(_SENSOR_ID.unpack_from(d, 6)[0], []).append(_SEQ_TS.unpack_from(d, 8))
+    spans = {}
+    for sid, frames in by_sensor.items():
+        first = frames[0][0]
+        seq_span = max(seq_delta(seq, first) for seq, _ in frames) + 1
+        ts = [t for _, t in frames]
+        step_us = (max(ts) - min(ts)) / max(1, seq_span - 1)
+        spans[sid] = (seq_span, round(max(ts) - min(ts) + step_us) if seq_span > 1 else 33_333)
+    return spans
 
 
 def send_paced(schedule: Iterable[tuple[float, bytes]], address: tuple[str, int],

@@ -50,6 +50,17 @@ def test_loop_continues_seq_and_time_and_rewrites_the_sensor_id():
     assert all(b > a for (a, _), (b, _) in zip(out, out[1:]))
 
 
+def test_loop_of_a_two_sensor_recording_continues_each_sensor():
+    a, b = _records(n=6, sensor_id=0), _records(n=6, sensor_id=1, start_us=5_010_000)
+    records = sorted(a + b)
+    out = [decode(d) for _, (_, d) in zip(range(36), replay_schedule(records, loop=True))]
+    for sid in (0, 1):
+        frames = [f for f in out if f.sensor_id == sid]
+        assert len(frames) == 18
+        assert all(seq_delta(y.seq, x.seq) == 1 for x, y in zip(frames, frames[1:]))
+        assert np.allclose(np.diff([f.timestamp_us for f in frames]), 33_333, atol=1)
+
+
 def test_rewrite_header_leaves_foreign_bytes_alone():
     assert rewrite_header(b"hello", sensor_id=3) == b"hello"
     data = encode(Frame(1, 2**32 - 1, 10))
