@@ -102,7 +102,7 @@ def focal_error(fx: float, fy: float, truth: Intrinsics) -> float:
 def accuracy(seeds: int) -> None:
     print("1. focal-length error with 3 spoiled (rolling-shutter) views of 30, 512 x 424")
     print(f"{'seed':>4} {'plain %':>9} {'kcapture %':>11} {'ratio':>7}  rejected as outliers")
-    ratios = []
+    ratios, errors = [], []
     for seed in range(seeds):
         with tempfile.TemporaryDirectory() as tmp:
             folder = Path(tmp)
@@ -114,9 +114,12 @@ def accuracy(seeds: int) -> None:
         outliers = [n for n, r in result.views_rejected.items() if r.startswith("outlier")]
         caught = sum(n in outliers for n in spoiled)
         ratios.append(e_plain / max(e_k, 1e-9))
+        errors.append((e_plain, e_k))
         print(f"{seed:>4} {e_plain:9.3f} {e_k:11.3f} {ratios[-1]:7.1f}  {len(outliers)} "
               f"({caught} of the 3 spoiled)")
-    print(f"median ratio plain / kcapture: {np.median(ratios):.1f}x")
+    mean_plain, mean_k = np.mean(errors, axis=0)
+    print(f"mean error: plain {mean_plain:.3f} %, kcapture {mean_k:.3f} %, ratio {mean_plain / mean_k:.1f}x; "
+          f"median per-seed ratio {np.median(ratios):.1f}x")
 
 
 def speed(skip_hd: bool) -> None:
