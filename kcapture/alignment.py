@@ -195,7 +195,10 @@ class Aligner:
     def advance(self, now: float) -> list[Tick]:
         """Process the time-driven events up to `now`: deadlines, sensors going inactive."""
         if now <= self._next_event:  # no sensor can have gone silent yet: the common case
-            return self._step(now)
+            if self._may_be_due(now):
+                return self._step(now)
+            self._now = max(self._now, now)
+            return []
         ticks: list[Tick] = []
         pending = [tr.last_arrival + self.config.inactive_after_s for tr in self._tracks.values()
                    if not tr.inactive_seen and tr.last_arrival is not None]
@@ -305,6 +308,14 @@ class Aligner:
             else:
                 break
         return ticks
+
+    def _may_be_due(self, now: float) -> bool:
+        """False only when no tick can be emitted or materialised at `now` by the clock alone (no
+        deadline reached, the world clock short of the next tick): then `_step(now)` is a no-op."""
+        wait = self._lag_est + self.config.latency_s
+        if self._pending:
+            return self._pending[0] + wait <= now
+        return self._restart or self._last_t is None or self._last_t + self.config.period / 2 <= now - wait
 
     def _materialise(self, horizon: float) -> None:
         if self._restart:
