@@ -145,6 +145,8 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
                         "corners were used un-mirrored. Store images un-mirrored (the Kinect SDK mirrors)")
     n_dist = DISTORTION_MODELS[model]
     std_px = {key: float(std[i]) for i, key in enumerate(STD_NAMES)}
+    if fix_aspect_ratio:  # OpenCV estimates fy only; fx is tied to it by the fixed ratio
+        std_px["fx"] = std_px["fy"] * float(K[0, 0] / K[1, 1])
     std_px["dist"] = [float(v) for v in np.concatenate([std[4:9], std[9:12]])[:n_dist]]
     T_cv_from_board = {}
     for name, rvec, tvec in zip(kept, rvecs, tvecs):

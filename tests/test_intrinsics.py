@@ -142,6 +142,23 @@ def test_outlier_views_are_rejected_by_name():
     assert result.iterations == 4
 
 
+def test_mirrored_views_are_used_unmirrored_with_a_warning():
+    views = synthetic_views(12, 0.05, np.random.default_rng(4))
+    for name in ("s02.png", "s05.png"):
+        d = views[name]
+        views[name] = Detection(d.ids, d.image_points, d.object_points, mirrored=True)
+    result = calibrate(views, IR.image_size, BOARD)
+    assert len(result.views_used) == 12
+    assert any("2 views are mirrored" in w and "s02.png" in w for w in result.warnings)
+
+
+def test_fixed_aspect_ratio_reports_one_focal_length_with_its_std():
+    result = calibrate(synthetic_views(12, 0.05, np.random.default_rng(5)), IR.image_size, BOARD,
+                       fix_aspect_ratio=True)
+    assert result.intrinsics.fx == pytest.approx(result.intrinsics.fy)
+    assert 0 < result.std_px["fx"] == pytest.approx(result.std_px["fy"], rel=0.01)
+
+
 def test_coverage_warning_when_corners_stay_in_the_middle():
     views = synthetic_views(12, 0.05, np.random.default_rng(2), central=True)
     result = calibrate(views, IR.image_size, BOARD)
@@ -224,6 +241,10 @@ def run_bad(tmp_path, capsys, images, board=BOARD_YAML, *extra) -> str:
 def test_missing_folder(tmp_path, capsys):
     msg = run_bad(tmp_path, capsys, tmp_path / "nope")
     assert re.search(r"nope: no such folder$", msg)
+
+
+def test_glob_matching_nothing(tmp_path, capsys):
+    assert run_bad(tmp_path, capsys, tmp_path / "*.png").endswith("*.png: no files match the pattern")
 
 
 def test_folder_without_images(tmp_path, capsys):
