@@ -1,0 +1,207 @@
+"""calibrate-extrinsics on simulated sessions with truth: marker stage, ICP stage, guards, bad input."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kcapture.board import Board, write_board
+from kcapture.camera import write_intrinsics
+from kcapture.cli import main
+from kcapture.extrinsics import calibrate_session
+from kcapture.rig import read_rig
+from kcapture.session import Session, SessionSensor, read_session, write_session
+from kcapture.simulator import layout, scene
+from kcapture.transforms import (
+    invert,
+    look_at,
+    make_transform,
+    rotation_from_axis_angle,
+    transform_difference,
+)
+
+
+def make_session(root: Path, layout_name: str = "front-back", n: int = 2, seed: int = 0,
+                 board: Board = scene.WORLD_BOARD, board_pose=None, n_depth: int = 2) -> dict:
+    """Write a session with extrinsics/ only (no takes); returns the true T_world_from_sensor
+    (world = k0) and T_board_from_sensor of each sensor."""
+    rng = np.random.default_rng(seed)
+    poses = layout.sensor_poses(layout_name, n, rng)
+    intr = [layout.unit_intrinsics(rng, f"k{i}") for i in range(n)]
+    T_room_from_board = (board_pose or (lambda p: scene.world_board_pose(p, board)))(poses)
+    room = scene.raycasting_scene(scene.make_room(rng, board, T_room_from_board,
+                                                  sensors_T_room_from_sensor=poses))
+    for i in range(n):
+        scene.write_extrinsic_views(root / f"k{i}", board, intr[i], poses[i], T_room_from_board, room, rng,
+                                    n_depth)
+        write_intrinsics(root / "truth" / f"k{i}.yaml", intr[i])
+    write_board(root / "board.yaml", board)
+    write_board(root / "world_board.yaml", board)
+    write_session(Session(root, "k0", "board.yaml", tuple(SessionSensor(f"k{i}", i) for i in range(n)),
+                          30.0, "world_board.yaml"))
+    return {"world": {f"k{i}": invert(poses[0]) @ poses[i] for i in range(n)},
+            "board": {f"k{i}": invert(T_room_from_board) @ poses[i] for i in range(n)}}
+
+
+def calibrate(session: Path, *extra: str) -> tuple[int, Path]:
+    out = session / "calibration" / "rig.yaml"
+    code = main(["calibrate-extrinsics", "--session", str(session), "--intrinsics", str(session / "truth"),
+                 "--out", str(out), *extra])
+    return code, out
+
+
+def errors(rig_path: Path, truth: dict) -> dict:
+    rig = read_rig(rig_path)
+    return {n: transform_difference(T, rig.sensors[n].T_world_from_sensor) for n, T in truth.items()}
+
+
+@pytest.fixture(scope="module")
+def front_back(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fb") / "session"
+    return root, make_session(root)
+
+
+def test_front_back_marker_only(front_back, capsys):
+    root, truth = front_back
+    code, out = calibrate(root)
+    assert code == 0
+    for name, (deg, m) in errors(out, truth["world"]).items():
+        assert deg < 1.0 and m < 0.030, (name, deg, m)
+    rig = read_rig(out)
+    assert rig.world == "k0" and all(s.source == "marker" for s in rig.sensors.values())
+    assert rig.sensors["k1"].intrinsics == "../truth/k1.yaml"
+    assert "reprojection" in capsys.readouterr().err
+
+
+def test_front_back_icp(front_back, capsys):
+    root, truth = front_back
+    code, out = calibrate(root, "--icp")
+    assert code == 0
+    deg, m = errors(out, truth["world"])["k1"]
+    # Facing sensors share mainly floor: the baseline direction stays the weakest (README).
+    assert deg < 0.2 and m < 0.015, (deg, m)
+    k1 = read_rig(out).sensors["k1"]
+    assert k1.source == "icp" and set(k1.icp) == {"fitness", "inlier_rmse", "correction_deg", "correction_mm"}
+    assert k1.icp["fitness"] > 0.5
+    err = capsys.readouterr().err
+    assert "stage 3 voxel 2.0 cm" in err
+
+
+def test_world_board(front_back):
+    root, truth = front_back
+    code, out = calibrate(root, "--world", "board")
+    assert code == 0
+    assert read_rig(out).world == "board"
+    for name, (deg, m) in errors(out, truth["board"]).items():
+        assert deg < 1.0 and m < 0.030, (name, deg, m)
+
+
+def test_guard_rejects_depth_of_another_scene(front_back, tmp_path, capsys):
+    root, truth = front_back
+    session = tmp_path / "s"
+    shutil.copytree(root, session)
+    rng = np.random.default_rng(9)
+    other = scene.raycasting_scene(scene.make_room(rng, n_boxes=3))
+    intr = layout.unit_intrinsics(rng, "k1")
+    T_other = look_at(np.array([2.9, 1.5, 2.9]), np.array([3.5, 1.0, -1.0]))  # a corner of another room
+    for f in scene.depth_file_names(2):
+        scene._write_png(session / "k1" / "extrinsics" / f, scene.render_depth(other, intr, T_other, rng))
+    code, out = calibrate(session, "--icp")
+    assert code == 0
+    k1 = read_rig(out).sensors["k1"]
+    assert k1.source == "marker"
+    assert "warning: k1: ICP not used, marker pose kept" in capsys.readouterr().err
+    deg, m = errors(out, truth["world"])["k1"]
+    assert deg < 1.0 and m < 0.030
+
+
+def _blank_ir(session: Path, name: str) -> None:
+    scene._write_png(session / name / "extrinsics" / "ir.png", np.full((424, 512), 300, np.uint16))
+
+
+@pytest.mark.parametrize("case", ["missing_depth", "wrong_size_depth", "no_intrinsics", "no_board"])
+def test_bad_input_one_line_no_rig(front_back, tmp_path, capsys, case):
+    root, _ = front_back
+    session = tmp_path / "s"
+    shutil.copytree(root, session)
+    shutil.rmtree(session / "calibration", ignore_errors=True)
+    ext = session / "k1" / "extrinsics"
+    expect = "k1: "
+    if case == "missing_depth":
+        for f in ext.glob("depth*.png"):
+            f.unlink()
+        expect += str(ext / "depth.png")
+    elif case == "wrong_size_depth":
+        scene._write_png(ext / "depth.png", np.zeros((240, 320), np.uint16))
+        expect += str(ext / "depth.png")
+    elif case == "no_intrinsics":
+        (session / "truth" / "k1.yaml").unlink()
+        expect += "no intrinsics file k1.yaml"
+    else:
+        _blank_ir(session, "k1")
+        expect += str(ext / "ir.png")
+    code, out = calibrate(session, "--icp")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert expect in err[-1] and err[-1].startswith("kcapture calibrate-extrinsics: error:")
+    assert not out.exists()
+
+
+def test_sensor_without_board_registered_from_coarse_pose(front_back, tmp_path):
+    root, truth = front_back
+    session_dir = tmp_path / "s"
+    shutil.copytree(root, session_dir)
+    _blank_ir(session_dir, "k1")
+    coarse = truth["world"]["k1"] @ make_transform(
+        rotation_from_axis_angle(np.array([0.3, 1.0, 0.2]), np.radians(1.5)), np.array([0.03, -0.02, 0.02]))
+    s = read_session(session_dir)
+    write_session(Session(s.root, s.main, s.board_file,
+                          (s.sensors[0], SessionSensor("k1", 1, coarse)), s.fps, s.world_board_file))
+    out = calibrate_session(read_session(session_dir), session_dir / "truth")
+    k1 = out.rig.sensors["k1"]
+    assert k1.source == "icp" and "k1" not in out.markers
+    deg, m = transform_difference(truth["world"]["k1"], k1.T_world_from_sensor)
+    start_deg, start_m = transform_difference(truth["world"]["k1"], coarse)
+    assert deg < 0.3 and m < 0.02 and m < start_m / 3, (deg, m, start_deg, start_m)
+
+
+def test_far_small_board_icp_reduces_error(tmp_path):
+    """A small board far from both sensors: marker-only error above 1 degree, ICP 3x better."""
+    small = Board(squares_x=5, squares_y=4, square_length=0.22, marker_length=0.17, dictionary="DICT_4X4_50")
+
+    def far_wall(poses):  # standing behind the capture centre, 3.5 m from the sensors, facing them
+        w, h = small.size_m
+        T = np.eye(4)
+        T[:3, :3] = np.column_stack([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])  # x right, y down, z away
+        T[:3, 3] = [-w / 2, 0.95 + h / 2, -0.8]
+        return T
+
+    truth = make_session(tmp_path / "s", "arc", n=2, seed=4, board=small, board_pose=far_wall)
+    code, out = calibrate(tmp_path / "s")
+    assert code == 0
+    marker_deg, marker_m = errors(out, truth["world"])["k1"]
+    code, out = calibrate(tmp_path / "s", "--icp")
+    assert code == 0
+    icp_deg, icp_m = errors(out, truth["world"])["k1"]
+    assert marker_deg > 1.0, marker_deg
+    assert icp_deg * 3 < marker_deg and icp_m * 3 < marker_m, (marker_deg, marker_m, icp_deg, icp_m)
+
+
+@pytest.mark.slow
+def test_ring_of_four_icp_and_loop_closure(tmp_path):
+    truth = make_session(tmp_path / "ring", "ring", n=4, seed=1)
+    out = calibrate_session(read_session(tmp_path / "ring"), tmp_path / "ring" / "truth", icp=True)
+    for name, T in truth["world"].items():
+        deg, m = transform_difference(T, out.rig.sensors[name].T_world_from_sensor)
+        assert deg < 0.3 and m < 0.008, (name, deg, m)
+    pairs = out.icp.pairs
+    loop = np.eye(4)
+    for a, b in (("k0", "k1"), ("k1", "k2"), ("k2", "k3"), ("k3", "k0")):
+        T_b_from_a = pairs[(a, b)].T_target_from_source if (a, b) in pairs else \
+            invert(pairs[(b, a)].T_target_from_source)
+        loop = T_b_from_a @ loop
+    deg, m = transform_difference(loop, np.eye(4))
+    assert deg < 0.3 and m < 0.008, (deg, m)
