@@ -243,6 +243,7 @@ MIN_FITNESS: Final = 0.3  # ICP overlap below this is not trusted
 MAX_CORRECTION_DEG: Final = 3.0  # a marker pose is never this wrong; ICP that moves it so far slipped
 MAX_CORRECTION_M: Final = 0.2
 WORSE_RMSE_RATIO: Final = 1.05
+FACING_DEG: Final = 120.0
 
 
 @dataclass(frozen=True)
@@ -281,6 +282,32 @@ def _guard(result, correction: tuple[float, float], check_correction: bool) -> s
         return (f"ICP correction of {deg:.1f} deg and {m * 1000:.0f} mm is implausible "
                 f"(limits {MAX_CORRECTION_DEG} deg, {MAX_CORRECTION_M * 1000:.0f} mm)")
     return None
+
+
+def _connected(pairs, names: list[str]) -> bool:
+    reach, frontier = {names[0]}, [names[0]]
+    while frontier:
+        a = frontier.pop()
+        for s, t in pairs:
+            for b in ((t,) if s == a else (s,) if t == a else ()):
+                if b not in reach:
+                    reach.add(b)
+                    frontier.append(b)
+    return reach == set(names)
+
+
+def _without_facing_pairs(pairs: dict, T_start: dict, names: list[str], log) -> dict:
+    """Leave out of the pose graph the pairs of sensors that face each other (viewing directions more
+    than FACING_DEG apart) while the rest still links every sensor: they share mostly floor, and their
+    ICP drifts along the baseline (1-2 cm measured, README) where side-by-side pairs agree to 2 mm."""
+    kept = dict(pairs)
+    for (s, t) in list(pairs):
+        cos = T_start[s][:3, 2] @ T_start[t][:3, 2]
+        rest = {k: v for k, v in kept.items() if k != (s, t)}
+        if cos < np.cos(np.radians(FACING_DEG)) and _connected(rest, names):
+            kept = rest
+            log(f"icp {s} -> {t}: the sensors face each other, pair left out of the pose graph")
+    return kept
 
 
 def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], start_kind: dict[str, str],
@@ -329,6 +356,7 @@ def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], sta
         if (other, main) in good:
             T_new[other] = T_start[main] @ good[(other, main)].T_target_from_source
     else:
+        good = _without_facing_pairs(good, T_start, names, log)
         index = {n: i for i, n in enumerate(names)}
         edges = [icp.PoseGraphEdge(index[s], index[t], r) for (s, t), r in good.items()]
         linked = {main} | {n for key in good for n in key}
