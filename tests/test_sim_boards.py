@@ -108,3 +108,25 @@ def test_write_intrinsic_views_writes_16bit_pngs(tmp_path):
     name, T = next((n, T) for n, T in truth.items() if T is not None)
     det = detect_board(load_gray(tmp_path / name), BOARD)
     assert corner_errors(IR, BOARD, T, det).mean() < 0.15
+
+
+def test_interpolated_rays_reproject_to_their_pixels():
+    from kcapture.simulator.boards import _interp_rays, _ray_grid
+
+    gu, gv, grid = _ray_grid(IR)
+    rng = np.random.default_rng(9)
+    us, vs = np.sort(rng.uniform(-0.5, 511.5, 40)), np.sort(rng.uniform(-0.5, 423.5, 30))
+    rays = _interp_rays(gu, gv, grid, us, vs)
+    pixels = project(IR, np.concatenate([rays, np.ones(rays.shape[:-1] + (1,))], axis=-1))
+    truth = np.stack(np.meshgrid(us, vs), axis=-1)
+    assert np.abs(pixels - truth).max() < 0.015
+
+
+def test_bad_arguments_are_rejected():
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="bit_depth"):
+        render_board_image(BOARD, IR, None, rng, bit_depth=12)
+    with pytest.raises(ValueError, match="background"):
+        render_board_image(BOARD, IR, None, rng, background=np.zeros((10, 10)))
+    with pytest.raises(ValueError, match="n_views"):
+        sample_intrinsic_views(BOARD, IR, 0, rng)

@@ -1,9 +1,10 @@
 """Board images for the simulator: IR-like renders of a ChArUco board or chessboard through true intrinsics.
 
-Rendering is exact ray casting, not a warp: every output pixel is split into `supersample` x
-`supersample` sub-pixels; each sub-pixel centre goes through the true distortion to an undistorted ray
-(`camera.pixel_rays`), the ray meets the board plane, and the board texture is looked up there
-(bilinear). The sub-pixels are averaged, so edges are anti-aliased and the detected corners agree with
+Rendering is ray casting, not a warp: every output pixel is split into `supersample` x `supersample`
+sub-pixels; each sub-pixel centre goes through the true distortion to an undistorted ray (exact
+`camera.pixel_rays` on a 4-pixel grid, interpolated between: under 0.015 px), the ray meets the board
+plane, and the board texture is looked up there (bilinear, pre-filtered over one sub-pixel). The
+sub-pixels are averaged, so edges are anti-aliased and the detected corners agree with
 `camera.project` of the true corners.
 
 Frames: OpenCV camera (X right, Y down, Z forward) and the board frame as OpenCV defines it (origin at
@@ -31,7 +32,11 @@ WHITE_ALBEDO: Final = 0.85         # IR reflectance of paper and of the ink (las
 BLACK_ALBEDO: Final = 0.06
 WHITE_AT_1M_COUNTS: Final = 4000.0  # 16-bit IR counts of white paper face-on at 1 m (Kinect-like, dark)
 LENS_PSF_PX: Final = 0.5            # Gaussian sigma of the optics, always applied
-RAY_GRID_PX: Final = 8              # exact rays on this grid, interpolated between (error < 0.01 px)
+READ_NOISE_COUNTS: Final = 15.0     # sensor read noise, 16-bit counts
+SHOT_NOISE_GAIN: Final = 2.0        # shot-noise variance per count of signal
+PAPER_8BIT_LEVEL: Final = 215.0     # 8-bit exposure: the board's paper at this level
+BACKGROUND_8BIT_GAIN: Final = 255.0 / 65535.0 * 16.0  # 8-bit exposure of a frame without a board
+RAY_GRID_PX: Final = 4              # exact rays on this grid, interpolated between (error < 0.015 px)
 MAX_CHUNK_SAMPLES: Final = 2_000_000
 
 
@@ -87,10 +92,10 @@ def _background(intr: Intrinsics, rng: np.random.Generator) -> np.ndarray:
     coarse = rng.uniform(60.0, 600.0, size=(6, 8)).astype(np.float32)
     img = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC).astype(np.float64)
     img = np.clip(img, 20.0, None)
+    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
     for _ in range(int(rng.integers(1, 4))):  # specular glints: high dynamic range, as on a Kinect
         cx, cy = rng.uniform(0, w), rng.uniform(0, h)
         r = rng.uniform(2.0, 0.012 * w + 2.0)
-        uu, vv = np.meshgrid(np.arange(w), np.arange(h))
         img[(uu - cx) ** 2 + (vv - cy) ** 2 < r * r] = 65535.0
     return img
 
@@ -123,16 +128,17 @@ def render_board_image(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarr
             raise ValueError(f"background: expected shape {h}x{w}, got {'x'.join(map(str, scene.shape))}")
         scene = scene.copy()
     white_level = WHITE_AT_1M_COUNTS * rng.uniform(0.6, 1.4)
-    exposure8 = 255.0 / 65535.0 * 16.0
+    exposure8 = BACKGROUND_8BIT_GAIN
     if T_cv_from_board is not None:
         T = check_transform(T_cv_from_board, "T_cv_from_board")
         radiance, covered = _render_board(board, intr, T, supersample, white_level)
         scene = np.where(covered > 0, radiance + (1.0 - covered) * scene, scene)
         depth = T[2, 3] + T[2, :3] @ np.array([*np.array(board.size_m) / 2, 0.0])
         paper = white_level * WHITE_ALBEDO / max(depth, 0.1) ** 2
-        exposure8 = 215.0 / min(paper, 65535.0)
+        exposure8 = PAPER_8BIT_LEVEL / min(paper, 65535.0)
     scene = cv2.GaussianBlur(scene, (0, 0), float(np.hypot(LENS_PSF_PX, blur_px)))
-    noisy = scene + rng.normal(size=scene.shape) * np.sqrt(15.0 ** 2 + 2.0 * np.clip(scene, 0, None))
+    sigma = np.sqrt(READ_NOISE_COUNTS ** 2 + SHOT_NOISE_GAIN * np.clip(scene, 0, None))
+    noisy = scene + rng.normal(size=scene.shape) * sigma
     if bit_depth == 16:
         out = np.clip(np.round(noisy), 0, 65535).astype(np.uint16)
     else:
