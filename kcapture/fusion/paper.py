@@ -11,8 +11,9 @@ For joint i of one person seen by sensors n:
 
 dmax (eq. 7) comes from `rig.dmax[sensor name]` (rig.yaml `fusion.dmax`); a sensor without it uses
 DEFAULT_DMAX_M for every joint. Where the paper says nothing, kcapture decides:
-- no previous frame of that body from that sensor (a new body, or a gap over PREV_MAX_GAP_S):
-  d = dmax, the largest displacement seen in calibration, so r = exp(-dmax);
+- no previous frame of that body from that sensor (a new body, or a gap over PREV_MAX_GAP_S), or
+  no position of the joint in it (NotTracked joints reach the fuser as NaN): d = dmax, the largest
+  displacement seen in calibration, so r = exp(-dmax);
 - no sensor tracks the joint: eq. 10-11 run with delta = 1 for Inferred observations instead, and
   the output state is 1 (Inferred); with no Inferred one either the joint is NaN with state 0.
 Confidence is sum_n alpha_{n,i} delta_{n,i}, the share of the reliability mass that was Tracked
