@@ -4,8 +4,8 @@ A bone's length is learnt only from frames where both its joints are trusted (fu
 observations of at least two sensors): a running mean over the first WARMUP samples, then an
 exponential average with weight `rate`, ignoring samples more than `outlier_frac` off. Enforcing
 moves the two joints of each bone along it towards the learnt length, in proportion to the
-mobility of its joints (per joint, in [0, 1]: about 0.2 for a well-seen joint, up to 0.9 for one only
-Inferred or predicted), so a poorly seen hand is pulled back to the right distance from its wrist
+mobility of its joints (per joint, in [0, 1]; robust uses 0.1 for a joint two sensors track, 0.9
+for one only Inferred or predicted), so a poorly seen hand is pulled back to the right distance from its wrist
 while a well-seen wrist barely moves.
 """
 
