@@ -97,6 +97,8 @@ class Associator:
     def update(self, t: float, views: list) -> list[Group]:
         """Assign the bodies of `views` (SensorView list, world frame) at world time `t` (s)."""
         self._tracks = {i: tr for i, tr in self._tracks.items() if t - tr.last_t <= self.keep_s}
+        for tr in self._tracks.values():
+            tr.overlap = {i: n for i, n in tr.overlap.items() if i in self._tracks}
         if not views:
             return []
         up = rig_up([v.T_world_from_sensor for v in views])
@@ -190,7 +192,10 @@ class Associator:
                 sensors_a = {s for s, _ in ta.keys}
                 close = (np.linalg.norm(ta.centre - tb.centre) < 0.5 * self.gate_m
                          and not sensors_a & {s for s, _ in tb.keys})
-                ta.overlap[b.id] = ta.overlap.get(b.id, 0) + 1 if close else 0
+                if not close:
+                    ta.overlap.pop(b.id, None)
+                    continue
+                ta.overlap[b.id] = ta.overlap.get(b.id, 0) + 1
                 if ta.overlap[b.id] >= MERGE_FRAMES:
                     ta.keys |= tb.keys
                     del self._tracks[b.id]  # the younger id (groups are sorted by id)
