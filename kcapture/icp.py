@@ -134,7 +134,8 @@ def multiscale_icp(source: np.ndarray, target: np.ndarray, T_init: np.ndarray,
     import open3d as o3d
 
     reg = o3d.pipelines.registration
-    T = check_transform(T_init, "T_init").copy()
+    T_start = check_transform(T_init, "T_init").copy()
+    T = T_start.copy()
     src = _cloud(check_shape(source, (None, 3), "source"))
     tgt = _cloud(check_shape(target, (None, 3), "target"))
     stages = []
@@ -146,7 +147,7 @@ def multiscale_icp(source: np.ndarray, target: np.ndarray, T_init: np.ndarray,
                                    f"{len(t.points)} target points, need {MIN_POINTS}")
         distance = DISTANCE_FACTOR * voxel
         if i == len(iterations) - 1:
-            initial = reg.evaluate_registration(s, t, distance, T)
+            initial = reg.evaluate_registration(s, t, distance, T_start)
         estimation = (reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=distance)) if robust
                       else reg.TransformationEstimationPointToPlane())
         result = reg.registration_icp(s, t, distance, T, estimation,
