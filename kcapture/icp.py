@@ -177,13 +177,14 @@ def overlap_fitness(source: np.ndarray, target: np.ndarray, T_target_from_source
 
 
 def point_to_point_icp(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, voxel_m: float,
-                       max_iteration: int = 50) -> IcpResult:
-    """Open3D's textbook single-scale point-to-point ICP (the baseline of benchmarks/icp.py)."""
+                       distance_m: float | None = None, max_iteration: int = 50) -> IcpResult:
+    """Open3D's textbook single-scale point-to-point ICP (the baseline of benchmarks/icp.py), on clouds
+    downsampled at `voxel_m`, correspondences within `distance_m` (default 1.4 voxel)."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
     s, t = _cloud(source).voxel_down_sample(voxel_m), _cloud(target).voxel_down_sample(voxel_m)
-    distance = DISTANCE_FACTOR * voxel_m
+    distance = distance_m or DISTANCE_FACTOR * voxel_m
     T_init = check_transform(T_init, "T_init")
     initial = reg.evaluate_registration(s, t, distance, T_init)
     result = reg.registration_icp(s, t, distance, T_init, reg.TransformationEstimationPointToPoint(),

@@ -1,0 +1,87 @@
+"""ICP benchmark: Open3D's textbook single-scale point-to-point ICP against kcapture's multi-scale
+point-to-plane pipeline, from the same perturbed starts, on simulated Kinect v2 depth views with truth.
+
+Run: .venv/bin/python benchmarks/icp.py [--starts N]
+Prints per scene the median rotation/translation error and time of each method and their ratios, and
+the time of the whole kcapture path (two full-resolution depth frames -> clouds -> multi-scale ICP).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from kcapture import icp
+from kcapture.simulator import layout, scene
+from kcapture.transforms import invert, make_transform, rotation_from_axis_angle, transform_difference
+
+START_DEG, START_M = 1.5, 0.04  # a marker-stage-sized error
+
+
+def views(layout_name: str, n: int, pair: tuple[int, int], seed: int):
+    """Depth clouds (sensor frames) of a pair of a simulated rig, the true T_target_from_source, and
+    the depth frames with their intrinsics."""
+    rng = np.random.default_rng(seed)
+    poses = layout.sensor_poses(layout_name, n, rng)
+    intr = [layout.unit_intrinsics(rng, f"k{i}") for i in range(n)]
+    T_room_from_board = scene.world_board_pose(poses)
+    room = scene.raycasting_scene(scene.make_room(rng, scene.WORLD_BOARD, T_room_from_board,
+                                                  sensors_T_room_from_sensor=poses))
+    src, tgt = pair
+    depth = {i: scene.render_depth(room, intr[i], poses[i], rng) for i in pair}
+    clouds = {i: icp.depth_to_cloud(intr[i], icp.depth_mm_to_m(depth[i])) for i in pair}
+    return clouds[src], clouds[tgt], invert(poses[tgt]) @ poses[src], (depth, intr)
+
+
+def perturbation(rng: np.random.Generator) -> np.ndarray:
+    axis, shift = rng.normal(size=3), rng.normal(size=3)
+    return make_transform(rotation_from_axis_angle(axis, np.radians(START_DEG)),
+                          shift / np.linalg.norm(shift) * START_M)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--starts", type=int, default=3, help="perturbed starts per scene")
+    args = parser.parse_args()
+    scenes = [("ring, side by side (90 deg)", "ring", 4, (1, 0), 1),
+              ("arc, 60 deg apart", "arc", 3, (1, 0), 2),
+              ("front-back, facing", "front-back", 2, (1, 0), 0)]
+    print(f"start error {START_DEG} deg, {START_M * 1000:.0f} mm; {args.starts} starts per scene; "
+          f"baseline: point-to-point, voxel 2 cm, distance 11.2 cm, 50 iterations")
+    print(f"{'scene':30} {'method':10} {'deg':>7} {'mm':>7} {'s':>6}")
+    ratios = []
+    for label, name, n, pair, seed in scenes:
+        source, target, T_true, (depth, intr) = views(name, n, pair, seed)
+        rng = np.random.default_rng(seed)
+        starts = [T_true @ perturbation(rng) for _ in range(args.starts)]
+        out = {}
+        for method in ("baseline", "kcapture"):
+            errs, t0 = [], time.perf_counter()
+            for T0 in starts:
+                if method == "baseline":
+                    res = icp.point_to_point_icp(source, target, T0, voxel_m=0.02, distance_m=0.112)
+                else:
+                    res = icp.multiscale_icp(source, target, T0)
+                errs.append(transform_difference(res.T_target_from_source, T_true))
+            dt = (time.perf_counter() - t0) / len(starts)
+            deg, m = np.median(np.array(errs), axis=0)
+            out[method] = (deg, m, dt)
+            print(f"{label:30} {method:10} {deg:7.3f} {m * 1000:7.1f} {dt:6.2f}")
+        b, k = out["baseline"], out["kcapture"]
+        ratios.append((k[0] / b[0], k[1] / b[1], k[2] / b[2]))
+        print(f"{'':30} {'ratio':10} {k[0] / b[0]:7.2f} {k[1] / b[1]:7.2f} {k[2] / b[2]:6.2f}  "
+              f"(kcapture / baseline)")
+    # the whole kcapture path for two full-resolution views
+    t0 = time.perf_counter()
+    clouds = [icp.depth_to_cloud(intr[i], icp.depth_mm_to_m(depth[i])) for i in (1, 0)]
+    icp.multiscale_icp(clouds[0], clouds[1], starts[0])
+    print(f"two full-resolution 512x424 views (depth -> clouds of {len(clouds[0])} and {len(clouds[1])} "
+          f"points -> 3-scale ICP): {time.perf_counter() - t0:.2f} s")
+    worst = max(r[1] for r in ratios)
+    print(f"worst translation-error ratio kcapture/baseline: {worst:.2f} (target <= 0.5)")
+
+
+if __name__ == "__main__":
+    main()
