@@ -8,8 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcapture.board import Board, write_board
-from kcapture.camera import write_intrinsics
+from kcapture.board import Board
 from kcapture.cli import main
 from kcapture.extrinsics import calibrate_session
 from kcapture.rig import read_rig
@@ -25,25 +24,8 @@ from kcapture.transforms import (
 
 
 def make_session(root: Path, layout_name: str = "front-back", n: int = 2, seed: int = 0,
-                 board: Board = scene.WORLD_BOARD, board_pose=None, n_depth: int = 2) -> dict:
-    """Write a session with extrinsics/ only (no takes); returns the true T_world_from_sensor
-    (world = k0) and T_board_from_sensor of each sensor."""
-    rng = np.random.default_rng(seed)
-    poses = layout.sensor_poses(layout_name, n, rng)
-    intr = [layout.unit_intrinsics(rng, f"k{i}") for i in range(n)]
-    T_room_from_board = (board_pose or (lambda p: scene.world_board_pose(p, board)))(poses)
-    room = scene.raycasting_scene(scene.make_room(rng, board, T_room_from_board,
-                                                  sensors_T_room_from_sensor=poses))
-    for i in range(n):
-        scene.write_extrinsic_views(root / f"k{i}", board, intr[i], poses[i], T_room_from_board, room, rng,
-                                    n_depth)
-        write_intrinsics(root / "truth" / f"k{i}.yaml", intr[i])
-    write_board(root / "board.yaml", board)
-    write_board(root / "world_board.yaml", board)
-    write_session(Session(root, "k0", "board.yaml", tuple(SessionSensor(f"k{i}", i) for i in range(n)),
-                          30.0, "world_board.yaml"))
-    return {"world": {f"k{i}": invert(poses[0]) @ poses[i] for i in range(n)},
-            "board": {f"k{i}": invert(T_room_from_board) @ poses[i] for i in range(n)}}
+                 board: Board = scene.WORLD_BOARD, board_pose=None) -> dict:
+    return scene.write_extrinsics_session(root, layout_name, n, seed, board, board_pose)
 
 
 def calibrate(session: Path, *extra: str) -> tuple[int, Path]:

@@ -315,6 +315,39 @@ def write_extrinsic_views(sensor_dir: str | os.PathLike, board: Board, intr: Int
     return poses
 
 
-__all__ = ["make_room", "world_board_pose", "render_depth", "write_extrinsic_views", "raycasting_scene",
-           "cast_depth", "board_mesh", "board_extent", "board_in_view", "ir_background", "depth_file_names",
-           "WORLD_BOARD", "DEPTH_MAX_M", "DEPTH_MIN_M"]
+def write_extrinsics_session(root: str | os.PathLike, layout_name: str = "front-back", n_sensors: int = 2,
+                             seed: int = 0, board: Board = WORLD_BOARD, board_pose=None,
+                             n_depth: int = 2) -> dict:
+    """A session with only the extrinsics views (no takes, no intrinsic views) and true intrinsics in
+    truth/, for tests and benchmarks of calibrate-extrinsics.
+
+    board_pose : optional callable (list of T_room_from_sensor) -> T_room_from_board (default: on the
+    floor, `world_board_pose`). Returns {"world": name -> true T_world_from_sensor (world = k0),
+    "board": name -> true T_board_from_sensor}.
+    """
+    from kcapture.board import write_board
+    from kcapture.camera import write_intrinsics
+    from kcapture.session import Session, SessionSensor, write_session
+    from kcapture.simulator import layout
+
+    root = Path(root)
+    rng = np.random.default_rng(seed)
+    poses = layout.sensor_poses(layout_name, n_sensors, rng)
+    intr = [layout.unit_intrinsics(rng, f"k{i}") for i in range(n_sensors)]
+    T_room_from_board = (board_pose or (lambda p: world_board_pose(p, board)))(poses)
+    room = raycasting_scene(make_room(rng, board, T_room_from_board, sensors_T_room_from_sensor=poses))
+    for i in range(n_sensors):
+        write_extrinsic_views(root / f"k{i}", board, intr[i], poses[i], T_room_from_board, room, rng, n_depth)
+        write_intrinsics(root / "truth" / f"k{i}.yaml", intr[i])
+    write_board(root / "board.yaml", board)
+    write_board(root / "world_board.yaml", board)
+    sensors = tuple(SessionSensor(f"k{i}", i) for i in range(n_sensors))
+    write_session(Session(root, "k0", "board.yaml", sensors, 30.0, "world_board.yaml"))
+    return {"world": {f"k{i}": invert(poses[0]) @ poses[i] for i in range(n_sensors)},
+            "board": {f"k{i}": invert(T_room_from_board) @ poses[i] for i in range(n_sensors)}}
+
+
+__all__ = ["make_room", "write_extrinsics_session", "world_board_pose", "render_depth",
+           "write_extrinsic_views",
+           "raycasting_scene", "cast_depth", "board_mesh", "board_extent", "board_in_view", "ir_background",
+           "depth_file_names", "WORLD_BOARD", "DEPTH_MAX_M", "DEPTH_MIN_M"]
