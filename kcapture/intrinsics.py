@@ -119,8 +119,13 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     iterations = 0
     while True:
         iterations += 1
-        rms, K, dist, rvecs, tvecs, std, per_view = _zhang([dets[n] for n in kept], image_size, model,
-                                                           fix_aspect_ratio)
+        try:
+            rms, K, dist, rvecs, tvecs, std, per_view = _zhang([dets[n] for n in kept], image_size, model,
+                                                               fix_aspect_ratio)
+        except cv2.error as e:  # degenerate geometry, e.g. every view nearly the same plane
+            reason = str(e).strip().splitlines()[-1]
+            raise CalibrationError(f"{camera_name}: OpenCV's calibration failed on {len(kept)} views "
+                                   f"({reason})") from e
         median = float(np.median(per_view))
         threshold = max(OUTLIER_FACTOR * median, median + OUTLIER_MARGIN_PX)
         worst = int(np.argmax(per_view))
@@ -133,6 +138,10 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
         name = kept.pop(worst)
         errors[name] = float(per_view[worst])
         rejected[name] = f"outlier: {per_view[worst]:.2f} px > {threshold:.2f} px"
+    w = image_size[0]
+    if not all(np.isfinite([K[0, 0], K[1, 1]])) or not all(0.1 * w < f < 20 * w for f in (K[0, 0], K[1, 1])):
+        raise CalibrationError(f"{camera_name}: the {len(kept)} views do not determine the focal length "
+                               f"(fx {K[0, 0]:.4g}, fy {K[1, 1]:.4g} px); tilt the board in some views")
     errors.update({n: float(e) for n, e in zip(kept, per_view)})
     cells = coverage_cells([dets[n].image_points for n in kept], image_size)
     if cells < COVERAGE_MIN_CELLS:

@@ -176,6 +176,13 @@ def test_too_few_views_is_a_calibration_error_with_counts():
         calibrate(views, IR.image_size, BOARD, camera_name="k0")
 
 
+def test_views_that_do_not_determine_the_focal_length_are_an_error():
+    obj = BOARD.corner_points()
+    frontal = {f"f{i}.png": Detection(np.arange(len(obj)), obj[:, :2] * 1000 + 100, obj) for i in range(10)}
+    with pytest.raises(CalibrationError, match="do not determine the focal length"):
+        calibrate(frontal, IR.image_size, BOARD, camera_name="k0")
+
+
 # -- real photos (../shared/data, skipped when absent) ------------------------------------------------------
 
 def run_real(tmp_path, images, board: Board, *extra) -> Intrinsics:
