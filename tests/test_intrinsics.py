@@ -70,6 +70,21 @@ def test_simulated_ir_views_recover_true_intrinsics(ir_views, tmp_path, capsys):
     assert png is not None and png.shape[1] == 512
 
 
+def test_mirrored_images_calibrate_the_unmirrored_camera_and_say_so(ir_views, tmp_path, capsys):
+    import cv2
+
+    folder, _ = ir_views
+    mirrored = tmp_path / "mirrored"
+    mirrored.mkdir()
+    for path in sorted(folder.glob("*.png")):  # as the Kinect SDK delivers them
+        cv2.imwrite(str(mirrored / path.name), cv2.flip(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), 1))
+    out = tmp_path / "k0.yaml"
+    assert main(["calibrate-intrinsics", "--images", str(mirrored), "--board", str(BOARD_YAML),
+                 "--out", str(out)]) == 0
+    assert_close_to_truth(read_intrinsics(out), IR)  # cx of the real camera, not of its mirror image
+    assert "23 views are mirrored left to right" in capsys.readouterr().out
+
+
 def test_glob_and_rational_model(ir_views, tmp_path):
     folder, _ = ir_views
     out = tmp_path / "k0.yaml"
