@@ -1,15 +1,19 @@
 """ICP benchmark: Open3D's textbook single-scale point-to-point ICP against kcapture's multi-scale
 point-to-plane pipeline, from the same perturbed starts, on simulated Kinect v2 depth views with truth.
 
-Run: .venv/bin/python benchmarks/icp.py [--starts N]
+Run: .venv/bin/python benchmarks/icp.py [--starts N] [--sessions SEEDS]
 Prints per scene the median rotation/translation error and time of each method and their ratios, and
 the time of the whole kcapture path (two full-resolution depth frames -> clouds -> multi-scale ICP).
+With --sessions, also calibrates whole simulated sessions (front-back 2, arc 3, ring 4 sensors) with
+the marker stage alone and with ICP, and prints the worst sensor's error against the truth.
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -44,6 +48,7 @@ def perturbation(rng: np.random.Generator) -> np.ndarray:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--starts", type=int, default=3, help="perturbed starts per scene")
+    parser.add_argument("--sessions", type=int, default=0, help="seeds of whole-session calibrations")
     args = parser.parse_args()
     scenes = [("ring, side by side (90 deg)", "ring", 4, (1, 0), 1),
               ("arc, 60 deg apart", "arc", 3, (1, 0), 2),
@@ -81,6 +86,36 @@ def main() -> None:
           f"points -> 3-scale ICP): {time.perf_counter() - t0:.2f} s")
     worst = max(r[1] for r in ratios)
     print(f"worst translation-error ratio kcapture/baseline: {worst:.2f} (target <= 0.5)")
+    if args.sessions:
+        sessions(args.sessions)
+
+
+def sessions(n_seeds: int) -> None:
+    from kcapture.errors import KcaptureError
+    from kcapture.extrinsics import calibrate_session
+    from kcapture.session import read_session
+
+    print(f"\nwhole sessions, worst sensor against the truth (world = k0), seeds 0..{n_seeds - 1}")
+    print(f"{'layout':14} {'seed':>4} {'marker deg':>10} {'marker mm':>9} {'icp deg':>8} {'icp mm':>7} "
+          f"{'icp s':>6}")
+    for name, n in (("front-back", 2), ("arc", 3), ("ring", 4)):
+        for seed in range(n_seeds):
+            with tempfile.TemporaryDirectory() as tmp:
+                truth = scene.write_extrinsics_session(Path(tmp) / "s", name, n, seed)["world"]
+                session = read_session(Path(tmp) / "s")
+                try:
+                    marker = calibrate_session(session, Path(tmp) / "s" / "truth")
+                except KcaptureError as e:
+                    sensor, reason = str(e).split(": ")[0], str(e).split("(")[-1].rstrip(")")
+                    print(f"{name:14} {seed:4d} marker stage failed for {sensor}: {reason}")
+                    continue
+                t0 = time.perf_counter()
+                refined = calibrate_session(session, Path(tmp) / "s" / "truth", icp=True)
+                dt = time.perf_counter() - t0
+            worst = [np.max([transform_difference(T, r.rig.sensors[k].T_world_from_sensor)
+                             for k, T in truth.items()], axis=0) for r in (marker, refined)]
+            print(f"{name:14} {seed:4d} {worst[0][0]:10.3f} {worst[0][1] * 1000:9.1f} {worst[1][0]:8.3f} "
+                  f"{worst[1][1] * 1000:7.1f} {dt:6.1f}")
 
 
 if __name__ == "__main__":

@@ -106,3 +106,27 @@ def test_world_board_on_floor_faces_every_sensor(studio):
         # the board's z axis points away from the camera: its printed face is towards the sensor
         assert (T_cv_from_board[:3, :3] @ [0, 0, 1.0]) @ T_cv_from_board[:3, 3] > 0
     assert T_room_from_board[1, 3] == pytest.approx(sc.BOARD_THICKNESS_M)
+
+
+def test_write_extrinsic_views_files_and_true_pose(tmp_path):
+    """ir.png shows the board where the returned true pose projects it; depth frames are uint16 mm."""
+    import cv2
+
+    from kcapture.camera import project
+    from kcapture.extrinsics import detect_world_board
+
+    rng = np.random.default_rng(4)
+    T_a, T_b = front_back()
+    board = sc.WORLD_BOARD
+    T_room_from_board = sc.world_board_pose([T_a, T_b], board)
+    room = sc.make_room(rng, board, T_room_from_board, sensors_T_room_from_sensor=[T_a, T_b])
+    intr = Intrinsics.kinect_default()
+    poses = sc.write_extrinsic_views(tmp_path / "k0", board, intr, T_a, T_room_from_board, room, rng, 2)
+    assert set(poses) == {"ir.png", "depth.png", "depth_001.png"}
+    for name in ("depth.png", "depth_001.png"):
+        depth = cv2.imread(str(tmp_path / "k0" / "extrinsics" / name), cv2.IMREAD_UNCHANGED)
+        assert depth.dtype == np.uint16 and depth.shape == (424, 512)
+    det = detect_world_board(tmp_path / "k0" / "extrinsics" / "ir.png", board)
+    T_cv_from_board = poses["ir.png"]
+    expected = project(intr, apply(T_cv_from_board, det.object_points))
+    assert det.n_corners >= 6 and np.median(np.linalg.norm(expected - det.image_points, axis=1)) < 0.5
