@@ -365,3 +365,24 @@ def test_robust_does_not_depend_on_the_choice_of_world_frame():
         np.testing.assert_allclose(apply(T_new_from_world, out_a.joints), out_b.joints, atol=1e-6,
                                    equal_nan=True)
         np.testing.assert_array_equal(out_a.state, out_b.state)
+
+
+def test_bones_stay_near_truth_through_the_live_path():
+    """Regression: a prediction gone astray used to shrink the measurement's weight, so the Kalman
+    filter coasted a Tracked wrist a metre away from its elbow. Through the collector (time
+    alignment, NaN for NotTracked joints) the fused bones must stay near the true ones."""
+    from kcapture.offline import fuse_records
+    from kcapture.protocol import encode
+    from kcapture.simulator import SimConfig, build_rig, live_stream, simulate_take
+    from kcapture.skeleton import bone_lengths
+
+    config = SimConfig(duration=12.0, seed=1)
+    sim_rig = build_rig(config)
+    records = [(round(t * 1e6), encode(f)) for t, _, f in live_stream(config, sim_rig)]
+    frames, _ = fuse_records(records, sim_rig.to_rig(), "robust")
+    true_bones = bone_lengths(simulate_take(config, sim_rig, duration=1.0).joints[0, 0])
+    fused = np.array([f.bodies[0].joints for f in frames if f.bodies])[30:]  # after the first second
+    dev = np.abs(bone_lengths(fused) - true_bones)
+    assert len(fused) > 250
+    assert np.nanpercentile(dev, 99) < 0.08
+    assert np.nanmax(dev) < 0.35

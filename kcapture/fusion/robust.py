@@ -9,11 +9,15 @@ Per tick, for the G people seen by S sensors (arrays over sensors x people x joi
    viewing angle, angle_floor + (1 - angle_floor) |cos| of the torso normal against the
    direction to the sensor; image border, margin to the nearest image edge / border_px, clipped to
    [0, 1] (projected with the sensor's intrinsics if given, else the Kinect default);
-   agreement with the filter's prediction, exp(-e^2 / 2 prediction_sigma_m^2) (floor 1e-3);
+   agreement with the filter's prediction, exp(-e^2 / 2 prediction_sigma_m^2) (floor 1e-3),
+   which only ranks the sensors against each other: the measurement's strength (the Kalman
+   variance and the confidence) comes from the other factors, so a prediction gone astray
+   cannot talk the filter out of listening to the sensors;
 4. outliers: per joint, the observation farthest from the weighted median of the others (and the
    prediction, with the mean weight) is dropped when farther than outlier_gate_m;
 5. the weighted mean, then the constant-velocity Kalman per joint (`filters.JointKalman`), with
-   measurement variance measurement_sigma_m^2 / sum of weights;
+   measurement variance measurement_sigma_m^2 / sum of weights; a joint no sensor sees this tick
+   rides on its parent with its last fused offset instead of coasting on its own velocity;
 6. the body model (`bodymodel.BoneModel`): bone lengths from trusted joints, enforced softly.
 Output state: 2 from at least one Tracked observation, 1 from Inferred ones only or from the
 filter's prediction while a joint is briefly unseen (max_coast_s), 0 missing.
@@ -34,7 +38,7 @@ from kcapture.fusion.bodymodel import BoneModel
 from kcapture.fusion.filters import JointKalman, KalmanParams
 from kcapture.fusion.leftright import LeftRight
 from kcapture.rig import Rig
-from kcapture.skeleton import END_JOINTS, N_JOINTS, TrackingState, facing_direction
+from kcapture.skeleton import BONES, END_JOINTS, N_JOINTS, PARENT, TrackingState, facing_direction
 from kcapture.transforms import T_cv_from_sensor, invert
 
 PREDICTION_FLOOR: Final = 1e-3
@@ -151,6 +155,7 @@ class RobustFuser:
         self.leftright = LeftRight()
         self.bones = BoneModel()
         self._filters: dict[int, JointKalman] = {}
+        self._offsets: dict[int, np.ndarray] = {}  # person -> (25, 3) last fused joint - parent
         self._kinect = Intrinsics.kinect_default()
 
     def _intrinsics(self, name: str) -> Intrinsics:
@@ -161,6 +166,7 @@ class RobustFuser:
         groups = self.associator.update(t, views)
         keep = self.associator.track_ids
         self._filters = {k: f for k, f in self._filters.items() if k in keep}
+        self._offsets = {k: v for k, v in self._offsets.items() if k in keep}
         self.leftright.forget(keep)
         self.bones.forget(keep)
         if not groups:
@@ -177,11 +183,13 @@ class RobustFuser:
                     grp.id, t, sensor_ids, sensor_pos, joints[:, g], states[:, g], up)
         present = np.isfinite(joints).all(-1)
         predicted = np.stack([self._filter(grp.id).predict(t) for grp in groups])  # (G, 25, 3)
-        weights = self._weights(groups, views, joints, states, present, back, predicted, up)
+        evidence, agree = self._weights(groups, views, joints, states, present, back, predicted, up)
+        weights = evidence * agree
         if o.outliers:
             weights = reject_outliers(joints, weights, predicted if o.filter else
                                       np.full_like(predicted, np.nan), o.outlier_gate_m)
         total = weights.sum(0)
+        evidence = np.where(weights > 0, evidence, 0.0).sum(0)  # (G, 25) strength of the measurement
         n_tracked = ((weights > 0) & (states == TrackingState.Tracked)).sum(0)
         with np.errstate(invalid="ignore", divide="ignore"):
             measured = np.einsum("sgj,sgjk->gjk", weights, np.where(present[..., None], joints, 0.0)) \
@@ -193,8 +201,10 @@ class RobustFuser:
         for g, grp in enumerate(groups):
             out = measured[g]
             if o.filter:
-                var = np.where(total[g] > 0, o.measurement_sigma_m**2 / np.maximum(total[g], 1e-9), np.nan)
-                out = self._filter(grp.id).update(t, measured[g], var)
+                var = np.where(total[g] > 0, o.measurement_sigma_m**2 / np.maximum(evidence[g], 1e-9),
+                               np.nan)
+                out = self._hold_unseen(grp.id, self._filter(grp.id).update(t, measured[g], var),
+                                        total[g] <= 0)
             st = np.where(np.isfinite(out).all(-1),
                           np.maximum(state[g], TrackingState.Inferred), TrackingState.NotTracked)
             if o.bodymodel:
@@ -202,18 +212,35 @@ class RobustFuser:
                 self.bones.observe(grp.id, out, trusted)
                 mobility = np.select([n_tracked[g] >= 2, n_tracked[g] == 1], MOBILITY[:2], MOBILITY[2])
                 out = self.bones.enforce(grp.id, out, mobility)
-            confidence = np.where(st > 0, np.where(total[g] > 0, 1.0 - np.exp(-total[g]), 0.1), 0.0)
+            confidence = np.where(st > 0, np.where(total[g] > 0, 1.0 - np.exp(-evidence[g]), 0.1), 0.0)
             sources = tuple(sorted({views[s].sensor_id for s, _ in grp.members}))
             bodies.append(FusedBody(grp.id, out, st.astype(np.uint8), confidence, sources))
         return FusedFrame(frame, t, bodies)
+
+    def _hold_unseen(self, person: int, joints: np.ndarray, unseen: np.ndarray) -> np.ndarray:
+        """joints (25, 3) with each unseen (25,) joint placed at its parent plus its last offset.
+
+        A noisy hand's velocity estimate, coasted alone, can carry it a metre off in ten frames;
+        held on its parent it keeps the bone length and follows the body."""
+        offsets = self._offsets.setdefault(person, np.full((N_JOINTS, 3), np.nan))
+        out = joints.copy()
+        if unseen[1:].any():
+            for parent, child in BONES:  # parents come before their children
+                if unseen[child] and np.isfinite(offsets[child]).all() and np.isfinite(out[parent]).all():
+                    out[child] = out[parent] + offsets[child]
+        seen = ~unseen & np.isfinite(out).all(-1)
+        seen[0] = False  # the root has no parent
+        offsets[seen] = out[seen] - out[PARENT[seen]]
+        return out
 
     def _filter(self, person: int) -> JointKalman:
         if person not in self._filters:
             self._filters[person] = JointKalman(N_JOINTS, self.options.kalman)
         return self._filters[person]
 
-    def _weights(self, groups, views, joints, states, present, back, predicted, up) -> np.ndarray:
-        """(S, G, 25) observation weights, the product of the enabled parts."""
+    def _weights(self, groups, views, joints, states, present, back, predicted, up):
+        """(S, G, 25) observation weights, the product of the enabled parts but the prediction's,
+        and (S, G, 25) the agreement with the prediction (ones when that part is off)."""
         o = self.options
         if o.weight_state:
             w = np.select([states == TrackingState.Tracked, states == TrackingState.Inferred],
@@ -240,11 +267,12 @@ class RobustFuser:
             T_sensor_from_world = invert(T_world)
             w = w * border_weight(joints, T_sensor_from_world,
                                   [self._intrinsics(v.name) for v in views], o.border_px)
+        agree = np.ones_like(w)
         if o.weight_prediction and o.filter:
             err = np.linalg.norm(joints - predicted[None], axis=-1)
-            agree = np.exp(-0.5 * (err / o.prediction_sigma_m) ** 2) + PREDICTION_FLOOR
-            w = w * np.where(np.isfinite(err), agree, 1.0)
-        return np.where(present, w, 0.0)
+            agree = np.where(np.isfinite(err),
+                             np.exp(-0.5 * (err / o.prediction_sigma_m) ** 2) + PREDICTION_FLOOR, 1.0)
+        return np.where(present, w, 0.0), agree
 
     def _facing(self, group, joints: np.ndarray, up: np.ndarray) -> np.ndarray:
         """(S, 3) facing of one person as each sensor should weigh it: the tracked facing if known,
