@@ -169,21 +169,33 @@ def _furniture(rng: np.random.Generator, n_boxes: int, sensor_poses: list | None
 
 
 def world_board_pose(sensors_T_room_from_sensor: list, board: Board | None = None) -> np.ndarray:
-    """`T_room_from_board` of a board lying face up on the floor, centred below the sensors' middle.
+    """`T_room_from_board` of a board lying face up on the floor where the sensors look.
 
-    sensors_T_room_from_sensor : list of (4, 4). The board's x runs along room X, its y along room Z
-    and its z points down into the floor, so its printed face looks up at every sensor. `board`
-    (default WORLD_BOARD) gives the size used to centre it.
+    sensors_T_room_from_sensor : list of (4, 4), the main sensor first. The board is centred below the
+    point nearest to all the sensors' optical axes (least squares, pulled slightly towards the sensors'
+    middle so that facing sensors are well posed); its y axis (the long side of WORLD_BOARD) runs along
+    the main sensor's horizontal viewing direction, its z points down into the floor, so its printed
+    face looks up at every sensor. `board` (default WORLD_BOARD) gives the size used to centre it.
     """
     if not sensors_T_room_from_sensor:
         raise ValueError("world_board_pose: needs at least one sensor pose")
-    positions = np.array([check_transform(T, "T_room_from_sensor")[:3, 3]
-                          for T in sensors_T_room_from_sensor])
-    centre = positions.mean(axis=0)
+    poses = [check_transform(T, "T_room_from_sensor") for T in sensors_T_room_from_sensor]
+    middle = np.mean([T[:3, 3] for T in poses], axis=0)
+    A, b = 0.05 * np.eye(3), 0.05 * middle
+    for T in poses:
+        d = T[:3, 2] / np.linalg.norm(T[:3, 2])
+        P = np.eye(3) - np.outer(d, d)
+        A, b = A + P, b + P @ T[:3, 3]
+    aim = np.linalg.solve(A, b)
+    forward = poses[0][:3, 2] * [1.0, 0.0, 1.0]
+    y_axis = forward / np.linalg.norm(forward) if np.linalg.norm(forward) > 1e-6 else np.array([0, 0, 1.0])
+    z_axis = np.array([0.0, -1.0, 0.0])
+    x_axis = np.cross(y_axis, z_axis)
     w, h = (board or WORLD_BOARD).size_m
     T = np.eye(4)
-    T[:3, :3] = np.column_stack([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
-    T[:3, 3] = [centre[0] - w / 2, BOARD_THICKNESS_M, centre[2] - h / 2]
+    T[:3, :3] = np.column_stack([x_axis, y_axis, z_axis])
+    centre = np.array([aim[0], BOARD_THICKNESS_M, aim[2]])
+    T[:3, 3] = centre - T[:3, :3] @ [w / 2, h / 2, 0.0]
     return T
 
 
