@@ -370,7 +370,7 @@ def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], sta
         T_new = {main: T_start[main]}
         if (other, main) in good:
             T_new[other] = T_start[main] @ good[(other, main)].T_target_from_source
-            if _facing(T_start[other], T_start[main]):
+            if _facing(T_start[other], T_start[main]) and start_kind[other] == "marker":
                 T_new[other] = _keep_baseline(T_new[other], T_start[other], T_start[main])
                 log(f"icp {other} -> {main}: the sensors face each other; their distance along the "
                     f"baseline is kept from the marker stage")
