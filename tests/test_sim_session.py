@@ -124,7 +124,7 @@ def test_existing_folder_needs_force(tmp_path, capsys):
 def test_images_and_their_board_poses(tmp_path, capsys):
     out = tmp_path / "img"
     assert main(["simulate", "--out", str(out), "--views", "2", "--duration", "1",
-                 "--calib-duration", "1"]) == 0
+                 "--calib-duration", "1", "--ir-bits", "8"]) == 0
     assert "simulate [" in capsys.readouterr().err  # the progress bar
     for name in ("k0", "k1"):
         poses = yaml.safe_load((out / "truth" / name / "board_poses.yaml").read_text())
@@ -138,13 +138,14 @@ def test_images_and_their_board_poses(tmp_path, capsys):
     T_world_from_board = np.array(scene["T_world_from_board"])
     # For the main sensor (world = its camera space), T_cv_from_board = T_cv_from_sensor @ T_world_from_board.
     np.testing.assert_allclose(T_cv_from_board, np.diag([-1.0, -1, 1, 1]) @ T_world_from_board, atol=1e-9)
-    # The board views agree with their truth: detected corners on the projection of the true pose.
+    # The (8-bit) board views agree with their truth: detected corners on the projection of the pose.
     intr = read_intrinsics(out / "truth" / "k0.yaml")
     board = read_board(out / "board.yaml")
     errors = []
     for rel, T in poses.items():
         if T is None or not rel.startswith("intrinsics/"):
             continue
+        assert cv2.imread(str(out / "k0" / rel), cv2.IMREAD_UNCHANGED).dtype == np.uint8  # --ir-bits 8
         det = detect_board(load_gray(out / "k0" / rel), board)
         T = np.array(T)
         projected = project(intr, det.object_points @ T[:3, :3].T + T[:3, 3])

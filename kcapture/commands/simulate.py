@@ -26,6 +26,8 @@ def register(sub) -> None:
                    help="length of the calibration motion (default 15 s)")
     p.add_argument("--views", type=int, default=28, metavar="N",
                    help="intrinsic board views per sensor (default 28)")
+    p.add_argument("--ir-bits", type=int, default=16, choices=(8, 16),
+                   help="bit depth of the IR images (default 16; 8 is less than half the size)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--loss", type=float, default=0.0, metavar="P",
                    help="probability that a datagram is lost (default 0)")
@@ -43,7 +45,8 @@ def run(args: argparse.Namespace) -> int:
                        duration=args.duration, seed=args.seed, loss=args.loss)
     started = time.perf_counter()
     session = write_session(args.out, config, images=not args.no_images, progress=not args.quiet,
-                            force=args.force, n_views=args.views, calib_duration=args.calib_duration)
+                            force=args.force, n_views=args.views, calib_duration=args.calib_duration,
+                            ir_bits=args.ir_bits)
     elapsed = time.perf_counter() - started
     print(f"{session.root}: {len(session.sensors)} sensors ({config.layout}), {config.n_people} people, "
           f"{config.duration:g} s take ({', '.join(config.motions)}), seed {config.seed}, "

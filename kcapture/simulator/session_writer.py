@@ -19,7 +19,7 @@ import numpy as np
 from kcapture.board import Board, write_board
 from kcapture.camera import write_intrinsics
 from kcapture.errors import KcaptureError
-from kcapture.fileio import atomic_write, write_yaml
+from kcapture.fileio import atomic_write, atomic_write_bytes, write_yaml
 from kcapture.protocol import encode
 from kcapture.recording import write_recording
 from kcapture.rig import write_rig
@@ -93,15 +93,18 @@ def _truth_joints(path: Path, take: SimTake) -> None:
 def write_simulated_session(out_dir: str | os.PathLike, config: SimConfig, images: bool = True,
                             progress: bool = True, force: bool = False,
                             n_views: int = N_INTRINSIC_VIEWS,
-                            calib_duration: float = CALIB_DURATION_S) -> Session:
+                            calib_duration: float = CALIB_DURATION_S, ir_bits: int = 16) -> Session:
     """Simulate `config` and write the session folder `out_dir`; returns its Session.
 
     Contents: session.yaml, board.yaml, world_board.yaml; per sensor intrinsics/ (n_views IR board
     views), extrinsics/ (ir.png, depth.png, depth_NNN.png), calib_motion.kcrec, take.kcrec; truth/.
+    ir_bits 8 stores the IR images as 8-bit PNGs (contrast-stretched, less than half the size).
     Raises KcaptureError for a non-empty `out_dir` without `force`, ValueError for bad options.
     """
     if images and n_views < 1:
         raise ValueError(f"views: expected at least 1 intrinsic view per sensor, got {n_views}")
+    if ir_bits not in (8, 16):
+        raise ValueError(f"ir-bits: expected 8 or 16, got {ir_bits}")
     if not calib_duration > 0:
         raise ValueError(f"calib-duration: expected a positive number of seconds, got {calib_duration}")
     out = check_target(out_dir, force)
@@ -111,7 +114,7 @@ def write_simulated_session(out_dir: str | os.PathLike, config: SimConfig, image
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        session = _write_all(tmp, config, images, progress, n_views, calib_duration)
+        session = _write_all(tmp, config, images, progress, n_views, calib_duration, ir_bits)
         if out.exists():
             trash = out.parent / f".{out.name}.old-{os.getpid()}"
             out.rename(trash)
@@ -127,7 +130,7 @@ def write_simulated_session(out_dir: str | os.PathLike, config: SimConfig, image
 
 
 def _write_all(root: Path, config: SimConfig, images: bool, progress: bool, n_views: int,
-               calib_duration: float) -> Session:
+               calib_duration: float, ir_bits: int) -> Session:
     sim_rig = build_rig(config)
     names = sim_rig.names
     steps = 3 + (2 * len(names) if images else 0) + (1 if images else 0)
@@ -168,6 +171,8 @@ def _write_all(root: Path, config: SimConfig, images: bool, progress: bool, n_vi
     bar.step("truth")
     if images:
         _write_images(root, config, sim_rig, T_room_from_board, n_views, bar)
+        if ir_bits == 8:
+            _ir_to_8bit(root, sim_rig.names)
     for name in names:
         sent = len(take.frames[name]) + len(calib.frames[name])
         kept = counts[f"{name}/take"] + counts[f"{name}/calib_motion"]
@@ -198,6 +203,23 @@ def _write_images(root: Path, config: SimConfig, sim_rig: SimRig, T_room_from_bo
         board_poses.update({f"extrinsics/{k}": _matrix(v) for k, v in extrinsic.items()})
         write_yaml(root / "truth" / s.name / "board_poses.yaml", board_poses)
         bar.step(f"{s.name} extrinsic views")
+
+
+def _ir_to_8bit(root: Path, names: list[str]) -> None:
+    """Rewrite every IR image (board views, extrinsics/ir.png) as 8-bit, as an 8-bit IR capture would
+    store it: the detector's own contrast stretch, a monotone map that keeps the corners in place."""
+    import cv2
+
+    from kcapture.detection import normalize_contrast
+
+    for name in names:
+        views = sorted((root / name / "intrinsics").glob("*.png"))
+        for path in [*views, root / name / "extrinsics" / "ir.png"]:
+            ok, png = cv2.imencode(".png", normalize_contrast(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)),
+                                   [cv2.IMWRITE_PNG_COMPRESSION, 9])
+            if not ok:
+                raise OSError(f"{path}: PNG encoding failed")
+            atomic_write_bytes(path, png.tobytes())
 
 
 def _write_scene_yaml(path: Path, config: SimConfig, sim_rig: SimRig, T_room_from_board: np.ndarray,
