@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Final
 
@@ -20,7 +20,7 @@ import numpy as np
 from kcapture.board import Board
 from kcapture.camera import Intrinsics, depth_to_points
 from kcapture.errors import CalibrationError
-from kcapture.transforms import T_cv_from_sensor, check_transform, invert, transform_difference
+from kcapture.transforms import T_cv_from_sensor, check_transform, invert
 
 PLANE_SIGMA_PX: Final = 0.5  # corner noise assumed when weighing image against depth
 PLANE_SIGMA_M: Final = 0.003  # depth noise of the board plane at a few metres
@@ -41,6 +41,8 @@ class MarkerPose:
     n_corners: int
     plane_refined: bool = False
     plane_note: str = ""
+    sigma_deg: float = 0.0  # 1-sigma of the PnP rotation, degrees
+    sigma_m: float = 0.0  # 1-sigma of the camera centre in the board frame, metres
 
     @property
     def T_board_from_sensor(self) -> np.ndarray:
@@ -91,6 +93,27 @@ def solve_board_pose(object_points: np.ndarray, image_points: np.ndarray,
     return T, _rms_px(obj, img, intr, T)
 
 
+def pose_sigma(object_points: np.ndarray, image_points: np.ndarray, intr: Intrinsics,
+               T_cv_from_board: np.ndarray, rms_px: float) -> tuple[float, float]:
+    """1-sigma of a PnP pose from its Jacobian, sigma^2 (J^T J)^-1 with sigma the RMS reprojection
+    (at least 0.1 px): (rotation in degrees, camera centre in the board frame in metres)."""
+    import cv2
+
+    obj = np.ascontiguousarray(object_points, np.float64).reshape(-1, 3)
+    rvec = cv2.Rodrigues(T_cv_from_board[:3, :3])[0].ravel()
+    x0 = np.concatenate([rvec, T_cv_from_board[:3, 3]])
+    _, jac = cv2.projectPoints(obj, x0[:3], x0[3:], intr.K, intr.dist_array)
+    cov = max(rms_px, 0.1) ** 2 * np.linalg.inv(jac[:, :6].T @ jac[:, :6])
+
+    def centre(x: np.ndarray) -> np.ndarray:  # camera centre in the board frame
+        return -cv2.Rodrigues(x[:3])[0].T @ x[3:]
+
+    step = 1e-6
+    G = np.column_stack([(centre(x0 + e) - centre(x0 - e)) / (2 * step) for e in np.eye(6) * step])
+    return (float(np.degrees(np.sqrt(np.linalg.eigvalsh(cov[:3, :3])[-1]))),
+            float(np.sqrt(np.trace(G @ cov @ G.T))))
+
+
 def board_plane_points(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarray,
                        depth_m: np.ndarray, inset: float = 0.1) -> np.ndarray:
     """(N, 3) OpenCV-frame depth points inside the board's printed area (shrunk by `inset` of a
@@ -118,8 +141,7 @@ def refine_with_depth_plane(pose: MarkerPose, object_points: np.ndarray, image_p
 
     plane_pts = board_plane_points(board, intr, pose.T_cv_from_board, depth_m)
     if len(plane_pts) < PLANE_MIN_POINTS:
-        return MarkerPose(pose.T_cv_from_board, pose.reprojection_px, pose.n_corners, False,
-                          f"depth plane not used: {len(plane_pts)} board points in depth")
+        return replace(pose, plane_note=f"depth plane not used: {len(plane_pts)} board points in depth")
     rng = np.random.default_rng(0)
     if len(plane_pts) > 3000:
         plane_pts = plane_pts[rng.choice(len(plane_pts), 3000, replace=False)]
@@ -144,9 +166,9 @@ def refine_with_depth_plane(pose: MarkerPose, object_points: np.ndarray, image_p
     note = (f"plane rms {before * 1000:.1f} -> {after * 1000:.1f} mm, reprojection "
             f"{pose.reprojection_px:.2f} -> {rms:.2f} px")
     if after < before and rms < pose.reprojection_px + PLANE_MAX_EXTRA_PX:
-        return MarkerPose(T, rms, pose.n_corners, True, "depth plane kept: " + note)
-    return MarkerPose(pose.T_cv_from_board, pose.reprojection_px, pose.n_corners, False,
-                      "depth plane rejected: " + note)
+        return replace(pose, T_cv_from_board=T, reprojection_px=rms, plane_refined=True,
+                       plane_note="depth plane kept: " + note)
+    return replace(pose, plane_note="depth plane rejected: " + note)
 
 
 def _stretch(image: np.ndarray, high_percentile: float) -> np.ndarray:
@@ -236,179 +258,6 @@ def world_poses(board_from_sensor: dict[str, np.ndarray], world: str, main: str)
     return {n: T_main_from_board @ T for n, T in board_from_sensor.items()}
 
 
-# --- ICP stage ----------------------------------------------------------------------------------------
-
-MIN_PAIR_OVERLAP: Final = 0.15  # fraction of a cloud within 1.4 voxel of the other at the start
-MIN_FITNESS: Final = 0.3  # ICP overlap below this is not trusted
-MAX_CORRECTION_DEG: Final = 3.0  # a marker pose is never this wrong; ICP that moves it so far slipped
-MAX_CORRECTION_M: Final = 0.2
-WORSE_RMSE_RATIO: Final = 1.05
-FACING_DEG: Final = 120.0
-
-
-@dataclass(frozen=True)
-class SensorExtrinsics:
-    """One sensor's outcome: the start (marker or coarse) and final `T_world_from_sensor` (4, 4)."""
-
-    name: str
-    T_start: np.ndarray
-    T_final: np.ndarray
-    source: str  # "marker" | "icp"
-    start: str  # "marker" | "coarse"
-    icp: dict | None = None  # fitness, inlier_rmse (m), correction_deg, correction_mm
-    warning: str | None = None
-
-    @property
-    def correction(self) -> tuple[float, float]:
-        """(degrees, metres) between the start and the final pose."""
-        return transform_difference(self.T_start, self.T_final)
-
-
-@dataclass(frozen=True)
-class IcpStageResult:
-    sensors: dict[str, SensorExtrinsics]
-    pairs: dict[tuple[str, str], object]  # (source, target) -> icp.IcpResult, T_target_from_source
-
-
-def _guard(result, correction: tuple[float, float], check_correction: bool) -> str | None:
-    if result.fitness < MIN_FITNESS:
-        return f"ICP overlap fitness {result.fitness:.2f} is below {MIN_FITNESS}"
-    worse = result.inlier_rmse > WORSE_RMSE_RATIO * result.initial_rmse
-    if worse and result.fitness <= result.initial_fitness:
-        return (f"ICP inlier RMSE got worse ({result.initial_rmse * 1000:.1f} -> "
-                f"{result.inlier_rmse * 1000:.1f} mm)")
-    deg, m = correction
-    if check_correction and (deg > MAX_CORRECTION_DEG or m > MAX_CORRECTION_M):
-        return (f"ICP correction of {deg:.1f} deg and {m * 1000:.0f} mm is implausible "
-                f"(limits {MAX_CORRECTION_DEG} deg, {MAX_CORRECTION_M * 1000:.0f} mm)")
-    return None
-
-
-def _connected(pairs, names: list[str]) -> bool:
-    reach, frontier = {names[0]}, [names[0]]
-    while frontier:
-        a = frontier.pop()
-        for s, t in pairs:
-            for b in ((t,) if s == a else (s,) if t == a else ()):
-                if b not in reach:
-                    reach.add(b)
-                    frontier.append(b)
-    return reach == set(names)
-
-
-def _facing(T_a: np.ndarray, T_b: np.ndarray) -> bool:
-    """Viewing directions (+Z of two T_world_from_sensor) more than FACING_DEG apart."""
-    return bool(T_a[:3, 2] @ T_b[:3, 2] < np.cos(np.radians(FACING_DEG)))
-
-
-def _keep_baseline(T_icp: np.ndarray, T_marker: np.ndarray, T_other: np.ndarray) -> np.ndarray:
-    """T_icp with its position along the baseline to `T_other` taken from T_marker: facing sensors
-    share mostly floor, and ICP drifts along their baseline (measured 1-3 cm, README) while height,
-    tilt, lateral position and heading come out well."""
-    u = T_marker[:3, 3] - T_other[:3, 3]
-    u /= np.linalg.norm(u)
-    out = T_icp.copy()
-    out[:3, 3] += ((T_marker[:3, 3] - T_icp[:3, 3]) @ u) * u
-    return out
-
-
-def _without_facing_pairs(pairs: dict, T_start: dict, names: list[str], log) -> dict:
-    """Leave out of the pose graph the pairs of sensors that face each other (viewing directions more
-    than FACING_DEG apart) while the rest still links every sensor: they share mostly floor, and their
-    ICP drifts along the baseline (1-2 cm measured, README) where side-by-side pairs agree to 2 mm."""
-    kept = dict(pairs)
-    for (s, t) in list(pairs):
-        rest = {k: v for k, v in kept.items() if k != (s, t)}
-        if _facing(T_start[s], T_start[t]) and _connected(rest, names):
-            kept = rest
-            log(f"icp {s} -> {t}: the sensors face each other, pair left out of the pose graph")
-    return kept
-
-
-def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], start_kind: dict[str, str],
-              main: str, voxel_m: float | None = None,
-              log: Callable[[str], None] = lambda s: None) -> IcpStageResult:
-    """Refine `T_world_from_sensor` of every sensor by ICP between overlapping depth clouds.
-
-    clouds : name -> (N, 3) sensor-frame metres; T_start : name -> (4, 4) start poses (marker or
-    coarse, per start_kind). Two sensors: the other registered onto the main. Three or more: every
-    overlapping pair registered, then a pose graph with the main fixed. Guards keep a marker pose,
-    with a warning, when ICP is not trusted; a coarse-start sensor failing them raises CalibrationError.
-    """
-    from kcapture import icp
-
-    voxel_m = voxel_m or icp.DEFAULT_VOXEL_M
-    names = list(clouds)
-    if main not in names:
-        raise CalibrationError(f"{main}: the main sensor has no depth cloud")
-    pairs: dict[tuple[str, str], icp.IcpResult] = {}
-    candidates = ([(n, main) for n in names if n != main] if len(names) == 2 else
-                  [(a, b) for i, a in enumerate(names) for b in names[i + 1:]])
-    for src, tgt in candidates:
-        T_init = invert(T_start[tgt]) @ T_start[src]
-        overlap = max(icp.overlap_fitness(clouds[src], clouds[tgt], T_init, voxel_m),
-                      icp.overlap_fitness(clouds[tgt], clouds[src], invert(T_init), voxel_m))
-        if overlap < MIN_PAIR_OVERLAP and len(names) > 2:
-            log(f"icp {src} -> {tgt}: overlap {overlap:.2f} at the start, pair skipped")
-            continue
-
-        def progress(i, stage, src=src, tgt=tgt):
-            log(f"icp {src} -> {tgt}: stage {i + 1} voxel {stage.voxel_m * 100:.1f} cm, fitness "
-                f"{stage.fitness:.2f}, inlier rmse {stage.inlier_rmse * 1000:.1f} mm")
-
-        pairs[(src, tgt)] = icp.multiscale_icp(clouds[src], clouds[tgt], T_init, voxel_m, progress=progress)
-
-    good = {}
-    for key, res in pairs.items():
-        reason = _guard(res, (0.0, 0.0), check_correction=False)
-        if reason is None:
-            good[key] = res
-        else:
-            log(f"icp {key[0]} -> {key[1]}: rejected, {reason}")
-    if len(names) == 2:
-        other = next(n for n in names if n != main)
-        T_new = {main: T_start[main]}
-        if (other, main) in good:
-            T_new[other] = T_start[main] @ good[(other, main)].T_target_from_source
-            if _facing(T_start[other], T_start[main]) and start_kind[other] == "marker":
-                T_new[other] = _keep_baseline(T_new[other], T_start[other], T_start[main])
-                log(f"icp {other} -> {main}: the sensors face each other; their distance along the "
-                    f"baseline is kept from the marker stage")
-    else:
-        good = _without_facing_pairs(good, T_start, names, log)
-        index = {n: i for i, n in enumerate(names)}
-        edges = [icp.PoseGraphEdge(index[s], index[t], r) for (s, t), r in good.items()]
-        linked = {main} | {n for key in good for n in key}
-        poses = icp.optimize_pose_graph([T_start[n] for n in names], edges, reference=index[main],
-                                        max_correspondence_m=icp.DISTANCE_FACTOR * voxel_m / 4)
-        T_new = {n: poses[index[n]] for n in names if n in linked}
-        log(f"pose graph: {len(names)} sensors, {len(edges)} edges, {names[index[main]]} fixed")
-    sensors = {}
-    for n in names:
-        own = [r for key, r in pairs.items() if n in key]
-        best = max(own, key=lambda r: r.fitness) if own else None
-        if n == main:
-            sensors[n] = SensorExtrinsics(n, T_start[n], T_start[n], start_kind[n], start_kind[n])
-            continue
-        reason = "no overlapping sensor passed the ICP guards" if n not in T_new else None
-        T_final = T_new.get(n, T_start[n])
-        correction = transform_difference(T_start[n], T_final)
-        if reason is None and best is not None:
-            reason = _guard(best, correction, check_correction=start_kind[n] == "marker")
-        info = None if best is None else {
-            "fitness": best.fitness, "inlier_rmse": best.inlier_rmse,
-            "correction_deg": correction[0], "correction_mm": correction[1] * 1000.0}
-        if reason is not None:
-            if start_kind[n] == "coarse":
-                raise CalibrationError(f"{n}: cannot see the board and ICP from its coarse pose failed: "
-                                       f"{reason}")
-            sensors[n] = SensorExtrinsics(n, T_start[n], T_start[n], "marker", "marker", info,
-                                          f"{n}: ICP not used, marker pose kept: {reason}")
-        else:
-            sensors[n] = SensorExtrinsics(n, T_start[n], T_final, "icp", start_kind[n], info)
-    return IcpStageResult(sensors, pairs)
-
-
 # --- the whole stage on a session folder (thin I/O around the functions above) ------------------------
 
 
@@ -419,7 +268,7 @@ class ExtrinsicsOutcome:
     rig: object  # kcapture.rig.Rig
     markers: dict[str, MarkerPose]
     T_start: dict[str, np.ndarray]
-    icp: IcpStageResult | None
+    icp: object | None  # kcapture.icp.IcpStageResult
 
 
 def find_intrinsics(name: str, session_root: Path, folder: Path | None) -> Path:
@@ -487,7 +336,8 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
         except FormatError as e:
             raise FormatError(f"{n}: {e}") from e
         T, rms = solve_board_pose(det.object_points, det.image_points, intr[n])
-        pose = MarkerPose(T, rms, det.n_corners)
+        sigma_deg, sigma_m = pose_sigma(det.object_points, det.image_points, intr[n], T, rms)
+        pose = MarkerPose(T, rms, det.n_corners, sigma_deg=sigma_deg, sigma_m=sigma_m)
         if n in depth:
             pose = refine_with_depth_plane(pose, det.object_points, det.image_points, intr[n], board,
                                            depth[n])
@@ -511,7 +361,8 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
         clouds = {n: icp_mod.depth_to_cloud(intr[n], depth[n]) for n in names}
         for n, c in clouds.items():
             log(f"{n}: depth cloud of {len(c)} points")
-        stage = icp_stage(clouds, T_start, start_kind, session.main, voxel_m, log)
+        sigma = {n: (m.sigma_deg, m.sigma_m) for n, m in markers.items()}
+        stage = icp_mod.icp_stage(clouds, T_start, start_kind, session.main, voxel_m, log, sigma)
         for r in stage.sensors.values():
             if r.warning:
                 log(f"warning: {r.warning}")
@@ -529,4 +380,4 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
 
 __all__ = ["calibrate_session", "ExtrinsicsOutcome", "find_intrinsics", "depth_files", "MarkerPose",
            "solve_board_pose", "detect_world_board", "read_depth", "refine_with_depth_plane",
-           "board_plane_points", "world_poses", "icp_stage", "IcpStageResult", "SensorExtrinsics"]
+           "board_plane_points", "world_poses", "pose_sigma"]
