@@ -187,3 +187,39 @@ def test_ring_of_four_icp_and_loop_closure(tmp_path):
         loop = T_b_from_a @ loop
     deg, m = transform_difference(loop, np.eye(4))
     assert deg < 0.3 and m < 0.008, (deg, m)
+
+
+def test_pose_sigma_matches_monte_carlo():
+    """The PnP 1-sigma from the Jacobian agrees with the scatter of poses solved from noisy corners."""
+    from kcapture.camera import Intrinsics, project
+    from kcapture.extrinsics import pose_sigma, solve_board_pose
+    from kcapture.transforms import apply
+
+    intr = Intrinsics.kinect_default()
+    board = scene.WORLD_BOARD
+    T_true = make_transform(rotation_from_axis_angle(np.array([1.0, 0, 0]), np.radians(-60)),
+                            np.array([-0.8, -0.5, 3.0]))
+    obj = board.corner_points()
+    clean = project(intr, apply(T_true, obj))
+    rng = np.random.default_rng(0)
+    angles, centres = [], []
+    for _ in range(150):
+        T, _ = solve_board_pose(obj, clean + rng.normal(0, 0.3, clean.shape), intr)
+        angles.append(transform_difference(T, T_true)[0])
+        centres.append(-T[:3, :3].T @ T[:3, 3])
+    sigma_deg, sigma_m = pose_sigma(obj, clean, intr, T_true, 0.3)
+    centre_true = -T_true[:3, :3].T @ T_true[:3, 3]
+    rms_centre = np.sqrt(np.mean(np.sum((np.array(centres) - centre_true) ** 2, axis=1)))
+    assert 0.5 < np.sqrt(np.mean(np.square(angles))) / sigma_deg < 2.0
+    assert 0.7 < rms_centre / sigma_m < 1.4
+
+
+def test_correction_limits_from_marker_sigma():
+    from kcapture.icp import MAX_CORRECTION_DEG, MAX_CORRECTION_M, SIGMA_LIMIT, correction_limits
+
+    T0, T1 = np.eye(4), make_transform(np.eye(3), np.array([0.0, 0.0, 5.0]))
+    deg, m = correction_limits("k1", "k0", {"k0": T0, "k1": T1}, {"k0": (0.1, 0.004), "k1": (0.2, 0.003)})
+    assert deg == pytest.approx(SIGMA_LIMIT * np.hypot(0.1, 0.2))
+    lever = np.radians(0.1) * 5.0
+    assert m == pytest.approx(SIGMA_LIMIT * np.sqrt(0.004 ** 2 + 0.003 ** 2 + lever ** 2))
+    assert correction_limits("k1", "k0", {"k0": T0, "k1": T1}, None) == (MAX_CORRECTION_DEG, MAX_CORRECTION_M)
