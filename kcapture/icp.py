@@ -375,7 +375,11 @@ def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], sta
 
     good = {}
     for key, res in pairs.items():
-        reason = _guard(res, (0.0, 0.0), None)
+        src, tgt = key
+        moved = transform_difference(invert(T_start[tgt]) @ T_start[src], res.T_target_from_source)
+        limits = (correction_limits(src, tgt, T_start, marker_sigma)
+                  if start_kind[src] == start_kind[tgt] == "marker" else None)
+        reason = _guard(res, moved, limits)
         if reason is None:
             good[key] = res
         else:
