@@ -63,8 +63,7 @@ def test_front_back_icp(front_back, capsys):
     code, out = calibrate(root, "--icp")
     assert code == 0
     deg, m = errors(out, truth["world"])["k1"]
-    # Facing sensors share mainly floor and the sides of furniture: ICP is weakest there (README).
-    assert deg < 0.3 and m < 0.015, (deg, m)
+    assert deg < 0.2 and m < 0.005, (deg, m)
     k1 = read_rig(out).sensors["k1"]
     assert k1.source == "icp" and set(k1.icp) == {"fitness", "inlier_rmse", "correction_deg", "correction_mm"}
     assert k1.icp["fitness"] > 0.5

@@ -98,7 +98,7 @@ def make_room(rng: np.random.Generator, board: Board | None = None,
         parts.append(board_mesh(board, T_room_from_board))
     furniture = _furniture(rng, n_boxes, sensors_T_room_from_sensor, board, T_room_from_board)
     for i, (centre, size, yaw) in enumerate(furniture):
-        if i % 3 != 2:  # a round table or bin: curved surfaces fix the directions flat faces leave free
+        if i % 2:  # a round table or bin: curved surfaces fix the directions flat faces leave free
             radius = float(size[[0, 2]].min() / 2)
             drum = o3d.geometry.TriangleMesh.create_cylinder(radius, float(size[1]), resolution=48)
             drum.transform(_translation(centre[0], size[1] / 2, centre[1])
