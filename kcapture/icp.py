@@ -317,17 +317,6 @@ def _facing(T_a: np.ndarray, T_b: np.ndarray) -> bool:
     return bool(T_a[:3, 2] @ T_b[:3, 2] < np.cos(np.radians(FACING_DEG)))
 
 
-def _keep_baseline(T_icp: np.ndarray, T_marker: np.ndarray, T_other: np.ndarray) -> np.ndarray:
-    """T_icp with its position along the baseline to `T_other` taken from T_marker: facing sensors
-    share mostly floor, and ICP drifts along their baseline (measured 1-3 cm, README) while height,
-    tilt, lateral position and heading come out well."""
-    u = T_marker[:3, 3] - T_other[:3, 3]
-    u /= np.linalg.norm(u)
-    out = T_icp.copy()
-    out[:3, 3] += ((T_marker[:3, 3] - T_icp[:3, 3]) @ u) * u
-    return out
-
-
 def _without_facing_pairs(pairs: dict, T_start: dict, names: list[str], log) -> dict:
     """Leave out of the pose graph the pairs of sensors that face each other (viewing directions more
     than FACING_DEG apart) while the rest still links every sensor: they share mostly floor, and their
@@ -389,10 +378,6 @@ def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], sta
         T_new = {main: T_start[main]}
         if (other, main) in good:
             T_new[other] = T_start[main] @ good[(other, main)].T_target_from_source
-            if _facing(T_start[other], T_start[main]) and start_kind[other] == "marker":
-                T_new[other] = _keep_baseline(T_new[other], T_start[other], T_start[main])
-                log(f"icp {other} -> {main}: the sensors face each other; their distance along the "
-                    f"baseline is kept from the marker stage")
     else:
         good = _without_facing_pairs(good, T_start, names, log)
         index = {n: i for i, n in enumerate(names)}
