@@ -4,6 +4,8 @@ Clouds are (N, 3) float64 metres in a sensor's Kinect camera space (X left, Y up
 returns `T_target_from_source`. The algorithmic template is Open3D's reconstruction system: every
 setting derives from one voxel size v (scales v, v/2, v/4; iterations 50, 30, 14; correspondence
 distance 1.4 x the scale), and each registration returns an information matrix for the pose graph.
+`icp_stage` is the ICP stage of extrinsic calibration: which pairs to register, the pose graph for
+three or more sensors, and the guards that keep a marker pose when ICP is not trusted.
 """
 
 from __future__ import annotations
@@ -259,11 +261,6 @@ class SensorExtrinsics:
     icp: dict | None = None  # fitness, inlier_rmse (m), correction_deg, correction_mm
     warning: str | None = None
 
-    @property
-    def correction(self) -> tuple[float, float]:
-        """(degrees, metres) between the start and the final pose."""
-        return transform_difference(self.T_start, self.T_final)
-
 
 @dataclass(frozen=True)
 class IcpStageResult:
@@ -319,8 +316,8 @@ def _facing(T_a: np.ndarray, T_b: np.ndarray) -> bool:
 
 def _without_facing_pairs(pairs: dict, T_start: dict, names: list[str], log) -> dict:
     """Leave out of the pose graph the pairs of sensors that face each other (viewing directions more
-    than FACING_DEG apart) while the rest still links every sensor: they share mostly floor, and their
-    ICP drifts along the baseline (1-2 cm measured, README) where side-by-side pairs agree to 2 mm."""
+    than FACING_DEG apart) while the rest still links every sensor: they share mostly floor and the
+    sides of furniture, and in a ring of 4 they pulled the worst sensor from 1-2 mm to 6-7 mm."""
     kept = dict(pairs)
     for (s, t) in list(pairs):
         rest = {k: v for k, v in kept.items() if k != (s, t)}
