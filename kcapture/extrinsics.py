@@ -4,7 +4,8 @@ by depth ICP between the sensors (`kcapture.icp`).
 Marker stage: ChArUco corners in `extrinsics/ir.png` -> PnP (IPPE and SQPnP starts, Levenberg-Marquardt
 refinement, with the distortion) -> `T_cv_from_board` -> `T_board_from_sensor` through `T_cv_from_sensor`.
 The world is the main sensor's camera space (the paper's `A_n = K_0 K_n^-1`) or the board frame.
-All transforms (4, 4) float64, metres.
+All transforms (4, 4) float64, metres. The ICP stage itself is `kcapture.icp.icp_stage`;
+`calibrate_session` runs both on a session folder.
 """
 
 from __future__ import annotations
@@ -32,8 +33,8 @@ PLANE_MIN_POINTS: Final = 200
 class MarkerPose:
     """The world board seen by one sensor.
 
-    T_cv_from_board : (4, 4). reprojection_px : RMS corner reprojection error. plane : None, or a note
-    on the depth-plane refinement ("kept" or "rejected" with the numbers).
+    T_cv_from_board : (4, 4). reprojection_px : RMS corner reprojection error (pixels).
+    plane_refined, plane_note : whether the depth-plane refinement was kept, and its numbers.
     """
 
     T_cv_from_board: np.ndarray

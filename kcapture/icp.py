@@ -317,7 +317,7 @@ def _facing(T_a: np.ndarray, T_b: np.ndarray) -> bool:
 def _without_facing_pairs(pairs: dict, T_start: dict, names: list[str], log) -> dict:
     """Leave out of the pose graph the pairs of sensors that face each other (viewing directions more
     than FACING_DEG apart) while the rest still links every sensor: they share mostly floor and the
-    sides of furniture, and in a ring of 4 they pulled the worst sensor from 1-2 mm to 6-7 mm."""
+    sides of furniture, and in a ring of 4 they pulled the worst sensor from 0.8-2.3 mm to 6-7 mm."""
     kept = dict(pairs)
     for (s, t) in list(pairs):
         rest = {k: v for k, v in kept.items() if k != (s, t)}
