@@ -33,7 +33,7 @@ AXIS_COLOURS: Final = ((0.9, 0.1, 0.1), (0.1, 0.75, 0.1), (0.1, 0.2, 0.95))  # X
 # One colour per sensor, in rig order (distinct hues that survive tone mapping).
 SENSOR_COLOURS: Final = ((0.95, 0.45, 0.05), (0.10, 0.45, 0.95), (0.15, 0.70, 0.25), (0.80, 0.15, 0.70),
                          (0.05, 0.70, 0.75), (0.85, 0.70, 0.05), (0.55, 0.30, 0.10), (0.45, 0.45, 0.95))
-INFERRED_DIM: Final = 0.6  # an Inferred joint's colour moves this far towards the background
+INFERRED_DIM: Final = 0.5  # an Inferred joint's colour moves this far towards the background
 _SPHERE_RESOLUTION: Final = 10
 _CYLINDER_RESOLUTION: Final = 12
 
@@ -414,9 +414,18 @@ class Renderer:
             self._renderer = rendering.OffscreenRenderer(*self.image_size)
         self._sphere = _unit_sphere()
         self._cylinder = _unit_cylinder()
+        self._shown: list = []
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Draw each kind of primitive once, so that Filament builds its pipelines here."""
+        p = np.array([[0.0, 0.0, 2.0], [0.1, 0.1, 2.0]])
+        c = np.ones((2, 3))
+        self.render([Spheres(p, 0.05, c), Sticks(p[:1], p[1:], 0.01, c[:1]), Lines(p[:1], p[1:], c[:1]),
+                     Cloud(p, c)], RenderCamera(pinhole(self.image_size), np.eye(4)))
 
     def close(self) -> None:
-        self._renderer = None
+        self._renderer, self._shown = None, []
 
     def __enter__(self) -> Renderer:
         return self
@@ -482,9 +491,10 @@ class Renderer:
         scene = self._renderer.scene
         scene.clear_geometry()
         scene.set_background([*map(float, background), 1.0])
-        for i, p in enumerate(primitives):
-            if len(p.colours):
-                scene.add_geometry(f"p{i}", *self._geometry(p))
+        # Keep the geometries alive until the next render: Filament may still read their buffers.
+        self._shown = [self._geometry(p) for p in primitives if len(p.colours)]
+        for i, (geometry, material) in enumerate(self._shown):
+            scene.add_geometry(f"p{i}", geometry, material)
         intr = camera.intrinsics
         # Filament puts pixel centres at half-integers; OpenCV at integers: shift by half a pixel.
         K = np.array([[intr.fx, 0, intr.cx + 0.5], [0, intr.fy, intr.cy + 0.5], [0, 0, 1.0]])
