@@ -366,9 +366,23 @@ def cloud_primitives(rig, clouds: dict, intrinsics: dict) -> list:
     for i, (name, calib) in enumerate(rig.sensors.items()):
         colour = render.SENSOR_COLOURS[i % len(render.SENSOR_COLOURS)]
         if name in clouds:
-            out.append(render.cloud_primitive(clouds[name], colour, 2.0))
+            out.append(render.cloud_primitive(clouds[name], colour, 3.0))
         out += render.frustum_primitives(calib.T_world_from_sensor, intrinsics[name], colour, 0.4, 2.5)
     return out
+
+
+def colour_mixing_of(renderer, rig, clouds: dict, center, radius: float) -> float:
+    """How much the sensors' colours mix, seen from above with the clouds alone (points of 4 px):
+    a shared surface interleaves the colours of sensors that agree (`render.colour_mixing`)."""
+    from kcapture import render
+
+    names = list(rig.sensors)
+    colours = [render.SENSOR_COLOURS[i % len(render.SENSOR_COLOURS)] for i in range(len(names))]
+    camera = render.camera_preset("top", center, radius, renderer.image_size)
+    image = renderer.render([render.cloud_primitive(clouds[n], colours[i], 4.0)
+                             for i, n in enumerate(names) if n in clouds], camera)
+    labels = render.label_colours(image, renderer.displayed_colours(colours))
+    return render.colour_mixing(labels, len(names), radius_px=2)
 
 
 def run_clouds(args: argparse.Namespace) -> int:
@@ -390,15 +404,12 @@ def run_clouds(args: argparse.Namespace) -> int:
             clouds = sensor_clouds(args.session, rig, intrinsics, args.stride)
             if not clouds:
                 raise ValueError(f"{args.session}: no sensor of {path.name} has an extrinsics/depth.png")
-            if renderer is None:
-                every = np.concatenate(list(clouds.values()))
-                center, radius = render.framing(every, min_radius=1.5, margin=1.0)
-                size = args.size
-                camera = render.camera_preset(args.view, center, radius, size)
-                renderer = render.Renderer(size)
-                shown = renderer.displayed_colours(render.SENSOR_COLOURS[:len(rig.sensors)])
+            if renderer is None:  # one camera for both pictures, framed on the "after" clouds
+                center, radius = render.framing(np.concatenate(list(clouds.values())), 1.5, 1.0)
+                camera = render.camera_preset(args.view, center, radius, args.size)
+                renderer = render.Renderer(args.size)
             image = renderer.render(cloud_primitives(rig, clouds, intrinsics), camera)
-            mixing = render.colour_mixing(render.label_colours(image, shown), len(rig.sensors))
+            mixing = colour_mixing_of(renderer, rig, clouds, center, radius)
             _caption(image, [(f"{label}: {path.name}  colour mixing {mixing:.2f}", render.FUSED_COLOUR)]
                      + [(name, render.SENSOR_COLOURS[i % 8]) for i, name in enumerate(rig.sensors)])
             panels.append((label, image, mixing, sum(len(c) for c in clouds.values())))
@@ -407,8 +418,7 @@ def run_clouds(args: argparse.Namespace) -> int:
             renderer.close()
     images = [p[1] for p in reversed(panels)]  # before on the left
     if len(images) == 2:
-        gap = np.full((images[0].shape[0], 6, 3), 255, np.uint8)
-        images = [images[0], gap, images[1]]
+        images = [images[0], np.full((images[0].shape[0], 6, 3), 255, np.uint8), images[1]]
     write_png(args.out, np.concatenate(images, axis=1))
     report = ", ".join(f"{label} colour mixing {mixing:.3f}" for label, _, mixing, _ in reversed(panels))
     print(f"{args.out}: {panels[0][3]} points of {len(clouds)} sensors; {report}; "
