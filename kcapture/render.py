@@ -9,8 +9,8 @@ machine without a GPU that is Mesa's llvmpipe from the Debian package mesa-vulka
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
+import logging
 import os
 import sys
 from dataclasses import dataclass
@@ -22,6 +22,8 @@ from kcapture.camera import Intrinsics, pixel_rays
 from kcapture.errors import KcaptureError
 from kcapture.skeleton import BONES, N_JOINTS, TrackingState
 from kcapture.transforms import T_sensor_from_cv, apply, check_shape, check_transform, invert, look_at
+
+log = logging.getLogger(__name__)
 
 VIEWS: Final = ("front", "top", "iso")
 DEFAULT_SIZE: Final = (1280, 720)  # (width, height) pixels
@@ -362,19 +364,6 @@ def check_renderer() -> None:
                                   "(install the Debian package mesa-vulkan-drivers)")
 
 
-@contextlib.contextmanager
-def _stdout_to_stderr():
-    """Send what C++ libraries print on file descriptor 1 to stderr (Filament logs to stdout)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        os.dup2(2, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def _unit_sphere():
     import open3d as o3d
 
@@ -399,39 +388,26 @@ def _basis_from_z(directions: np.ndarray) -> np.ndarray:
     return np.stack([x, y, directions], axis=-1)
 
 
-class Renderer:
-    """One Open3D OffscreenRenderer of a fixed image size; `render` draws a list of primitives."""
+class _Offscreen:
+    """Open3D's OffscreenRenderer of one image size and the conversion of primitives to its geometry.
+    Lives in the render worker process only (see `Renderer`)."""
 
-    def __init__(self, image_size: tuple[int, int] = DEFAULT_SIZE):
-        check_renderer()
+    def __init__(self, image_size: tuple[int, int]):
         import open3d as o3d
         from open3d.visualization import rendering
 
         self._o3d, self._rendering = o3d, rendering
-        self.image_size = (int(image_size[0]), int(image_size[1]))
-        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-        with _stdout_to_stderr():
-            self._renderer = rendering.OffscreenRenderer(*self.image_size)
+        self.image_size = image_size
         self._sphere = _unit_sphere()
         self._cylinder = _unit_cylinder()
         self._shown: list = []
-        self._warm_up()
-
-    def _warm_up(self) -> None:
-        """Draw each kind of primitive once, so that Filament builds its pipelines here."""
+        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+        self._renderer = rendering.OffscreenRenderer(*image_size)
+        # Draw each kind of primitive once, so that Filament builds its pipelines here.
         p = np.array([[0.0, 0.0, 2.0], [0.1, 0.1, 2.0]])
         c = np.ones((2, 3))
         self.render([Spheres(p, 0.05, c), Sticks(p[:1], p[1:], 0.01, c[:1]), Lines(p[:1], p[1:], c[:1]),
-                     Cloud(p, c)], RenderCamera(pinhole(self.image_size), np.eye(4)))
-
-    def close(self) -> None:
-        self._renderer, self._shown = None, []
-
-    def __enter__(self) -> Renderer:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
+                     Cloud(p, c)], RenderCamera(pinhole(image_size), np.eye(4)), BACKGROUND)
 
     def _material(self, shader: str, **kw):
         m = self._rendering.MaterialRecord()
@@ -482,12 +458,7 @@ class Renderer:
         cloud.colors = o3d.utility.Vector3dVector(p.colours)
         return cloud, self._material("defaultUnlit", point_size=float(p.size_px))
 
-    def render(self, primitives: list[Primitive], camera: RenderCamera,
-               background=BACKGROUND) -> np.ndarray:
-        """Draw the primitives seen by `camera`; returns the picture (height, width, 3) uint8 RGB."""
-        if tuple(camera.image_size) != self.image_size:
-            raise ValueError(f"camera image size {camera.image_size} differs from the renderer's "
-                             f"{self.image_size}")
+    def render(self, primitives: list[Primitive], camera: RenderCamera, background) -> np.ndarray:
         scene = self._renderer.scene
         scene.clear_geometry()
         scene.set_background([*map(float, background), 1.0])
@@ -500,6 +471,103 @@ class Renderer:
         K = np.array([[intr.fx, 0, intr.cx + 0.5], [0, intr.fy, intr.cy + 0.5], [0, 0, 1.0]])
         self._renderer.setup_camera(K, np.asarray(camera.T_cv_from_world, np.float64), *self.image_size)
         return np.asarray(self._renderer.render_to_image()).copy()
+
+
+def _serve(conn, image_size: tuple[int, int]) -> None:
+    """The render worker: answers (primitives, camera, background) with ("ok", image) until None."""
+    os.dup2(2, 1)  # Filament logs on stdout; the parent's stdout carries data
+    try:
+        offscreen = _Offscreen(image_size)
+        conn.send(("ok", None))
+        while (job := conn.recv()) is not None:
+            conn.send(("ok", offscreen.render(*job)))
+    except Exception as e:  # reported to the parent, which raises it
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+    finally:
+        conn.close()
+        os._exit(0)  # skip Filament's teardown, which can hang
+
+
+class Renderer:
+    """Draws lists of primitives into pictures of one image size (width, height).
+
+    Open3D's OffscreenRenderer runs in a worker process: Filament on Mesa's llvmpipe now and then
+    deadlocks inside a frame (google/filament#9062), so a frame that takes longer than `timeout_s`
+    restarts the worker and is drawn again (at most `retries` times).
+    """
+
+    def __init__(self, image_size: tuple[int, int] = DEFAULT_SIZE, timeout_s: float = 60.0,
+                 retries: int = 3):
+        check_renderer()
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.timeout_s, self.retries = float(timeout_s), int(retries)
+        self._proc = None
+        for attempt in range(self.retries + 1):
+            try:
+                self._start()
+                break
+            except (TimeoutError, EOFError, OSError) as e:
+                self._stop()
+                if attempt == self.retries:
+                    raise RendererUnavailable(f"no headless renderer: Open3D's OffscreenRenderer did not "
+                                              f"start ({type(e).__name__})") from None
+
+    def _start(self) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, args=(child, self.image_size), daemon=True)
+        self._proc.start()
+        child.close()
+        self._answer(3 * self.timeout_s)  # start-up and warm-up
+
+    def _answer(self, timeout_s: float):
+        if not self._conn.poll(timeout_s):
+            raise TimeoutError(f"no answer from the render worker in {timeout_s:.0f} s")
+        kind, value = self._conn.recv()
+        if kind == "error":
+            raise RendererUnavailable(f"the render worker failed: {value}")
+        return value
+
+    def _stop(self) -> None:
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.join(5)
+            self._conn.close()
+            self._proc = None
+
+    def close(self) -> None:
+        """Stop the worker process."""
+        self._stop()
+
+    def __enter__(self) -> Renderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def render(self, primitives: list[Primitive], camera: RenderCamera,
+               background=BACKGROUND) -> np.ndarray:
+        """Draw the primitives seen by `camera`; returns the picture (height, width, 3) uint8 RGB."""
+        if tuple(camera.image_size) != self.image_size:
+            raise ValueError(f"camera image size {camera.image_size} differs from the renderer's "
+                             f"{self.image_size}")
+        if self._proc is None:
+            raise ValueError("the renderer is closed")
+        job = (list(primitives), camera, tuple(float(v) for v in background))
+        attempt = 0
+        while True:
+            try:
+                self._conn.send(job)
+                return self._answer(self.timeout_s)
+            except (TimeoutError, EOFError, OSError) as e:
+                attempt += 1
+                if attempt > self.retries:
+                    raise RendererUnavailable(f"the renderer stalled {attempt} times ({e})") from None
+                log.warning("render worker stalled (%s); restarting it", e)
+                self._stop()
+                self._start()
 
     def displayed_colours(self, colours, background=BACKGROUND) -> np.ndarray:
         """How colours (N, 3) in [0, 1] come out of the renderer (tone mapping) as (N, 3) uint8."""

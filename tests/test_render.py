@@ -165,3 +165,77 @@ def test_axes_and_clouds_show_their_colours_where_they_project(renderer):
     for axis in range(3):  # the middle of each axis stick shows X red, Y green, Z blue
         u, v = np.rint(camera.project(0.3 * np.eye(3)[axis][None])[0]).astype(int)
         assert labels[v, u] == 2 + axis
+
+
+# ---------------------------------------------------------------------------------------------------
+# The commands on a simulated session
+
+
+@pytest.fixture(scope="module")
+def sim_session(tmp_path_factory, renderer):
+    """A 3 s front-back session from `kcapture simulate`, fused with the true rig."""
+    from kcapture.cli import main
+
+    root = tmp_path_factory.mktemp("render") / "sim"
+    assert main(["simulate", "--out", str(root), "--duration", "3", "--calib-duration", "2",
+                 "--views", "1", "--ir-bits", "8", "--quiet"]) == 0
+    assert main(["fuse", "--session", str(root), "--rig", str(root / "truth" / "rig.yaml"),
+                 "--out", str(root / "fused.jsonl")]) == 0
+    return root
+
+
+def perturbed_rig(rig, angle_deg: float, shift_m: float):
+    from kcapture.transforms import make_transform, rotation_from_axis_angle
+
+    name = next(n for n in rig.names if n != rig.world)
+    delta = make_transform(rotation_from_axis_angle(np.array([0.3, 1.0, 0.2]), np.radians(angle_deg)),
+                           np.array([shift_m, -0.5 * shift_m, 0.6 * shift_m]))
+    return rig.replace_sensor(name, T_world_from_sensor=rig.sensors[name].T_world_from_sensor @ delta)
+
+
+def test_true_rig_mixes_the_sensor_colours_more_than_a_perturbed_one(sim_session, renderer, tmp_path):
+    from kcapture.cli import main
+    from kcapture.commands import render as cmd
+    from kcapture.rig import read_rig, write_rig
+
+    true_path = sim_session / "truth" / "rig.yaml"
+    rig = read_rig(true_path)
+    intrinsics = cmd._intrinsics_of(true_path, rig)
+    mixing = {}
+    for label, candidate in (("true", rig), ("perturbed", perturbed_rig(rig, 3.0, 0.08))):
+        clouds = cmd.sensor_clouds(sim_session, candidate, intrinsics, stride=3)
+        if label == "true":
+            center, radius = render.framing(np.concatenate(list(clouds.values())), 1.5, 1.0)
+        mixing[label] = cmd.colour_mixing_of(renderer, candidate, clouds, center, radius)
+    # measured here: about 0.38 against 0.03 at 480 x 270
+    assert mixing["true"] > 0.2 and mixing["true"] > 3 * mixing["perturbed"], mixing
+    write_rig(sim_session / "truth" / "rig_perturbed.yaml", perturbed_rig(rig, 3.0, 0.08))
+    out = tmp_path / "clouds.png"
+    assert main(["render", "clouds", "--session", str(sim_session), "--rig", str(true_path),
+                 "--before", str(sim_session / "truth" / "rig_perturbed.yaml"), "--out", str(out),
+                 "--size", "320x240", "--stride", "4"]) == 0
+    import cv2
+
+    assert cv2.imread(str(out)).shape == (240, 2 * 320 + 6, 3)  # before | after
+
+
+def test_skeleton_and_sequence_commands_draw_fused_and_sensor_skeletons(sim_session, tmp_path):
+    import cv2
+
+    from kcapture.cli import main
+
+    args = ["--fused", str(sim_session / "fused.jsonl"), "--session", str(sim_session),
+            "--rig", str(sim_session / "truth" / "rig.yaml"), "--size", "320x240"]
+    out = tmp_path / "skel.png"
+    assert main(["render", "skeleton", *args, "--frame", "30", "--out", str(out)]) == 0
+    image = cv2.imread(str(out))[:, :, ::-1]
+    assert image.shape == (240, 320, 3)
+    dark = np.all(image < 90, axis=-1).sum()  # the fused skeleton is near-black on a light floor
+    assert dark > 100
+    assert main(["render", "skeleton", *args, "--frame", "100000", "--out", str(out)]) == 1
+    seq = tmp_path / "seq"
+    assert main(["render", "sequence", *args, "--every", "40", "--out", str(seq)]) == 0
+    pictures = sorted(seq.glob("frame_*.png"))
+    assert len(pictures) >= 2
+    videos = list(seq.glob("take.*"))
+    assert all(v.stat().st_size > 0 for v in videos)
