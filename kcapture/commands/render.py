@@ -157,7 +157,7 @@ def write_png(path: Path, image_rgb) -> None:
 
     from kcapture.fileio import atomic_write_bytes
 
-    ok, data = cv2.imencode(".png", image_rgb[:, :, ::-1])
+    ok, data = cv2.imencode(".png", image_rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:
         raise ValueError(f"{path}: OpenCV could not encode the picture")
     atomic_write_bytes(path, data.tobytes())
@@ -183,7 +183,8 @@ def _caption(image, lines: list[tuple[str, tuple]], origin=(12, 28)) -> None:
 class SkeletonScene:
     """Builds the skeleton pictures of one take with a camera fixed over the whole take."""
 
-    def __init__(self, frames, rig, tracks, view: str, size: tuple[int, int], rig_intrinsics=None):
+    def __init__(self, frames, rig, tracks, view: str, size: tuple[int, int], rig_intrinsics=None,
+                 focus=None):
         import numpy as np
 
         from kcapture import render
@@ -195,7 +196,9 @@ class SkeletonScene:
             fused = np.concatenate([fused] + [b.joints[None] for b in fr.bodies[1:]])
         self.up = render.estimate_up(fused)
         feet = fused[:, [14, 15, 18, 19]] @ self.up
-        center, radius = render.framing(fused, min_radius=1.1)
+        # framed on the `focus` frame when given (one picture), else on the whole take (a sequence)
+        shown = fused if focus is None else np.array([b.joints for b in focus.bodies]).reshape(-1, 3)
+        center, radius = render.framing(shown, min_radius=1.1)
         floor = float(np.nanmin(feet)) if np.isfinite(feet).any() else float(center @ self.up) - 0.9
         self.floor_center = center + (floor - center @ self.up) * self.up
         self.camera = render.camera_preset(view, center, radius, size, up=self.up)
@@ -257,7 +260,8 @@ def run_skeleton(args: argparse.Namespace) -> int:
     if not chosen:
         raise ValueError(f"{args.fused}: no fused frame {args.frame} "
                          f"(frames {frames[0].frame} to {frames[-1].frame})")
-    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, _intrinsics_of(args.rig, rig))
+    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, _intrinsics_of(args.rig, rig),
+                          focus=chosen[0])
     start = time.perf_counter()
     with Renderer(args.size) as renderer:
         image = renderer.render(scene.primitives(chosen[0]), scene.camera)
