@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -167,3 +169,21 @@ def test_images_and_their_board_poses(tmp_path, capsys):
 
     tilt = make_transform(rotation_from_axis_angle(np.array([1.0, 0, 0]), np.radians(1.0)), np.zeros(3))
     assert shared_median(np.eye(4)) < 0.008 < shared_median(tilt)
+
+
+def test_sample_session_is_current(tmp_path):
+    """data/sample_session is what its documented command writes (skeletons and truth), and small."""
+    sample = Path(__file__).resolve().parents[1] / "data" / "sample_session"
+    if not sample.is_dir():
+        pytest.skip("no data/sample_session")
+    session = read_session(sample)
+    assert session.sensor_names == ["k0", "k1"]
+    assert sum(p.stat().st_size for p in sample.rglob("*") if p.is_file()) < 8e6
+    assert len(list((sample / "k0" / "intrinsics").glob("ir_*.png"))) == 12
+    out = tmp_path / "again"
+    assert main(["simulate", "--out", str(out), "--duration", "10", "--calib-duration", "10", "--views", "12",
+                 "--ir-bits", "8", "--seed", "0", "--no-images", "--quiet"]) == 0
+    for rel in ("k0/take.kcrec", "k1/take.kcrec", "k1/calib_motion.kcrec", "truth/rig.yaml", "truth/k1.yaml"):
+        assert (out / rel).read_bytes() == (sample / rel).read_bytes(), f"{rel}: regenerate the sample"
+    np.testing.assert_array_equal(np.load(out / "truth" / "joints.npz")["joints"],
+                                  np.load(sample / "truth" / "joints.npz")["joints"])
