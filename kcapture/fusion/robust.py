@@ -226,7 +226,9 @@ class RobustFuser:
         out = joints.copy()
         if unseen[1:].any():
             for parent, child in BONES:  # parents come before their children
-                if unseen[child] and np.isfinite(offsets[child]).all() and np.isfinite(out[parent]).all():
+                # only while the filter still coasts the joint (max_coast_s), so holding ends too
+                if (unseen[child] and np.isfinite(out[child]).all() and np.isfinite(offsets[child]).all()
+                        and np.isfinite(out[parent]).all()):
                     out[child] = out[parent] + offsets[child]
         seen = ~unseen & np.isfinite(out).all(-1)
         seen[0] = False  # the root has no parent
