@@ -193,6 +193,7 @@ def perturbed_rig(rig, angle_deg: float, shift_m: float):
     return rig.replace_sensor(name, T_world_from_sensor=rig.sensors[name].T_world_from_sensor @ delta)
 
 
+@pytest.mark.slow
 def test_true_rig_mixes_the_sensor_colours_more_than_a_perturbed_one(sim_session, renderer, tmp_path):
     from kcapture.cli import main
     from kcapture.commands import render as cmd
@@ -219,6 +220,7 @@ def test_true_rig_mixes_the_sensor_colours_more_than_a_perturbed_one(sim_session
     assert cv2.imread(str(out)).shape == (240, 2 * 320 + 6, 3)  # before | after
 
 
+@pytest.mark.slow
 def test_skeleton_and_sequence_commands_draw_fused_and_sensor_skeletons(sim_session, tmp_path):
     import cv2
 
