@@ -63,6 +63,23 @@ class IcpResult:
     initial_fitness: float
     initial_rmse: float
     stages: tuple[IcpStage, ...] = ()
+    constraint: PlaneConstraint | None = None  # point-to-plane curvature at the end, for degeneracy
+
+
+@dataclass(frozen=True)
+class PlaneConstraint:
+    """How well point-to-plane correspondences pin each motion of the target frame down.
+
+    hessian : (6, 6) mean of J^T J over the final correspondences, J = [(q x n) / scale_m, n] with q the
+    point relative to `centre` (3,) metres and n the target normal: the coordinates are a rotation about
+    the centroid of the overlap times `scale_m` (the RMS radius of the overlap, m) and a translation of
+    that centroid, so both parts are metres and the eigenvalues compare. Eigenvectors with a small
+    eigenvalue are directions in which the clouds can slide with little change of the residual.
+    """
+
+    hessian: np.ndarray
+    centre: np.ndarray
+    scale_m: float
 
 
 def depth_mm_to_m(depth_mm: np.ndarray) -> np.ndarray:
@@ -125,6 +142,43 @@ def _downsample(cloud, voxel: float):
     return down
 
 
+def plane_constraint(points: np.ndarray, normals: np.ndarray) -> PlaneConstraint:
+    """The PlaneConstraint of correspondences: `points` (N, 3) source points mapped into the target
+    frame and `normals` (N, 3) unit normals of their target points, metres."""
+    centre = points.mean(axis=0)
+    q = points - centre
+    scale = float(np.sqrt(np.mean(np.sum(q ** 2, axis=1))))
+    J = np.hstack([np.cross(q, normals) / scale, normals])
+    return PlaneConstraint(J.T @ J / len(J), centre, scale)
+
+
+def _final_constraint(s, t, distance: float, T: np.ndarray) -> PlaneConstraint | None:
+    import open3d as o3d
+
+    res = o3d.pipelines.registration.evaluate_registration(s, t, distance, T)
+    pairs = np.asarray(res.correspondence_set)
+    if len(pairs) < MIN_POINTS:
+        return None
+    points = apply(T, np.asarray(s.points)[pairs[:, 0]])
+    return plane_constraint(points, np.asarray(t.normals)[pairs[:, 1]])
+
+
+def weak_correction_m(T_start: np.ndarray, T_icp: np.ndarray, constraint: PlaneConstraint,
+                      min_ratio: float) -> float:
+    """How far (m) the ICP correction `T_icp @ inv(T_start)` (both (4, 4) T_target_from_source) moves
+    along the weakly constrained directions: the eigenvectors of `constraint.hessian` whose eigenvalue
+    is below `min_ratio` x the largest (rotations count as their motion at `scale_m`). 0 when none is
+    weak. The correction is linearised (rotation vector), as ICP's own steps are."""
+    from scipy.spatial.transform import Rotation
+
+    delta = check_transform(T_icp, "T_icp") @ invert(check_transform(T_start, "T_start"))
+    omega = Rotation.from_matrix(delta[:3, :3]).as_rotvec()
+    x = np.concatenate([omega * constraint.scale_m, delta[:3, 3] + np.cross(omega, constraint.centre)])
+    eigenvalues, vectors = np.linalg.eigh(constraint.hessian)
+    weak = eigenvalues < min_ratio * eigenvalues.max()
+    return float(np.linalg.norm(vectors[:, weak].T @ x))
+
+
 def voxel_scales(voxel_m: float, n: int = 3) -> tuple[float, ...]:
     """v, v/2, v/4 ... for `n` scales."""
     return tuple(voxel_m / 2 ** i for i in range(n))
@@ -168,7 +222,8 @@ def multiscale_icp(source: np.ndarray, target: np.ndarray, T_init: np.ndarray,
             progress(i, stage)
     information = np.asarray(reg.get_information_matrix_from_point_clouds(s, t, distance, T))
     return IcpResult(T, stages[-1].fitness, stages[-1].inlier_rmse, information,
-                     float(initial.fitness), float(initial.inlier_rmse), tuple(stages))
+                     float(initial.fitness), float(initial.inlier_rmse), tuple(stages),
+                     _final_constraint(s, t, distance, T))
 
 
 def overlap_fitness(source: np.ndarray, target: np.ndarray, T_target_from_source: np.ndarray,
@@ -247,6 +302,12 @@ MAX_CORRECTION_M: Final = 0.2
 WORSE_RMSE_RATIO: Final = 1.05
 FACING_DEG: Final = 120.0
 SIGMA_LIMIT: Final = 3.0  # an ICP correction beyond 3 sigma of the marker estimate is a slip
+# A direction whose PlaneConstraint eigenvalue is below 1 % of the largest is weakly constrained: the
+# clouds slide along it with little change of the residual, so ICP moving a marker start along it is not
+# evidence. Measured weak motion: sample session 71 mm (its ICP pose 0.48 deg, 71 mm off the truth), arc
+# seed 1 of benchmarks/icp.py 25 mm (a 46 mm slip); pairs ICP corrects in the tests at most 12 mm.
+WEAK_RATIO: Final = 0.01
+MAX_WEAK_CORRECTION_M: Final = 0.02
 
 
 @dataclass(frozen=True)
@@ -268,9 +329,10 @@ class IcpStageResult:
     pairs: dict[tuple[str, str], object]  # (source, target) -> IcpResult, T_target_from_source
 
 
-def _guard(result, correction: tuple[float, float], limits: tuple[float, float] | None) -> str | None:
+def _guard(result, correction: tuple[float, float], limits: tuple[float, float] | None,
+           weak_m: float = 0.0) -> str | None:
     """Why an ICP result is not trusted, or None. `limits` (deg, m) bound the correction of a marker
-    start (None: no bound, a coarse start)."""
+    start (None: no bound, a coarse start); `weak_m` is its motion along weakly constrained directions."""
     if result.fitness < MIN_FITNESS:
         return f"ICP overlap fitness {result.fitness:.2f} is below {MIN_FITNESS}"
     worse = result.inlier_rmse > WORSE_RMSE_RATIO * result.initial_rmse
@@ -281,6 +343,9 @@ def _guard(result, correction: tuple[float, float], limits: tuple[float, float] 
     if limits is not None and (deg > limits[0] or m > limits[1]):
         return (f"ICP correction of {deg:.2f} deg and {m * 1000:.0f} mm is implausible "
                 f"(limits {limits[0]:.2f} deg, {limits[1] * 1000:.0f} mm)")
+    if limits is not None and weak_m > MAX_WEAK_CORRECTION_M:
+        return (f"ICP moved {weak_m * 1000:.0f} mm along directions the depth barely constrains "
+                f"(limit {MAX_WEAK_CORRECTION_M * 1000:.0f} mm)")
     return None
 
 
@@ -359,16 +424,20 @@ def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], sta
 
         pairs[(src, tgt)] = multiscale_icp(clouds[src], clouds[tgt], T_init, voxel_m, progress=progress)
 
-    good = {}
+    good, rejected = {}, {}
     for key, res in pairs.items():
         src, tgt = key
-        moved = transform_difference(invert(T_start[tgt]) @ T_start[src], res.T_target_from_source)
+        T_init = invert(T_start[tgt]) @ T_start[src]
+        moved = transform_difference(T_init, res.T_target_from_source)
         limits = (correction_limits(src, tgt, T_start, marker_sigma)
                   if start_kind[src] == start_kind[tgt] == "marker" else None)
-        reason = _guard(res, moved, limits)
+        weak_m = (0.0 if res.constraint is None else
+                  weak_correction_m(T_init, res.T_target_from_source, res.constraint, WEAK_RATIO))
+        reason = _guard(res, moved, limits, weak_m)
         if reason is None:
             good[key] = res
         else:
+            rejected[key] = reason
             log(f"icp {key[0]} -> {key[1]}: rejected, {reason}")
     if len(names) == 2:
         other = next(n for n in names if n != main)
@@ -391,7 +460,9 @@ def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], sta
         if n == main:
             sensors[n] = SensorExtrinsics(n, T_start[n], T_start[n], start_kind[n], start_kind[n])
             continue
-        reason = "no overlapping sensor passed the ICP guards" if n not in T_new else None
+        reason = None
+        if n not in T_new:  # two sensors: the pair's own reason
+            reason = rejected.get((n, main), "no overlapping sensor passed the ICP guards")
         T_final = T_new.get(n, T_start[n])
         correction = transform_difference(T_start[n], T_final)
         if reason is None and best is not None:
@@ -414,4 +485,4 @@ def icp_stage(clouds: dict[str, np.ndarray], T_start: dict[str, np.ndarray], sta
 __all__ = ["IcpResult", "IcpStage", "PoseGraphEdge", "depth_mm_to_m", "average_depth", "drop_edges",
            "depth_to_cloud", "multiscale_icp", "overlap_fitness", "point_to_point_icp",
            "optimize_pose_graph", "voxel_scales", "icp_stage", "IcpStageResult", "SensorExtrinsics",
-           "DEFAULT_VOXEL_M", "MAX_DEPTH_M"]
+           "DEFAULT_VOXEL_M", "MAX_DEPTH_M", "PlaneConstraint", "plane_constraint", "weak_correction_m"]

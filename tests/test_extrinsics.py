@@ -222,3 +222,23 @@ def test_correction_limits_from_marker_sigma():
     lever = np.radians(0.1) * 5.0
     assert m == pytest.approx(SIGMA_LIMIT * np.sqrt(0.004 ** 2 + 0.003 ** 2 + lever ** 2))
     assert correction_limits("k1", "k0", {"k0": T0, "k1": T1}, None) == (MAX_CORRECTION_DEG, MAX_CORRECTION_M)
+
+
+def test_sample_session_icp_does_not_slide(tmp_path, capsys):
+    """The shipped front-back sample: ICP slides 71 mm along a direction the depth barely constrains;
+    k1 ends within 0.2 deg and 5 mm of the truth, or keeps its marker pose with a warning."""
+    sample = Path(__file__).resolve().parents[1] / "data" / "sample_session"
+    if not (sample / "truth" / "rig.yaml").is_file():
+        pytest.skip("no data/sample_session")
+    out = tmp_path / "rig.yaml"
+    code = main(["calibrate-extrinsics", "--session", str(sample), "--intrinsics", str(sample / "truth"),
+                 "--icp", "--out", str(out)])
+    assert code == 0
+    err = capsys.readouterr().err
+    k1 = read_rig(out).sensors["k1"]
+    deg, m = transform_difference(read_rig(sample / "truth" / "rig.yaml").sensors["k1"].T_world_from_sensor,
+                                  k1.T_world_from_sensor)
+    if k1.source == "marker":
+        assert "warning: k1: ICP not used, marker pose kept" in err
+        assert "along directions the depth barely constrains" in err
+    assert deg < 0.2 and m < 0.005, (deg, m)  # either way; the marker pose alone is 0.09 deg, 0.8 mm

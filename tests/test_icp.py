@@ -150,3 +150,17 @@ def test_real_rgbd_pairs_from_perturbed_starts(shared_data):
             assert deg < 2.5 and m < 0.10, (i, deg, m)
         deg, m = transform_difference(ends[0], ends[1])
         assert deg < 0.3 and m < 0.01, (i, deg, m)
+
+
+def test_weak_correction_along_a_floor_and_a_wall():
+    """Points on a floor (normal +Y) and a wall (normal +Z): sliding along X is unconstrained, so a
+    correction along X counts in full as weak motion, one along Y or Z not at all."""
+    rng = np.random.default_rng(0)
+    floor = np.column_stack([rng.uniform(-2, 2, 2000), np.zeros(2000), rng.uniform(1, 4, 2000)])
+    wall = np.column_stack([rng.uniform(-2, 2, 2000), rng.uniform(0, 2, 2000), np.full(2000, 4.0)])
+    normals = np.repeat([[0, 1.0, 0], [0, 0, 1.0]], 2000, axis=0)
+    c = icp.plane_constraint(np.vstack([floor, wall]), normals)
+    T_start = make_transform(np.eye(3), np.array([0.3, 0.1, 2.0]))
+    for shift, weak in (([0.05, 0, 0], 0.05), ([0, 0.05, 0], 0.0), ([0, 0, 0.05], 0.0)):
+        T_icp = make_transform(np.eye(3), np.array(shift)) @ T_start
+        assert icp.weak_correction_m(T_start, T_icp, c, icp.WEAK_RATIO) == pytest.approx(weak, abs=1e-9)
