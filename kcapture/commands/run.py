@@ -113,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
 
             write_rig(args.save_rig, rig)
         print(f"kcapture run: no --rig: simulating {len(rig.sensors)} sensors ({args.layout}, "
-              f"{args.people} people, loss {args.loss:g}); the collector uses the simulator's TRUE rig",
+              f"{args.people} {'person' if args.people == 1 else 'people'}, loss {args.loss:g}); "
+              "the collector uses the simulator's TRUE rig",
               file=sys.stderr)
     fusion = resolve_fusion(args.fusion)
     fuser = make_fuser(fusion, rig)
