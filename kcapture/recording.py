@@ -16,6 +16,7 @@ from typing import Final
 
 from kcapture.errors import FormatError
 from kcapture.fileio import atomic_write
+from kcapture.protocol import Frame, ProtocolError, decode
 
 RECORDING_MAGIC: Final = b"KCREC1\n"
 RECORDING_SUFFIX: Final = ".kcrec"
@@ -90,3 +91,18 @@ def read_recording(path: str | os.PathLike) -> Iterator[tuple[int, bytes]]:
         yield arrival_us, data[pos:pos + length]
         pos += length
         index += 1
+
+
+def decode_recording(path: str | os.PathLike) -> tuple[list[Frame], list[float], dict[str, int]]:
+    """The valid frames of a recording, their arrival times (seconds), and the count of datagrams
+    by outcome: "ok", or the ProtocolError reason of each malformed one (which is skipped)."""
+    frames, arrivals, counts = [], [], {"ok": 0}
+    for arrival_us, data in read_recording(path):
+        try:
+            frames.append(decode(data))
+        except ProtocolError as e:
+            counts[e.reason] = counts.get(e.reason, 0) + 1
+            continue
+        arrivals.append(arrival_us * 1e-6)
+        counts["ok"] += 1
+    return frames, arrivals, counts

@@ -30,37 +30,22 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _decode_all(path: Path):
-    """(frames, arrival seconds, counts by outcome) of a recording; malformed datagrams counted."""
-    from kcapture.protocol import ProtocolError, decode
-    from kcapture.recording import read_recording
-
-    frames, arrivals, counts = [], [], {"ok": 0}
-    for arrival_us, data in read_recording(path):
-        try:
-            frames.append(decode(data))
-        except ProtocolError as e:
-            counts[e.reason] = counts.get(e.reason, 0) + 1
-            continue
-        arrivals.append(arrival_us * 1e-6)
-        counts["ok"] += 1
-    return frames, arrivals, counts
-
-
 def read_track(path: Path):
     """Decode a recording into a sync.Track; returns (track, counts of datagrams by outcome)."""
+    from kcapture.recording import decode_recording
     from kcapture.sync import track_from_frames
 
-    frames, arrivals, counts = _decode_all(path)
+    frames, arrivals, counts = decode_recording(path)
     return track_from_frames(frames, arrivals), counts
 
 
 def read_tracks(path: Path, rig) -> dict:
     """One recording of several sensors split into a sync.Track per rig sensor (by sensor_id);
     malformed datagrams and unknown sensor ids are reported on stderr."""
+    from kcapture.recording import decode_recording
     from kcapture.sync import track_from_frames
 
-    frames, arrivals, counts = _decode_all(path)
+    frames, arrivals, counts = decode_recording(path)
     by_id = {s.sensor_id: name for name, s in rig.sensors.items()}
     unknown = sorted({f.sensor_id for f in frames} - set(by_id))
     _report_bad(path.name, counts)

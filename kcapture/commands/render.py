@@ -95,8 +95,8 @@ def load_tracks(session_dir: Path, rig, take: str) -> list[SensorTrack]:
     """The rig's sensors' recordings of `take`, mapped to world time and frame (missing ones skipped)."""
     import numpy as np
 
-    from kcapture.protocol import Kind, ProtocolError, decode
-    from kcapture.recording import read_recording
+    from kcapture.protocol import Kind
+    from kcapture.recording import decode_recording
     from kcapture.session import read_session
     from kcapture.transforms import apply
 
@@ -108,11 +108,7 @@ def load_tracks(session_dir: Path, rig, take: str) -> list[SensorTrack]:
             log.warning("%s: no recording %s; its skeletons are not drawn", name, path)
             continue
         t, joints, states = [], [], []
-        for _, data in read_recording(path):
-            try:
-                frame = decode(data)
-            except ProtocolError:
-                continue
+        for frame in decode_recording(path)[0]:
             if frame.kind != Kind.BODY_FRAME:
                 continue
             t.append(frame.timestamp_s + calib.time_offset)

@@ -35,8 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from kcapture.board import read_board
     from kcapture.camera import read_intrinsics
     from kcapture.fused import read_fused
-    from kcapture.protocol import ProtocolError, decode
-    from kcapture.recording import read_recording
+    from kcapture.recording import decode_recording
     from kcapture.rig import read_rig
     from kcapture.session import read_session
 
@@ -56,13 +55,7 @@ def run(args: argparse.Namespace) -> int:
             s = read_session(path if path.is_dir() else path.parent)
             summary = f"session with sensors {', '.join(s.sensor_names)}"
         else:
-            counts = {"ok": 0}
-            for _, data in read_recording(path):
-                try:
-                    decode(data)
-                    counts["ok"] += 1
-                except ProtocolError as e:
-                    counts[e.reason] = counts.get(e.reason, 0) + 1
+            counts = decode_recording(path)[2]
             summary = ", ".join(f"{k} {v}" for k, v in counts.items()) + " datagrams"
         print(f"{path}: ok ({kind}: {summary})")
     return 0
