@@ -274,6 +274,7 @@ def test_simulated_front_back_robust_beats_single_sensors_and_paper():
     assert robust.swap_rate < 0.02 < paper.swap_rate
     single_rate = max(reports[n].tracking.rate for n in sim_rig.names)
     assert robust.tracking.rate > single_rate + 0.05 and paper.tracking.rate > single_rate + 0.05
+    assert robust.tracking.rate >= 0.98  # 99.0 % over the README's 60 s takes
     assert robust.id_switches == 0
 
 

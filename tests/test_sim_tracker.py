@@ -9,7 +9,7 @@ import pytest
 
 from kcapture.protocol import decode, encode
 from kcapture.simulator import SimConfig, build_rig, live_stream, simulate_take
-from kcapture.simulator.body import occluded_joints, occluded_joints_raycast
+from kcapture.simulator.body import blocked_fraction, occluded_joints, occluded_joints_raycast
 from kcapture.simulator.clocks import LATENCY_RANGE_S
 from kcapture.simulator.motion import Choreography
 from kcapture.simulator.tracker import INFERRED_ERROR_M, facing_away, track
@@ -34,12 +34,13 @@ def _tracked(take, name):
 
 
 def test_tracking_rates_like_the_paper(take, rig):
-    """Paper Table 2: 85.6 % and 84.3 % single; here each in [75, 92] %, end joints lowest, union >= 95 %."""
+    """Paper Table 2: 85.6 % and 84.3 % single; here each in [75, 94] %, end joints lowest, and the
+    two together >= 98.5 %: what one sensor loses the one opposite mostly sees."""
     rates = {}
     for name in rig.names:
         per_joint = _tracked(take, name).mean(axis=(0, 1))
         rates[name] = per_joint.mean()
-        assert 0.75 <= rates[name] <= 0.92, (name, rates[name])
+        assert 0.75 <= rates[name] <= 0.94, (name, rates[name])
         assert int(np.argmin(per_joint)) in END_JOINTS
         body = np.delete(per_joint, END_JOINTS)
         assert per_joint[list(END_JOINTS)].mean() < body.mean() - 0.03
@@ -47,7 +48,7 @@ def test_tracking_rates_like_the_paper(take, rig):
     t0, t1 = take.capture_world_t["k0"], take.capture_world_t["k1"]
     nearest = np.clip(np.searchsorted(t1, t0), 0, len(t1) - 1)
     union = _tracked(take, "k0") | _tracked(take, "k1")[nearest]
-    assert union.mean() >= 0.95
+    assert union.mean() >= 0.985
 
 
 def test_mirrored_exactly_when_facing_away_and_labels_swapped(take, rig):
@@ -132,6 +133,48 @@ def test_out_of_range_hidden_and_lost_bodies():
     outside, inside = slope > 0.75, slope < 0.6  # the half field of view is about 35 deg (0.70)
     assert outside.any() and np.all(out.true_states[:, 0][outside] == TrackingState.NotTracked)
     assert (out.true_states[:, 0][inside] == TrackingState.Tracked).mean() > 0.7
+
+
+def _standing_side_on(arms_down: bool = True) -> np.ndarray:
+    """One frame (1, 1, 25, 3), sensor frame: a person 2.5 m away, seen from their left side."""
+    choreo = Choreography.random(np.random.default_rng(0), 1, ("stand",), 0.0, 1.0)
+    room = choreo.joints(np.array([0.5]))[0, 0]  # facing +Z in the room
+    T_sensor_from_room = np.eye(4)
+    T_sensor_from_room[:3, :3] = [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]
+    T_sensor_from_room[:3, 3] = [0.0, -1.0, 2.5]
+    return apply(T_sensor_from_room, room)[None, None], choreo.heights
+
+
+def test_side_view_spine_is_seen_past_the_arm_and_the_far_arm_is_hidden():
+    """A Kinect finds the spine of a person seen side-on, arm hanging over it; the far elbow, behind
+    the torso, is hidden. The sight lines to the spine are partly blocked (by the near arm)."""
+    joints, heights = _standing_side_on()
+    near_arm_x = joints[0, 0, Joint.ElbowLeft, 2] < joints[0, 0, Joint.ElbowRight, 2]
+    assert near_arm_x  # the left arm is the one towards the sensor
+    occluded = occluded_joints(joints, heights)[0, 0]
+    blocked = blocked_fraction(joints, heights)[0, 0]
+    for j in (Joint.SpineBase, Joint.SpineMid, Joint.SpineShoulder, Joint.ShoulderLeft, Joint.ElbowLeft):
+        assert not occluded[j], Joint(j).name
+    assert occluded[Joint.ElbowRight] and occluded[Joint.ShoulderRight]
+    assert 0.0 < blocked[Joint.SpineMid] < 0.8
+
+
+def test_partly_hidden_joints_flicker_more():
+    """The same visible joints, in full view or with 60 % of their sight lines blocked: the tracker
+    marks the partly hidden ones Inferred more often, never NotTracked."""
+    choreo = Choreography.random(np.random.default_rng(1), 1, ("arms",), 0.0, 60.0)
+    T_sensor_from_room = np.diag([-1.0, 1.0, -1.0, 1.0])
+    T_sensor_from_room[2, 3] = 2.5
+    joints = apply(T_sensor_from_room, choreo.joints(np.arange(1800) / 30.0))
+    intr = build_rig(CONFIG).sensors[0].intrinsics
+    inferred = []
+    for share in (0.0, 0.6):
+        out = track(joints, np.full(joints.shape[:3], share), intr, 1 / 30, np.random.default_rng(2), 1000)
+        visible = out.observable & out.reported[..., None]
+        assert visible.sum() > 20000
+        assert np.all(out.true_states[visible] > TrackingState.NotTracked)
+        inferred.append((out.true_states[visible] == TrackingState.Inferred).mean())
+    assert inferred[0] < 0.03 and inferred[1] > 2 * inferred[0]
 
 
 def test_sustained_occlusion_becomes_not_tracked(take, rig):

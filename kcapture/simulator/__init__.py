@@ -17,7 +17,7 @@ from kcapture.camera import Intrinsics
 from kcapture.protocol import Frame
 from kcapture.rig import Rig, SensorCalib
 from kcapture.simulator import clocks
-from kcapture.simulator.body import occluded_joints
+from kcapture.simulator.body import blocked_fraction
 from kcapture.simulator.layout import LAYOUTS, sensor_poses, unit_intrinsics
 from kcapture.simulator.live import live_stream, lost_mask
 from kcapture.simulator.motion import MOTIONS, Choreography, check_motions
@@ -176,8 +176,8 @@ def simulate_take(config: SimConfig, sim_rig: SimRig, motions=None, duration: fl
         k, stamp_us, t_capture = clocks.capture_frames(start, duration, config.fps, s.clock_offset_s,
                                                        s.clock_drift_ppm, s.frame_phase_s)
         truth_sensor = apply(invert(s.T_room_from_sensor), choreo.joints(t_capture))
-        occ = occluded_joints(truth_sensor, choreo.heights)
-        out = track(truth_sensor, occ, s.intrinsics, dt, rng,
+        blocked = blocked_fraction(truth_sensor, choreo.heights)
+        out = track(truth_sensor, blocked, s.intrinsics, dt, rng,
                     TRACKING_ID_BASE + (i + 1) * 2**24 + int(rng.integers(0, 2**16)) * 64)
         frames[s.name] = _frames(s.sensor_id, k, stamp_us, out)
         capture[s.name] = t_capture

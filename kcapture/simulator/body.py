@@ -1,9 +1,12 @@
 """Body geometry driven by the joints: capsules, a triangle mesh of them, and per-joint occlusion.
 
 A body is CAPSULES: segments between two joints with a radius (metres, for a 1.75 m person, scaled by
-height). Occlusion of a joint seen from a sensor: the sight line from the sensor to the joint (stopped
-OCCLUSION_MARGIN_M short of it) passes through a capsule that does not contain the joint. The
-analytic test (`occluded_joints`) is what the simulator uses; `body_mesh` with Open3D's
+height). Joints lie on the capsules' axes, inside the flesh; the sensor sees a joint when it sees the
+surface over it: sight lines from the sensor to the joint and to points around it (PATCH_RAYS), each
+stopped the joint's depth under the skin (JOINT_DEPTH_M) plus OCCLUSION_MARGIN_M short of its target,
+are blocked when they pass through a capsule that does not contain the joint; the joint is occluded
+when most are blocked, partly hidden when some are (the tracker then hesitates). The analytic test
+(`blocked_fraction`, `occluded_joints`) is what the simulator uses; `body_mesh` with Open3D's
 RaycastingScene (`occluded_joints_raycast`) is the same test on triangles, kept as its cross-check.
 """
 
@@ -33,6 +36,18 @@ CAPSULES: Final = (
 _CAP_A: Final = np.array([c[0] for c in CAPSULES])
 _CAP_B: Final = np.array([c[1] for c in CAPSULES])
 _CAP_R: Final = np.array([c[2] for c in CAPSULES])
+# Depth of each joint under the surface facing a sensor: the widest capsule it ends (the hand joints
+# lie inside the wrist-to-tip capsule; the thumbs stick out of it).
+JOINT_DEPTH_M: Final = np.array([max([r for a, b, r in CAPSULES if j in (a, b)], default=0.0)
+                                 for j in range(25)])
+JOINT_DEPTH_M[[J.HandLeft, J.HandRight]] = _CAP_R[_CAP_B == J.HandTipLeft][0]
+# The Kinect finds a joint from the body part around it, not one pixel: sight lines to the joint and
+# to four points around it (sideways, up and down), hidden when at least PATCH_BLOCKED are blocked.
+PATCH_RAYS: Final = 5
+PATCH_BLOCKED: Final = 4
+OCCLUDED_FRACTION: Final = PATCH_BLOCKED / PATCH_RAYS - 1e-9
+PATCH_SPREAD: Final = 0.7  # offsets of the outer sight lines, as a fraction of the joint's depth
+_PATCH: Final = np.array([[0.0, 0.0], [1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])
 
 
 def capsules(joints: np.ndarray, heights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -75,17 +90,29 @@ def _point_segment_distance(p, q0, q1) -> np.ndarray:
     return np.linalg.norm(p - (q0 + d * t[..., None]), axis=-1)
 
 
-def occluded_joints(joints_sensor: np.ndarray, heights) -> np.ndarray:
-    """Which joints are hidden from a sensor at the origin of the joints' frame.
+def sight_targets(joints_sensor: np.ndarray, heights) -> tuple[np.ndarray, np.ndarray]:
+    """Where a sensor at the origin looks to see each joint: the joint and PATCH_RAYS - 1 points
+    around it, PATCH_SPREAD x its depth off the sight line (sideways and up/down in the sensor frame).
 
-    joints_sensor : (N, P, 25, 3) metres in the sensor frame (N frames, P bodies); heights (P,) m.
-    Returns (N, P, 25) bool: True where another body part (or body) lies on the sight line.
+    joints_sensor (..., P, 25, 3) -> targets (..., P, 25, R, 3) and stops (..., P, 25, R, 3), the
+    targets pulled back towards the sensor by the depth under the skin plus the margin.
     """
-    N, P = joints_sensor.shape[:2]
-    a, b, radius = capsules(joints_sensor, heights)  # (N, M, 3), M = P*C
-    pts = joints_sensor.reshape(N, P * 25, 3)
-    dist = np.linalg.norm(pts, axis=-1, keepdims=True)
-    stop = pts * np.clip(1.0 - OCCLUSION_MARGIN_M / np.maximum(dist, 1e-9), 0.0, 1.0)
+    depth = np.asarray(heights, dtype=np.float64)[:, None] / REFERENCE_HEIGHT_M * JOINT_DEPTH_M[None, :]
+    ray = joints_sensor / np.maximum(np.linalg.norm(joints_sensor, axis=-1, keepdims=True), 1e-9)
+    side = np.cross(ray, [0.0, 1.0, 0.0])
+    side /= np.maximum(np.linalg.norm(side, axis=-1, keepdims=True), 1e-9)
+    up = np.cross(side, ray)
+    offsets = (_PATCH[:, :1] * side[..., None, :] + _PATCH[:, 1:] * up[..., None, :])
+    targets = joints_sensor[..., None, :] + PATCH_SPREAD * depth[..., None, None] * offsets
+    dist = np.linalg.norm(targets, axis=-1, keepdims=True)
+    short = (depth + OCCLUSION_MARGIN_M)[..., None, None]
+    return targets, targets * np.clip(1.0 - short / np.maximum(dist, 1e-9), 0.0, 1.0)
+
+
+def _blocked(stop: np.ndarray, joint: np.ndarray, a: np.ndarray, b: np.ndarray,
+             radius: np.ndarray) -> np.ndarray:
+    """(N, R) bool: the segment from the origin to stop (N, R, 3) passes through one of the capsules
+    a-b (N, M, 3) with radius (M,) that does not contain the point `joint` (N, R, 3)."""
     # Pre-filter with each capsule's bounding sphere, on scalars: |c - t stop| < half length + r.
     centre = 0.5 * (a + b)
     bound = 0.5 * np.linalg.norm(b - a, axis=-1) + radius
@@ -96,11 +123,33 @@ def occluded_joints(joints_sensor: np.ndarray, heights) -> np.ndarray:
     n, r, m = np.nonzero(d2 < (bound * bound)[:, None, :])
     # Exact test on the candidates; a capsule that contains the joint is its own flesh.
     near = _segment_distance(np.zeros((len(n), 3)), stop[n, r], a[n, m], b[n, m]) < radius[m]
-    own = _point_segment_distance(pts[n, r], a[n, m], b[n, m]) < radius[m] + 0.01
-    out = np.zeros((N, P * 25), dtype=bool)
+    own = _point_segment_distance(joint[n, r], a[n, m], b[n, m]) < radius[m] + 0.01
+    out = np.zeros(stop.shape[:2], dtype=bool)
     hit = near & ~own
     out[n[hit], r[hit]] = True
-    return out.reshape(N, P, 25)
+    return out
+
+
+def blocked_fraction(joints_sensor: np.ndarray, heights, chunk: int = 256) -> np.ndarray:
+    """(N, P, 25) in [0, 1]: the share of the PATCH_RAYS sight lines to each joint's surface that other
+    body parts (or bodies) block, from a sensor at the origin of the joints' frame.
+
+    joints_sensor : (N, P, 25, 3) metres in the sensor frame (N frames, P bodies); heights (P,) m.
+    """
+    N, P = joints_sensor.shape[:2]
+    a, b, radius = capsules(joints_sensor, heights)  # (N, M, 3), M = P*C
+    _, stop = sight_targets(joints_sensor, heights)
+    stop = stop.reshape(N, -1, 3)
+    joint = np.repeat(joints_sensor.reshape(N, P * 25, 3), PATCH_RAYS, axis=1)
+    blocked = np.concatenate([_blocked(stop[i:i + chunk], joint[i:i + chunk], a[i:i + chunk],
+                                       b[i:i + chunk], radius) for i in range(0, max(N, 1), chunk)])
+    return blocked.reshape(N, P, 25, PATCH_RAYS).mean(-1)
+
+
+def occluded_joints(joints_sensor: np.ndarray, heights) -> np.ndarray:
+    """(N, P, 25) bool: joints (N, P, 25, 3) hidden from the sensor, with at least PATCH_BLOCKED of
+    the PATCH_RAYS sight lines to the surface over them blocked."""
+    return blocked_fraction(joints_sensor, heights) >= OCCLUDED_FRACTION
 
 
 def _capsule_mesh(p0: np.ndarray, p1: np.ndarray, radius: float, resolution: int):
@@ -136,24 +185,26 @@ def body_mesh(joints: np.ndarray, heights, resolution: int = 10):
 
 def occluded_joints_raycast(joints_sensor: np.ndarray, heights, resolution: int = 12) -> np.ndarray:
     """The test of `occluded_joints` for one frame (P, 25, 3) on triangles, with Open3D's
-    RaycastingScene: one ray per joint, all hits listed, the joint's own capsules ignored."""
+    RaycastingScene: the same sight lines, all hits listed, the joint's own capsules ignored."""
     import open3d as o3d
 
     P = joints_sensor.shape[0]
     a, b, radius = capsules(joints_sensor, heights)
-    pts = joints_sensor.reshape(P * 25, 3)
-    own = _point_segment_distance(pts[:, None], a[None], b[None]) < radius + 0.01
+    targets, stop = sight_targets(joints_sensor, heights)
+    targets, stop = targets.reshape(-1, 3), stop.reshape(-1, 3)
+    joint = np.repeat(joints_sensor.reshape(P * 25, 3), PATCH_RAYS, axis=0)
+    own = _point_segment_distance(joint[:, None], a[None], b[None]) < radius + 0.01
     scene = o3d.t.geometry.RaycastingScene()
     geometry = np.array([scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(
         _capsule_mesh(p0, p1, float(r), resolution))) for p0, p1, r in zip(a, b, radius)])
     capsule_of = np.empty(geometry.max() + 1, dtype=int)
     capsule_of[geometry] = np.arange(len(geometry))
-    dist = np.linalg.norm(pts, axis=1)
-    rays = np.concatenate([np.zeros_like(pts), pts / dist[:, None]], axis=1).astype(np.float32)
+    dist = np.linalg.norm(targets, axis=1)
+    rays = np.concatenate([np.zeros_like(targets), targets / dist[:, None]], axis=1).astype(np.float32)
     hits = scene.list_intersections(o3d.core.Tensor(rays))
     ray_ids = hits["ray_ids"].numpy().astype(int)
     cap = capsule_of[hits["geometry_ids"].numpy().astype(int)]
-    blocking = (hits["t_hit"].numpy() < dist[ray_ids] - OCCLUSION_MARGIN_M) & ~own[ray_ids, cap]
-    out = np.zeros(P * 25, dtype=bool)
-    out[ray_ids[blocking]] = True
-    return out.reshape(P, 25)
+    blocking = (hits["t_hit"].numpy() < np.linalg.norm(stop, axis=1)[ray_ids]) & ~own[ray_ids, cap]
+    blocked = np.zeros(len(targets), dtype=bool)
+    blocked[ray_ids[blocking]] = True
+    return blocked.reshape(P, 25, PATCH_RAYS).mean(-1) >= OCCLUDED_FRACTION

@@ -14,6 +14,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from kcapture.camera import Intrinsics, project
+from kcapture.simulator.body import OCCLUDED_FRACTION
 from kcapture.skeleton import END_JOINTS, MIRROR_INDEX, N_JOINTS, Joint, TrackingState, facing_direction
 from kcapture.transforms import T_cv_from_sensor, apply
 
@@ -24,15 +25,19 @@ NOT_TRACKED_AFTER_S: Final = (0.4, 1.2)  # an occlusion longer than this (per jo
 NOISE_CORRELATION_S: Final = 0.1
 INFERRED_CORRELATION_S: Final = 0.6
 MIRRORED_NOISE_FACTOR: Final = 2.0
+FLAKY_RATE_BODY: Final = 0.02  # onsets per second of a joint in full view
+FLAKY_RATE_END: Final = 0.08  # the same for hands, feet, tips and thumbs
+PARTIAL_FLAKY_RATE: Final = 0.5  # extra onsets per second per share of blocked sight lines
 TRACKING_ID_BASE: Final = 72057594037927936  # 2**56: where Kinect v2 TrackingIds live
 # Noise std (m) of a joint at 1 m; grows linearly with depth (`_depth_factor`).
 _NOISE_M: Final = np.full(N_JOINTS, 0.010)
 _NOISE_M[[Joint.SpineBase, Joint.SpineMid, Joint.SpineShoulder, Joint.Neck, Joint.Head,
           Joint.ShoulderLeft, Joint.ShoulderRight, Joint.HipLeft, Joint.HipRight]] = 0.006
 _NOISE_M[list(END_JOINTS)] = 0.018
-# Visible joints the tracker still marks Inferred now and then (per second: onset rate, mean length s).
-_FLAKY_RATE: Final = np.full(N_JOINTS, 0.05)
-_FLAKY_RATE[list(END_JOINTS)] = 0.25
+# Visible joints the tracker still marks Inferred now and then (per second: onset rate, mean length s):
+# rarely when the body part is in full view, often when it is partly hidden (its classifier hesitates).
+_FLAKY_RATE: Final = np.full(N_JOINTS, FLAKY_RATE_BODY)
+_FLAKY_RATE[list(END_JOINTS)] = FLAKY_RATE_END
 _FLAKY_MEAN_S: Final = 0.4
 
 
@@ -84,13 +89,18 @@ def _depth_factor(z: np.ndarray) -> np.ndarray:
     return 0.5 + 0.5 * np.clip(z, 0.5, None)
 
 
-def track(joints_sensor: np.ndarray, occluded: np.ndarray, intr: Intrinsics, dt: float,
+def track(joints_sensor: np.ndarray, blocked: np.ndarray, intr: Intrinsics, dt: float,
           rng: np.random.Generator, id_base: int) -> TrackerOutput:
-    """Simulate the tracker on the truth `joints_sensor` (N, P, 25, 3) with `occluded` (N, P, 25).
+    """Simulate the tracker on the truth `joints_sensor` (N, P, 25, 3).
 
-    dt: frame interval (s); id_base: this sensor's first TrackingId (ids count up from it).
+    blocked (N, P, 25): the share of sight lines to each joint that the body blocks
+    (`body.blocked_fraction`; a bool array means fully hidden or in full view); dt: frame interval (s);
+    id_base: this sensor's first TrackingId (ids count up from it).
     """
     N, P = joints_sensor.shape[:2]
+    blocked = np.asarray(blocked, dtype=np.float64)
+    occluded = blocked >= OCCLUDED_FRACTION
+    partial = np.where(occluded, 0.0, blocked)
     observable = in_view(intr, joints_sensor) & ~occluded
     in_sight = in_view(intr, joints_sensor)  # occluded but in view: Inferred for a while
     centre_z = joints_sensor[..., Joint.SpineMid, 2]
@@ -110,7 +120,7 @@ def track(joints_sensor: np.ndarray, occluded: np.ndarray, intr: Intrinsics, dt:
                                                               INFERRED_CORRELATION_S))
     guess = joints_sensor + direction * magnitude[..., None]
     patience = rng.uniform(*NOT_TRACKED_AFTER_S, (P, N_JOINTS))
-    flaky_on = _FLAKY_RATE * dt
+    flaky_on = (_FLAKY_RATE + PARTIAL_FLAKY_RATE * partial) * dt  # (N, P, 25)
     flaky_off = dt / _FLAKY_MEAN_S
     flaky_draw = rng.random((N, P, N_JOINTS))
 
@@ -122,7 +132,7 @@ def track(joints_sensor: np.ndarray, occluded: np.ndarray, intr: Intrinsics, dt:
     last = guess[0].copy()  # what a label sent last; before any, the tracker's guess
     next_id = int(id_base)
     for n in range(N):
-        flaky = np.where(flaky, flaky_draw[n] >= flaky_off, flaky_draw[n] < flaky_on)
+        flaky = np.where(flaky, flaky_draw[n] >= flaky_off, flaky_draw[n] < flaky_on[n])
         hidden_for = np.where(observable[n], 0.0, hidden_for + dt)
         s = np.full((P, N_JOINTS), TrackingState.NotTracked, np.uint8)
         inferred = (in_sight[n] & ~observable[n] & (hidden_for <= patience)) | (observable[n] & flaky)
