@@ -174,17 +174,20 @@ def _views(rng, S: int, G: int, t: float, base: np.ndarray) -> list[SensorView]:
 
 def speed() -> None:
     rng = np.random.default_rng(0)
-    print("\neq. 4-11 core: vectorised paper_fuse against the per-joint Python loop")
-    print(f"{'sensors x bodies':<18} {'loop ms':>9} {'vector ms':>10} {'ratio':>7} {'frames/s':>9} "
-          f"{'max diff':>9}")
+    print("\neq. 4-11 core: vectorised paper_fuse against the per-joint Python loop; one frame per call")
+    print("(the live path) and 300 frames per call (stacked along the body axis, as eq. 4-11 need only")
+    print("each sensor's own previous frame: re-fusing a recording)")
+    print(f"{'sensors x bodies':<18} {'frames':>6} {'loop ms/fr':>10} {'vector ms/fr':>12} {'ratio':>7} "
+          f"{'frames/s':>9} {'max diff':>9}")
     for S, G in ((2, 1), (10, 6)):
-        problem = _random_problem(rng, S, G)
-        fast, loop = paper_fuse(*problem), paper_fuse_loop(*problem)
-        diff = float(np.nanmax(np.abs(fast.joints - loop.joints)))
-        t_loop = _time(lambda p=problem: paper_fuse_loop(*p), 5)
-        t_fast = _time(lambda p=problem: paper_fuse(*p), 200)
-        print(f"{S:>2} x {G:<13} {1000 * t_loop:9.3f} {1000 * t_fast:10.4f} {t_loop / t_fast:7.0f} "
-              f"{1 / t_fast:9.0f} {diff:9.1e}")
+        for F in (1, 300):
+            problem = _random_problem(rng, S, G * F)
+            fast, loop = paper_fuse(*problem), paper_fuse_loop(*problem)
+            diff = float(np.nanmax(np.abs(fast.joints - loop.joints)))
+            t_loop = _time(lambda p=problem: paper_fuse_loop(*p), max(1, 5 // F)) / F
+            t_fast = _time(lambda p=problem: paper_fuse(*p), max(5, 200 // F)) / F
+            print(f"{S:>2} x {G:<13} {F:>6} {1000 * t_loop:10.3f} {1000 * t_fast:12.4f} "
+                  f"{t_loop / t_fast:7.0f} {1 / t_fast:9.0f} {diff:9.1e}")
     print("\nwhole Fuser.step (association, fusion, and for robust left/right, filter, body model)")
     print(f"{'sensors x bodies':<18} {'paper ms':>9} {'robust ms':>10} {'mean ms':>9}")
     for S, G in ((2, 1), (10, 6)):
