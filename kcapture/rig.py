@@ -9,6 +9,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.camera import Intrinsics, read_intrinsics
 from kcapture.errors import FormatError
 from kcapture.fileio import Keys, load_yaml_mapping, write_yaml
 from kcapture.skeleton import N_JOINTS
@@ -58,6 +59,8 @@ class Rig:
     world: str
     sensors: dict[str, SensorCalib]
     dmax: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (25,) metres per frame
+    # The folder of the rig.yaml read (`read_rig`), which the sensors' intrinsics paths are relative to.
+    base_dir: Path | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         _check_rig(self.world, self.sensors, "rig:")
@@ -77,6 +80,14 @@ class Rig:
 
     def with_dmax(self, dmax: dict[str, np.ndarray]) -> Rig:
         return replace(self, dmax={k: np.asarray(v, dtype=np.float64) for k, v in dmax.items()})
+
+    def intrinsics_found(self) -> dict[str, Intrinsics]:
+        """The intrinsics of the sensors whose `intrinsics` file exists beside rig.yaml (others are
+        left out: callers fall back to a default); a malformed file is a FormatError naming it."""
+        if self.base_dir is None:
+            return {}
+        paths = {name: self.base_dir / s.intrinsics for name, s in self.sensors.items() if s.intrinsics}
+        return {name: read_intrinsics(path) for name, path in paths.items() if path.is_file()}
 
     def to_dict(self) -> dict:
         d: dict = {"world": self.world,
@@ -168,7 +179,8 @@ def _sensor_from(name: str, s: Keys) -> SensorCalib:
 def read_rig(path: str | os.PathLike) -> Rig:
     """Read `rig.yaml`; errors name the file and the key, e.g.
     `rig.yaml: sensors.k1.T_world_from_sensor: expected a 4x4 matrix, got 3x4`."""
-    return Rig.from_dict(load_yaml_mapping(path), f"{Path(path).name}:")
+    rig = Rig.from_dict(load_yaml_mapping(path), f"{Path(path).name}:")
+    return replace(rig, base_dir=Path(path).resolve().parent)
 
 
 def write_rig(path: str | os.PathLike, rig: Rig) -> None:

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
-from kcapture.camera import Intrinsics
+from kcapture.camera import Intrinsics, write_intrinsics
+from kcapture.errors import FormatError
 from kcapture.fusion import SensorView, make_fuser
 from kcapture.fusion.bodymodel import BoneModel
 from kcapture.fusion.filters import JointKalman, KalmanParams
 from kcapture.fusion.paper import PaperFuser
 from kcapture.fusion.robust import RobustFuser, RobustOptions, border_weight, weighted_median
-from kcapture.rig import Rig, SensorCalib
+from kcapture.rig import Rig, SensorCalib, read_rig, write_rig
 from kcapture.skeleton import BONES, MIRROR_INDEX, N_JOINTS, Joint, bone_lengths
 from kcapture.transforms import apply, invert, look_at, rotation_from_axis_angle
 
@@ -208,6 +211,23 @@ def test_border_weight_falls_to_zero_at_the_edge():
                     [0.0, 0.0, -1.0]])
     w = border_weight(pts[None, None], invert(T_world_from_sensor)[None], [intr], 30.0)[0, 0]
     np.testing.assert_allclose(w, [1.0, 0.5, 0.0, 0.0], atol=0.02)
+
+
+def test_robust_fuser_reads_the_intrinsics_beside_rig_yaml(tmp_path):
+    """make_fuser gets only the rig: the border weight uses each sensor's intrinsics file, named in
+    rig.yaml relative to it, the Kinect default where the file is missing, and a bad file is an
+    error naming it."""
+    rig = Rig("k0", {name: SensorCalib(name, i, np.eye(4), intrinsics=f"{name}.yaml")
+                     for i, name in enumerate(("k0", "k1"))})
+    write_rig(tmp_path / "rig.yaml", rig)
+    k1 = replace(Intrinsics.kinect_default("k1_ir"), fx=371.5, cx=250.25)
+    write_intrinsics(tmp_path / "k1.yaml", k1)
+    fuser = make_fuser("robust", read_rig(tmp_path / "rig.yaml"))
+    assert fuser._intrinsics("k1").fx == 371.5 and fuser._intrinsics("k1").cx == 250.25
+    assert fuser._intrinsics("k0") == Intrinsics.kinect_default()
+    (tmp_path / "k0.yaml").write_text("camera_name: k0_ir\n")
+    with pytest.raises(FormatError, match="k0.yaml"):
+        make_fuser("robust", read_rig(tmp_path / "rig.yaml"))
 
 
 def test_weighted_median():

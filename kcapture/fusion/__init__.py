@@ -55,7 +55,7 @@ def _paper(rig: Rig) -> Fuser:
 def _robust(rig: Rig) -> Fuser:
     from kcapture.fusion.robust import RobustFuser
 
-    return RobustFuser(rig)
+    return RobustFuser(rig, intrinsics=rig.intrinsics_found())
 
 
 FUSERS: dict[str, Callable[[Rig], Fuser]] = {"mean": _mean, "paper": _paper, "robust": _robust}
