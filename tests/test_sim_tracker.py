@@ -135,8 +135,8 @@ def test_out_of_range_hidden_and_lost_bodies():
     assert (out.true_states[:, 0][inside] == TrackingState.Tracked).mean() > 0.7
 
 
-def _standing_side_on(arms_down: bool = True) -> np.ndarray:
-    """One frame (1, 1, 25, 3), sensor frame: a person 2.5 m away, seen from their left side."""
+def _standing_side_on() -> tuple[np.ndarray, np.ndarray]:
+    """(joints (1, 1, 25, 3) in the sensor frame, heights (1,)): a person 2.5 m away, seen from the left."""
     choreo = Choreography.random(np.random.default_rng(0), 1, ("stand",), 0.0, 1.0)
     room = choreo.joints(np.array([0.5]))[0, 0]  # facing +Z in the room
     T_sensor_from_room = np.eye(4)
@@ -149,8 +149,7 @@ def test_side_view_spine_is_seen_past_the_arm_and_the_far_arm_is_hidden():
     """A Kinect finds the spine of a person seen side-on, arm hanging over it; the far elbow, behind
     the torso, is hidden. The sight lines to the spine are partly blocked (by the near arm)."""
     joints, heights = _standing_side_on()
-    near_arm_x = joints[0, 0, Joint.ElbowLeft, 2] < joints[0, 0, Joint.ElbowRight, 2]
-    assert near_arm_x  # the left arm is the one towards the sensor
+    assert joints[0, 0, Joint.ElbowLeft, 2] < joints[0, 0, Joint.ElbowRight, 2]  # left side nearer
     occluded = occluded_joints(joints, heights)[0, 0]
     blocked = blocked_fraction(joints, heights)[0, 0]
     for j in (Joint.SpineBase, Joint.SpineMid, Joint.SpineShoulder, Joint.ShoulderLeft, Joint.ElbowLeft):
