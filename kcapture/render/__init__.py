@@ -5,8 +5,13 @@ OpenCV's convention (X right, Y down, Z forward; pixel (u, v) has its centre at 
 `T_cv_from_world`. A scene is a list of plain primitives (`Spheres`, `Lines`, `Sticks`, `Cloud`) in the
 world frame, built by pure functions; only `Renderer` touches Open3D. Filament runs on Vulkan; on a
 machine without a GPU that is Mesa's llvmpipe from the Debian package mesa-vulkan-drivers.
+
+Modules: `scene` (cameras, primitives, reading pictures back; pure numpy), `offscreen` (the render
+worker process's Open3D drawing), `renderer` (`Renderer`, which runs and restarts that worker, and
+`check_renderer`).
 """
 
+from kcapture.render.renderer import Renderer, RendererUnavailable, check_renderer
 from kcapture.render.scene import (
     AXIS_COLOURS,
     BACKGROUND,
@@ -16,13 +21,10 @@ from kcapture.render.scene import (
     Cloud,
     Lines,
     RenderCamera,
-    Renderer,
-    RendererUnavailable,
     Spheres,
     Sticks,
     axes_primitives,
     camera_preset,
-    check_renderer,
     cloud_primitive,
     colour_mixing,
     dim,

@@ -1,29 +1,20 @@
-"""Headless pictures of clouds, skeletons, axes and sensor frusta, through Open3D's OffscreenRenderer.
+"""Pictures as plain data, in pure numpy: virtual pinhole cameras and their presets, the scene
+primitives (world frame, metres; colours RGB in [0, 1]) and the reading of rendered pictures back.
 
-Camera model (so that pixels are predictable): a `RenderCamera` is a distortion-free pinhole in
-OpenCV's convention (X right, Y down, Z forward; pixel (u, v) has its centre at integer u, v) and
-`T_cv_from_world`. A scene is a list of plain primitives (`Spheres`, `Lines`, `Sticks`, `Cloud`) in the
-world frame, built by pure functions; only `Renderer` touches Open3D. Filament runs on Vulkan; on a
-machine without a GPU that is Mesa's llvmpipe from the Debian package mesa-vulkan-drivers.
+A `RenderCamera` is a distortion-free pinhole in OpenCV's convention (X right, Y down, Z forward;
+pixel (u, v) has its centre at integer u, v) and `T_cv_from_world`.
 """
 
 from __future__ import annotations
 
-import ctypes
-import logging
-import os
-import sys
 from dataclasses import dataclass
 from typing import Final
 
 import numpy as np
 
 from kcapture.camera import Intrinsics, pixel_rays
-from kcapture.errors import KcaptureError
 from kcapture.skeleton import BONES, N_JOINTS, TrackingState
 from kcapture.transforms import T_sensor_from_cv, apply, check_shape, check_transform, invert, look_at
-
-log = logging.getLogger(__name__)
 
 VIEWS: Final = ("front", "top", "iso")
 DEFAULT_SIZE: Final = (1280, 720)  # (width, height) pixels
@@ -36,12 +27,6 @@ AXIS_COLOURS: Final = ((0.9, 0.1, 0.1), (0.1, 0.75, 0.1), (0.1, 0.2, 0.95))  # X
 SENSOR_COLOURS: Final = ((0.95, 0.45, 0.05), (0.10, 0.45, 0.95), (0.15, 0.70, 0.25), (0.80, 0.15, 0.70),
                          (0.05, 0.70, 0.75), (0.85, 0.70, 0.05), (0.55, 0.30, 0.10), (0.45, 0.45, 0.95))
 INFERRED_DIM: Final = 0.5  # an Inferred joint's colour moves this far towards the background
-_SPHERE_RESOLUTION: Final = 10
-_CYLINDER_RESOLUTION: Final = 12
-
-
-class RendererUnavailable(KcaptureError):
-    """No headless renderer can start here; the message names the missing system package."""
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -321,270 +306,3 @@ def colour_mixing(labels: np.ndarray, n_colours: int, radius_px: int = 2) -> flo
     if not coloured.any():
         return 0.0
     return float((near.sum(axis=0) >= 2).sum() / coloured.sum())
-
-
-# ---------------------------------------------------------------------------------------------------
-# The renderer (Open3D)
-
-
-class _VkInstanceCreateInfo(ctypes.Structure):
-    _fields_ = [("sType", ctypes.c_int32), ("pNext", ctypes.c_void_p), ("flags", ctypes.c_uint32),
-                ("pApplicationInfo", ctypes.c_void_p), ("enabledLayerCount", ctypes.c_uint32),
-                ("ppEnabledLayerNames", ctypes.c_void_p), ("enabledExtensionCount", ctypes.c_uint32),
-                ("ppEnabledExtensionNames", ctypes.c_void_p)]
-
-
-def _vulkan_device_count(vulkan: ctypes.CDLL) -> int:
-    """Physical devices the Vulkan loader finds (-1 when no instance can be created)."""
-    instance = ctypes.c_void_p()
-    info = _VkInstanceCreateInfo(sType=1)  # VK_STRUCTURE_TYPE_INSTANCE_CREATE_INFO
-    if vulkan.vkCreateInstance(ctypes.byref(info), None, ctypes.byref(instance)) != 0:
-        return -1
-    try:
-        count = ctypes.c_uint32(0)
-        vulkan.vkEnumeratePhysicalDevices(instance, ctypes.byref(count), None)
-        return int(count.value)
-    finally:
-        vulkan.vkDestroyInstance(instance, None)
-
-
-def check_renderer() -> None:
-    """Raise RendererUnavailable naming the missing Debian package when Filament's Vulkan backend
-    would not start (it aborts the process instead of raising). Linux only; elsewhere Open3D picks
-    its own backend."""
-    if not sys.platform.startswith("linux"):
-        return
-    try:
-        vulkan = ctypes.CDLL("libvulkan.so.1")
-    except OSError:
-        raise RendererUnavailable("no headless renderer: the Vulkan loader libvulkan.so.1 is missing "
-                                  "(install the Debian package libvulkan1)") from None
-    if _vulkan_device_count(vulkan) <= 0:
-        raise RendererUnavailable("no headless renderer: Vulkan finds no device, not even the CPU one "
-                                  "(install the Debian package mesa-vulkan-drivers)")
-
-
-def _unit_sphere():
-    import open3d as o3d
-
-    m = o3d.geometry.TriangleMesh.create_sphere(1.0, _SPHERE_RESOLUTION)
-    return np.asarray(m.vertices), np.asarray(m.triangles)
-
-
-def _unit_cylinder():
-    """A cylinder of radius 1 along z from 0 to 1."""
-    import open3d as o3d
-
-    m = o3d.geometry.TriangleMesh.create_cylinder(1.0, 1.0, _CYLINDER_RESOLUTION, 1)
-    return np.asarray(m.vertices) + [0.0, 0.0, 0.5], np.asarray(m.triangles)
-
-
-def _basis_from_z(directions: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotations whose third column is each unit direction (N, 3)."""
-    helper = np.where(np.abs(directions[:, [0]]) < 0.9, [[1.0, 0, 0]], [[0.0, 1, 0]])
-    x = np.cross(helper, directions)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
-    y = np.cross(directions, x)
-    return np.stack([x, y, directions], axis=-1)
-
-
-class _Offscreen:
-    """Open3D's OffscreenRenderer of one image size and the conversion of primitives to its geometry.
-    Lives in the render worker process only (see `Renderer`)."""
-
-    def __init__(self, image_size: tuple[int, int]):
-        import open3d as o3d
-        from open3d.visualization import rendering
-
-        self._o3d, self._rendering = o3d, rendering
-        self.image_size = image_size
-        self._sphere = _unit_sphere()
-        self._cylinder = _unit_cylinder()
-        self._shown: list = []
-        o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
-        self._renderer = rendering.OffscreenRenderer(*image_size)
-        # Draw each kind of primitive once, so that Filament builds its pipelines here.
-        p = np.array([[0.0, 0.0, 2.0], [0.1, 0.1, 2.0]])
-        c = np.ones((2, 3))
-        self.render([Spheres(p, 0.05, c), Sticks(p[:1], p[1:], 0.01, c[:1]), Lines(p[:1], p[1:], c[:1]),
-                     Cloud(p, c)], RenderCamera(pinhole(image_size), np.eye(4)), BACKGROUND)
-
-    def _material(self, shader: str, **kw):
-        m = self._rendering.MaterialRecord()
-        m.shader = shader
-        m.base_color = [1.0, 1.0, 1.0, 1.0]
-        for key, value in kw.items():
-            setattr(m, key, value)
-        return m
-
-    def _mesh(self, vertices: np.ndarray, triangles: np.ndarray, colours: np.ndarray):
-        o3d = self._o3d
-        mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(vertices),
-                                         o3d.utility.Vector3iVector(triangles))
-        mesh.vertex_colors = o3d.utility.Vector3dVector(colours)
-        return mesh
-
-    def _instances(self, template, transforms: np.ndarray, offsets: np.ndarray, colours: np.ndarray):
-        """One mesh of template copies: vertex v of copy i at transforms[i] @ v + offsets[i]."""
-        verts, tris = template
-        n, nv = len(offsets), len(verts)
-        all_verts = np.einsum("nij,vj->nvi", transforms, verts) + offsets[:, None, :]
-        all_tris = tris[None] + (np.arange(n) * nv)[:, None, None]
-        return self._mesh(all_verts.reshape(-1, 3), all_tris.reshape(-1, 3),
-                          np.repeat(colours, nv, axis=0))
-
-    def _geometry(self, p: Primitive):
-        o3d = self._o3d
-        if isinstance(p, Spheres):
-            scale = np.broadcast_to(np.eye(3) * p.radius, (len(p.centers), 3, 3))
-            return self._instances(self._sphere, scale, p.centers, p.colours), self._material("defaultUnlit")
-        if isinstance(p, Sticks):
-            axis = p.ends - p.starts
-            length = np.linalg.norm(axis, axis=1)
-            keep = length > 1e-9
-            rot = _basis_from_z(axis[keep] / length[keep, None])
-            scale = np.einsum("nij,nj->nij", rot, np.stack(
-                [np.full(keep.sum(), p.radius), np.full(keep.sum(), p.radius), length[keep]], axis=1))
-            return (self._instances(self._cylinder, scale, p.starts[keep], p.colours[keep]),
-                    self._material("defaultUnlit"))
-        if isinstance(p, Lines):
-            n = len(p.starts)
-            lines = o3d.geometry.LineSet(o3d.utility.Vector3dVector(np.concatenate([p.starts, p.ends])),
-                                         o3d.utility.Vector2iVector(np.stack([np.arange(n),
-                                                                              np.arange(n) + n], 1)))
-            lines.colors = o3d.utility.Vector3dVector(p.colours)
-            return lines, self._material("unlitLine", line_width=float(p.width_px))
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p.points))
-        cloud.colors = o3d.utility.Vector3dVector(p.colours)
-        return cloud, self._material("defaultUnlit", point_size=float(p.size_px))
-
-    def render(self, primitives: list[Primitive], camera: RenderCamera, background) -> np.ndarray:
-        scene = self._renderer.scene
-        scene.clear_geometry()
-        scene.set_background([*map(float, background), 1.0])
-        # Keep the geometries alive until the next render: Filament may still read their buffers.
-        self._shown = [self._geometry(p) for p in primitives if len(p.colours)]
-        for i, (geometry, material) in enumerate(self._shown):
-            scene.add_geometry(f"p{i}", geometry, material)
-        intr = camera.intrinsics
-        # Filament puts pixel centres at half-integers; OpenCV at integers: shift by half a pixel.
-        K = np.array([[intr.fx, 0, intr.cx + 0.5], [0, intr.fy, intr.cy + 0.5], [0, 0, 1.0]])
-        self._renderer.setup_camera(K, np.asarray(camera.T_cv_from_world, np.float64), *self.image_size)
-        return np.asarray(self._renderer.render_to_image()).copy()
-
-
-def _serve(conn, image_size: tuple[int, int]) -> None:
-    """The render worker: answers (primitives, camera, background) with ("ok", image) until None."""
-    os.dup2(2, 1)  # Filament logs on stdout; the parent's stdout carries data
-    try:
-        offscreen = _Offscreen(image_size)
-        conn.send(("ok", None))
-        while (job := conn.recv()) is not None:
-            conn.send(("ok", offscreen.render(*job)))
-    except Exception as e:  # reported to the parent, which raises it
-        conn.send(("error", f"{type(e).__name__}: {e}"))
-    finally:
-        conn.close()
-        os._exit(0)  # skip Filament's teardown, which can hang
-
-
-class Renderer:
-    """Draws lists of primitives into pictures of one image size (width, height).
-
-    Open3D's OffscreenRenderer runs in a worker process: Filament on Mesa's llvmpipe now and then
-    deadlocks inside a frame (google/filament#9062), so a frame that takes longer than `timeout_s`
-    restarts the worker and is drawn again (at most `retries` times).
-    """
-
-    def __init__(self, image_size: tuple[int, int] = DEFAULT_SIZE, timeout_s: float = 60.0,
-                 retries: int = 3):
-        check_renderer()
-        self.image_size = (int(image_size[0]), int(image_size[1]))
-        self.timeout_s, self.retries = float(timeout_s), int(retries)
-        self._proc = None
-        for attempt in range(self.retries + 1):
-            try:
-                self._start()
-                break
-            except (TimeoutError, EOFError, OSError) as e:
-                self._stop()
-                if attempt == self.retries:
-                    raise RendererUnavailable(f"no headless renderer: Open3D's OffscreenRenderer did not "
-                                              f"start ({type(e).__name__})") from None
-
-    def _start(self) -> None:
-        import multiprocessing
-
-        ctx = multiprocessing.get_context("spawn")
-        self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_serve, args=(child, self.image_size), daemon=True)
-        self._proc.start()
-        child.close()
-        self._answer(3 * self.timeout_s)  # start-up and warm-up
-
-    def _answer(self, timeout_s: float):
-        if not self._conn.poll(timeout_s):
-            raise TimeoutError(f"no answer from the render worker in {timeout_s:.0f} s")
-        kind, value = self._conn.recv()
-        if kind == "error":
-            raise RendererUnavailable(f"the render worker failed: {value}")
-        return value
-
-    def _stop(self) -> None:
-        if self._proc is not None:
-            self._proc.kill()
-            self._proc.join(5)
-            self._conn.close()
-            self._proc = None
-
-    def close(self) -> None:
-        """Stop the worker process."""
-        self._stop()
-
-    def __enter__(self) -> Renderer:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def render(self, primitives: list[Primitive], camera: RenderCamera,
-               background=BACKGROUND) -> np.ndarray:
-        """Draw the primitives seen by `camera`; returns the picture (height, width, 3) uint8 RGB."""
-        if tuple(camera.image_size) != self.image_size:
-            raise ValueError(f"camera image size {camera.image_size} differs from the renderer's "
-                             f"{self.image_size}")
-        if self._proc is None:
-            raise ValueError("the renderer is closed")
-        job = (list(primitives), camera, tuple(float(v) for v in background))
-        attempt = 0
-        while True:
-            try:
-                self._conn.send(job)
-                return self._answer(self.timeout_s)
-            except (TimeoutError, EOFError, OSError) as e:
-                attempt += 1
-                if attempt > self.retries:
-                    raise RendererUnavailable(f"the renderer stalled {attempt} times ({e})") from None
-                log.warning("render worker stalled (%s); restarting it", e)
-                self._stop()
-                self._start()
-
-    def displayed_colours(self, colours, background=BACKGROUND) -> np.ndarray:
-        """How colours (N, 3) in [0, 1] come out of the renderer (tone mapping) as (N, 3) uint8."""
-        colours = check_shape(colours, (None, 3), "colours")
-        n = len(colours)
-        w, h = self.image_size
-        camera = RenderCamera(pinhole((w, h), 60.0), np.eye(4))
-        # Large discs side by side, 1 m in front of the camera; read each disc's centre pixel.
-        cell = 2 * np.tan(np.radians(30.0)) * w / h / n
-        centers = np.column_stack([(np.arange(n) - (n - 1) / 2) * cell, np.zeros(n), np.ones(n)])
-        image = self.render([Spheres(centers, 0.3 * cell, colours)], camera, background)
-        uv = np.rint(camera.project(centers)).astype(int)
-        return image[uv[:, 1], uv[:, 0]]
-
-
-__all__ = ["VIEWS", "SENSOR_COLOURS", "FUSED_COLOUR", "RenderCamera", "RendererUnavailable", "Renderer",
-           "pinhole", "look_at_camera", "camera_preset", "framing", "estimate_up", "Spheres", "Sticks",
-           "Lines", "Cloud", "dim", "skeleton_primitives", "axes_primitives", "grid_primitives",
-           "frustum_primitives", "cloud_primitive", "primitive_points", "label_colours", "colour_mixing",
-           "check_renderer"]
