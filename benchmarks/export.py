@@ -10,6 +10,7 @@ Run: .venv/bin/python benchmarks/export.py
 
 from __future__ import annotations
 
+import argparse
 import csv
 import sys
 import tempfile
@@ -154,4 +155,5 @@ def main() -> int:
 
 
 if __name__ == "__main__":
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help, no options
     sys.exit(main())

@@ -7,6 +7,7 @@ Run: .venv/bin/python benchmarks/render.py
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -51,4 +52,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    argparse.ArgumentParser(description=__doc__.splitlines()[0]).parse_args()  # --help, no options
     main()
