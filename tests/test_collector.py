@@ -185,9 +185,7 @@ def test_sensor_stops_for_3s_scaled_and_returns():
     assert len(during) == pytest.approx((gap[1] - gap[0] - 0.04) * fps, abs=3)
     assert all(f.bodies and f.bodies[0].sources == (0,) for f in during)
     after = [f for f in frames if gap[1] + 0.02 < f.t < 100.0 + 6.0 / scale - 0.02]
-    # Back in: fused from both again (a datagram late beyond the 50 ms deadline on a loaded machine
-    # leaves its tick to k0 alone, so allow a few).
-    assert after and np.mean([f.bodies[0].sources == (0, 1) for f in after]) > 0.9
+    assert after and all(f.bodies[0].sources == (0, 1) for f in after)
     assert stats.ticks_by_reason["deadline"] > 0 and stats.sensors["k1"].used > 0
 
 
