@@ -201,7 +201,7 @@ def test_true_rig_mixes_the_sensor_colours_more_than_a_perturbed_one(sim_session
 
     true_path = sim_session / "truth" / "rig.yaml"
     rig = read_rig(true_path)
-    intrinsics = cmd._intrinsics_of(true_path, rig)
+    intrinsics = cmd._intrinsics_of(rig)
     mixing = {}
     for label, candidate in (("true", rig), ("perturbed", perturbed_rig(rig, 3.0, 0.08))):
         clouds = cmd.sensor_clouds(sim_session, candidate, intrinsics, stride=3)

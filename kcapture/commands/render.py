@@ -231,19 +231,16 @@ class SkeletonScene:
         return lines
 
 
-def _intrinsics_of(rig_path: Path | None, rig) -> dict:
+def _intrinsics_of(rig) -> dict:
     """Each sensor's intrinsics from the file rig.yaml names, or the Kinect default (for drawing)."""
-    from kcapture.camera import Intrinsics, read_intrinsics
+    from kcapture.camera import Intrinsics
 
-    out = {}
-    for name, calib in (rig.sensors.items() if rig else ()):
-        path = rig_path.parent / calib.intrinsics if calib.intrinsics else None
-        if path is not None and path.is_file():
-            out[name] = read_intrinsics(path)
-        else:
+    found = rig.intrinsics_found() if rig else {}
+    for name in (rig.sensors if rig else ()):
+        if name not in found:
             log.info("%s: no intrinsics file next to the rig; drawing with the Kinect v2 default", name)
-            out[name] = Intrinsics.kinect_default(name)
-    return out
+            found[name] = Intrinsics.kinect_default(name)
+    return found
 
 
 def run_skeleton(args: argparse.Namespace) -> int:
@@ -256,7 +253,7 @@ def run_skeleton(args: argparse.Namespace) -> int:
     if not chosen:
         raise ValueError(f"{args.fused}: no fused frame {args.frame} "
                          f"(frames {frames[0].frame} to {frames[-1].frame})")
-    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, _intrinsics_of(args.rig, rig),
+    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, _intrinsics_of(rig),
                           focus=chosen[0])
     start = time.perf_counter()
     with Renderer(args.size) as renderer:
@@ -292,7 +289,7 @@ def run_sequence(args: argparse.Namespace) -> int:
     if args.every < 1:
         raise ValueError(f"--every: expected a positive number of frames, got {args.every}")
     frames, rig, tracks = _load_skeleton_inputs(args)
-    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, _intrinsics_of(args.rig, rig))
+    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, _intrinsics_of(rig))
     chosen = frames[::args.every]
     dt = np.diff([fr.t for fr in frames])
     fps = 1.0 / float(np.median(dt)) / args.every if len(dt) and np.median(dt) > 0 else 30.0 / args.every
@@ -400,7 +397,7 @@ def run_clouds(args: argparse.Namespace) -> int:
     try:
         for label, path in rigs:
             rig = read_rig(path)
-            intrinsics = _intrinsics_of(path, rig)
+            intrinsics = _intrinsics_of(rig)
             clouds = sensor_clouds(args.session, rig, intrinsics, args.stride)
             if not clouds:
                 raise ValueError(f"{args.session}: no sensor of {path.name} has an extrinsics/depth.png")
