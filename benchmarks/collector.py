@@ -28,13 +28,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from kcapture.alignment import AlignerConfig  # noqa: E402
-from kcapture.collector import Collector, open_socket, serve  # noqa: E402
-from kcapture.fused import FusedFrame  # noqa: E402
+from kcapture.formats.fused import FusedFrame  # noqa: E402
+from kcapture.formats.protocol import Frame, encode  # noqa: E402
+from kcapture.formats.rig import Rig, SensorCalib  # noqa: E402
 from kcapture.fusion import make_fuser  # noqa: E402
-from kcapture.protocol import Frame, encode  # noqa: E402
-from kcapture.rig import Rig, SensorCalib  # noqa: E402
-from kcapture.sender import rewrite_header  # noqa: E402
+from kcapture.live.alignment import AlignerConfig  # noqa: E402
+from kcapture.live.collector import Collector, open_socket, serve  # noqa: E402
+from kcapture.live.sender import rewrite_header  # noqa: E402
 from kcapture.transforms import apply, invert, look_at  # noqa: E402
 
 N_SENSORS, N_PEOPLE, FPS = 10, 6, 30.0
@@ -124,7 +124,7 @@ class _NullFuser:
 
 class _DevNullSink:
     def __init__(self):
-        from kcapture.fused import frame_to_json
+        from kcapture.formats.fused import frame_to_json
 
         self._json = frame_to_json
         self._f = open(os.devnull, "w")

@@ -37,7 +37,7 @@ from kcapture.export.robot import (
     write_robot_angles,
 )
 from kcapture.export.tables import write_csv, write_trc
-from kcapture.fused import FusedBody, FusedFrame, write_fused
+from kcapture.formats.fused import FusedBody, FusedFrame, write_fused
 from kcapture.skeleton import BONES, JOINT_NAMES, N_JOINTS, Joint
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kinect2x_kinectmultitrack"

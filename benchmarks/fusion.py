@@ -18,15 +18,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from kcapture.evaluation import SourceReport, evaluate, fused_arrays
+from kcapture.calibration.sync import estimate_dmax, track_from_frames
+from kcapture.evaluation.metrics import SourceReport, evaluate, fused_arrays
+from kcapture.formats.rig import Rig, SensorCalib
 from kcapture.fusion import SensorView
 from kcapture.fusion.mean import MeanFuser
 from kcapture.fusion.paper import PaperFuser, paper_fuse, paper_fuse_loop
 from kcapture.fusion.robust import RobustFuser, RobustOptions
-from kcapture.rig import Rig, SensorCalib
 from kcapture.simulator import SimConfig, build_rig, simulate_take
 from kcapture.skeleton import N_JOINTS
-from kcapture.sync import estimate_dmax, track_from_frames
 from kcapture.transforms import apply
 
 ABLATIONS = ("leftright", "weight_state", "weight_distance", "weight_angle", "weight_border",

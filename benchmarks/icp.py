@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kcapture import icp
+from kcapture.calibration import registration as icp
 from kcapture.simulator import layout, scene
 from kcapture.transforms import invert, make_transform, rotation_from_axis_angle, transform_difference
 
@@ -91,9 +91,9 @@ def main() -> None:
 
 
 def sessions(n_seeds: int) -> None:
+    from kcapture.calibration.extrinsics import calibrate_session
     from kcapture.errors import KcaptureError
-    from kcapture.extrinsics import calibrate_session
-    from kcapture.session import read_session
+    from kcapture.formats.session import read_session
 
     print(f"\nwhole sessions, worst sensor against the truth (world = k0), seeds 0..{n_seeds - 1}")
     print(f"{'layout':14} {'seed':>4} {'marker deg':>10} {'marker mm':>9} {'icp deg':>8} {'icp mm':>7} "

@@ -22,10 +22,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from kcapture.board import Board
-from kcapture.camera import Intrinsics
-from kcapture.detection import load_gray
-from kcapture.intrinsics import calibrate, detect_images
+from kcapture.calibration.detection import load_gray
+from kcapture.calibration.intrinsics import calibrate, detect_images
+from kcapture.formats.board import Board
+from kcapture.formats.camera import Intrinsics
 from kcapture.simulator.boards import render_board_image, sample_intrinsic_views
 from kcapture.transforms import rotation_from_axis_angle
 

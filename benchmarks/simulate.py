@@ -109,7 +109,7 @@ def _jitter_mm(joints: np.ndarray, fps: float) -> tuple[float, float]:
 
 def real_data_comparison() -> None:
     """Standing jitter and two-view disagreement: KinectMultiTrack's real logs against the simulator."""
-    from kcapture.kinectmultitrack import read_multitrack, view_distance
+    from kcapture.evaluation.kinectmultitrack import read_multitrack, view_distance
     from kcapture.simulator import SimRig, SimSensor
     from kcapture.transforms import look_at
 

@@ -2,7 +2,7 @@
 
 For each layout, calibration-motion length and seed: the simulator's sensors (true extrinsics, clock
 offsets up to 0.5 s, drift up to 50 ppm, frame phases, 2-15 ms network jitter) record a calibration
-motion; kcapture.sync estimates each sensor's time_offset. Printed per case: the error of
+motion; kcapture.calibration.sync estimates each sensor's time_offset. Printed per case: the error of
 - eq3-frame: the paper's eq. 3 alone (the best whole-frame shift), the baseline;
 - plain: sub-frame refinement without the left/right-mirror-invariant cost;
 - kcapture: sub-frame refinement with the mirror-invariant cost (what calibrate-sync does);
@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
+from kcapture.calibration.sync import estimate_offset, prior_from_arrivals, track_from_frames
 from kcapture.simulator import SimConfig, build_rig, simulate_take
-from kcapture.sync import estimate_offset, prior_from_arrivals, track_from_frames
 
 CASES = (("front-back", 2), ("arc", 3), ("ring", 4))
 

@@ -53,8 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse exits 2 on usage errors and 0 on --help/--version
         return int(e.code or 0)
-    logging.basicConfig(level=logging.DEBUG if args.debug else logging.INFO,
-                        format="%(message)s", stream=sys.stderr)
+    configure_logging(args.debug)
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
@@ -68,6 +67,29 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"kcapture {args.command}: error: {one_line(e)}", file=sys.stderr)
         return 1
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever `sys.stderr` is at the time of the record (tests swap it between calls)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
+def configure_logging(debug: bool = False) -> None:
+    """Progress and warnings of every stage as plain lines on stderr (DEBUG with --debug)."""
+    root = logging.getLogger()
+    for handler in [h for h in root.handlers if isinstance(h, _StderrHandler)]:
+        root.removeHandler(handler)
+    handler = _StderrHandler()
+    handler.setFormatter(logging.Formatter("%(message)s"))
+    root.addHandler(handler)
+    root.setLevel(logging.DEBUG if debug else logging.INFO)
 
 
 def one_line(error: BaseException) -> str:

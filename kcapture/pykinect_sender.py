@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from kcapture.protocol import Frame, encode
+from kcapture.formats.protocol import Frame, encode
 from kcapture.skeleton import MAX_BODIES, N_JOINTS
 
 TICKS_PER_US = 10  # the SDK's TIMESPAN unit is 100 ns
@@ -77,7 +77,7 @@ def run_sender(address: tuple[str, int], sensor_id: int) -> int:  # pragma: no c
 
 
 def main(argv: list[str] | None = None) -> int:  # pragma: no cover - needs a Kinect
-    from kcapture.commands.run import host_port
+    from kcapture.commands.args import host_port
 
     p = argparse.ArgumentParser(prog="python -m kcapture.pykinect_sender",
                                 description="Send the local Kinect v2's bodies to a kcapture collector.")

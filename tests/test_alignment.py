@@ -11,9 +11,9 @@ import logging
 import numpy as np
 import pytest
 
-from kcapture.alignment import Aligner, AlignerConfig
-from kcapture.protocol import Frame
-from kcapture.rig import Rig, SensorCalib
+from kcapture.formats.protocol import Frame
+from kcapture.formats.rig import Rig, SensorCalib
+from kcapture.live.alignment import Aligner, AlignerConfig
 from kcapture.transforms import apply, invert, look_at
 
 FPS = 30.0
@@ -226,7 +226,7 @@ def test_clock_jump_is_resynchronised_from_seq(caplog):
     rig = make_rig(2)
     streams = make_streams(rig, duration=4.0, jitter=0.01)
     streams = _jump(streams, "k1", 1050, 5_000_000)
-    with caplog.at_level(logging.WARNING, logger="kcapture.alignment"):
+    with caplog.at_level(logging.WARNING, logger="kcapture.live.alignment"):
         al, ticks = run_aligner(rig, merged(streams))
     assert "clock jumped +5.000 s" in caplog.text
     check_ticks(ticks, capture_times(streams))  # the frames still land at their true capture times
@@ -240,7 +240,7 @@ def test_repeated_clock_jumps_drop_the_sensor(caplog):
     streams = make_streams(rig, duration=4.0)
     for k, seq in enumerate((1010, 1020, 1030, 1040)):
         streams = _jump(streams, "k1", seq, (-1) ** k * 2_000_000)
-    with caplog.at_level(logging.WARNING, logger="kcapture.alignment"):
+    with caplog.at_level(logging.WARNING, logger="kcapture.live.alignment"):
         al, ticks = run_aligner(rig, merged(streams), AlignerConfig(max_resyncs=3))
     assert "sensor dropped" in caplog.text
     st = al.stats()["k1"]

@@ -6,7 +6,7 @@ import yaml
 
 from kcapture import __version__
 from kcapture.cli import main
-from kcapture.rig import Rig, SensorCalib, write_rig
+from kcapture.formats.rig import Rig, SensorCalib, write_rig
 
 
 def test_help_does_not_import_heavy_modules():

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 from test_alignment import make_rig, make_streams, truth_joints
 
-from kcapture.alignment import AlignerConfig
-from kcapture.collector import Collector, open_socket, serve
-from kcapture.fused import frame_from_json
+from kcapture.formats.fused import frame_from_json
+from kcapture.formats.protocol import FUSED_SENSOR_ID, Frame, decode, encode
+from kcapture.formats.recording import read_recording
 from kcapture.fusion import make_fuser
-from kcapture.protocol import FUSED_SENSOR_ID, Frame, decode, encode
-from kcapture.recording import read_recording
-from kcapture.sinks import JsonlSink, ListSink, PacketRecorder, UdpSink
+from kcapture.live.alignment import AlignerConfig
+from kcapture.live.collector import Collector, open_socket, serve
+from kcapture.live.sinks import JsonlSink, ListSink, PacketRecorder, UdpSink
 
 
 class Live:

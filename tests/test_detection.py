@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from kcapture.board import Board
-from kcapture.camera import Intrinsics, project
-from kcapture.detection import BoardNotFound, detect_board, load_gray, normalize_contrast
+from kcapture.calibration.detection import BoardNotFound, detect_board, load_gray, normalize_contrast
 from kcapture.errors import FormatError
+from kcapture.formats.board import Board
+from kcapture.formats.camera import Intrinsics, project
 from kcapture.simulator.boards import render_board_image
 from kcapture.transforms import apply, make_transform
 

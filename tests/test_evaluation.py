@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from test_sync import TEMPLATE
 
-from kcapture.evaluation import (
+from kcapture.evaluation.metrics import (
     bone_length_std,
     evaluate,
     interpolate_truth,
@@ -150,7 +150,7 @@ def test_eval_command_on_a_perturbed_fused_file(tmp_path, capsys):
     from test_sync import motion, write_synthetic_session
 
     from kcapture.cli import main
-    from kcapture.fused import FusedBody, FusedFrame, write_fused
+    from kcapture.formats.fused import FusedBody, FusedFrame, write_fused
 
     write_synthetic_session(tmp_path, {"k0": 0.0, "k1": 0.0321, "k2": -0.2}, np.random.default_rng(2))
     # A fused stream built from the truth at its own times: shifted 2 cm in x, frame 30 swapped,
@@ -184,7 +184,7 @@ def test_eval_command_on_a_perturbed_fused_file(tmp_path, capsys):
 
 
 def test_multitrack_reader_maps_alphabetical_columns_to_sdk_order(tmp_path):
-    from kcapture.kinectmultitrack import read_multitrack
+    from kcapture.evaluation.kinectmultitrack import read_multitrack
     from kcapture.skeleton import JOINT_NAMES
 
     names = sorted(JOINT_NAMES)
@@ -216,7 +216,7 @@ MULTITRACK_DISTANCES = {"Study_10_Kinect_0": (3.6, 6.1, 10.9), "Study_10_Kinect_
 
 @pytest.mark.parametrize("study", sorted(MULTITRACK_DISTANCES))
 def test_real_two_kinect_views_agree_as_documented_and_fusing_steadies_bones(shared_data, study):
-    from kcapture.kinectmultitrack import mean_fusion, read_multitrack, view_distance
+    from kcapture.evaluation.kinectmultitrack import mean_fusion, read_multitrack, view_distance
 
     (path,) = (shared_data / "kinect2x_kinectmultitrack").glob(f"{study}_*.csv")
     m = read_multitrack(path)
@@ -236,7 +236,7 @@ def test_eval_on_a_simulated_session_truth_as_fused_and_compare(tmp_path, capsys
     import json
 
     from kcapture.cli import main
-    from kcapture.fused import FusedBody, FusedFrame, write_fused
+    from kcapture.formats.fused import FusedBody, FusedFrame, write_fused
     from kcapture.simulator import SimConfig
     from kcapture.simulator.session_writer import write_simulated_session
 
@@ -266,8 +266,8 @@ def test_eval_on_a_simulated_session_truth_as_fused_and_compare(tmp_path, capsys
 
 @pytest.mark.parametrize("study", sorted(MULTITRACK_DISTANCES))
 def test_eq3_on_real_two_kinect_walking_pairs_frames_closer_than_the_server(shared_data, study):
-    from kcapture.kinectmultitrack import paired_distance, read_multitrack
-    from kcapture.sync import estimate_offset, prior_from_arrivals
+    from kcapture.calibration.sync import estimate_offset, prior_from_arrivals
+    from kcapture.evaluation.kinectmultitrack import paired_distance, read_multitrack
 
     (path,) = (shared_data / "kinect2x_kinectmultitrack").glob(f"{study}_*.csv")
     walking = read_multitrack(path).select(3)

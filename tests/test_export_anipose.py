@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 import pytest
 
-from kcapture.camera import Intrinsics, project, write_intrinsics
 from kcapture.cli import main
-from kcapture.rig import Rig, SensorCalib, write_rig
+from kcapture.formats.camera import Intrinsics, project, write_intrinsics
+from kcapture.formats.rig import Rig, SensorCalib, write_rig
 from kcapture.transforms import T_cv_from_sensor, apply, invert, look_at
 
 tomllib = pytest.importorskip("tomllib")  # Python 3.11+; the export itself needs no TOML library

@@ -10,7 +10,7 @@ import pytest
 from kcapture.cli import main
 from kcapture.export import load_track
 from kcapture.export.bvh import write_bvh
-from kcapture.fused import FusedBody, FusedFrame, write_fused
+from kcapture.formats.fused import FusedBody, FusedFrame, write_fused
 from kcapture.skeleton import BONES, JOINT_NAMES, N_JOINTS, PARENT
 from kcapture.transforms import rotation_from_axis_angle
 

@@ -21,8 +21,8 @@ from kcapture.export.robot import (
     load_limits,
     robot_angles,
 )
-from kcapture.fileio import write_yaml
-from kcapture.fused import FusedBody, FusedFrame, write_fused
+from kcapture.formats.fileio import write_yaml
+from kcapture.formats.fused import FusedBody, FusedFrame, write_fused
 from kcapture.skeleton import JOINT_NAMES, N_JOINTS, Joint
 from kcapture.transforms import rotation_from_axis_angle
 

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcapture.board import Board
+from kcapture.calibration.extrinsics import calibrate_session
 from kcapture.cli import main
-from kcapture.extrinsics import calibrate_session
-from kcapture.rig import read_rig
-from kcapture.session import Session, SessionSensor, read_session, write_session
+from kcapture.formats.board import Board
+from kcapture.formats.rig import read_rig
+from kcapture.formats.session import Session, SessionSensor, read_session, write_session
 from kcapture.simulator import layout, scene
 from kcapture.transforms import (
     invert,
@@ -190,8 +190,8 @@ def test_ring_of_four_icp_and_loop_closure(tmp_path):
 
 def test_pose_sigma_matches_monte_carlo():
     """The PnP 1-sigma from the Jacobian agrees with the scatter of poses solved from noisy corners."""
-    from kcapture.camera import Intrinsics, project
-    from kcapture.extrinsics import pose_sigma, solve_board_pose
+    from kcapture.calibration.extrinsics import pose_sigma, solve_board_pose
+    from kcapture.formats.camera import Intrinsics, project
     from kcapture.transforms import apply
 
     intr = Intrinsics.kinect_default()
@@ -214,7 +214,12 @@ def test_pose_sigma_matches_monte_carlo():
 
 
 def test_correction_limits_from_marker_sigma():
-    from kcapture.icp import MAX_CORRECTION_DEG, MAX_CORRECTION_M, SIGMA_LIMIT, correction_limits
+    from kcapture.calibration.registration import (
+        MAX_CORRECTION_DEG,
+        MAX_CORRECTION_M,
+        SIGMA_LIMIT,
+        correction_limits,
+    )
 
     T0, T1 = np.eye(4), make_transform(np.eye(3), np.array([0.0, 0.0, 5.0]))
     deg, m = correction_limits("k1", "k0", {"k0": T0, "k1": T1}, {"k0": (0.1, 0.004), "k1": (0.2, 0.003)})

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import yaml
 
-from kcapture.board import Board, read_board, write_board
-from kcapture.camera import Intrinsics, read_intrinsics, write_intrinsics
 from kcapture.errors import FormatError
-from kcapture.fused import FusedBody, FusedFrame, read_fused, to_arrays, write_fused
-from kcapture.recording import RecordingWriter, read_recording, write_recording
-from kcapture.rig import Rig, SensorCalib, read_rig, write_rig
-from kcapture.session import Session, SessionSensor, read_session, write_session
+from kcapture.formats.board import Board, read_board, write_board
+from kcapture.formats.camera import Intrinsics, read_intrinsics, write_intrinsics
+from kcapture.formats.fused import FusedBody, FusedFrame, read_fused, to_arrays, write_fused
+from kcapture.formats.recording import RecordingWriter, read_recording, write_recording
+from kcapture.formats.rig import Rig, SensorCalib, read_rig, write_rig
+from kcapture.formats.session import Session, SessionSensor, read_session, write_session
 from kcapture.transforms import look_at
 
 

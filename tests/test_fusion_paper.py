@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from kcapture.formats.rig import Rig, SensorCalib
 from kcapture.fusion import SensorView, make_fuser
 from kcapture.fusion.paper import DEFAULT_DMAX_M, paper_fuse, paper_fuse_loop
-from kcapture.rig import Rig, SensorCalib
 from kcapture.skeleton import N_JOINTS
 
 TRACKED, INFERRED, NOT_TRACKED = 2, 1, 0

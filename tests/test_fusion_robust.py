@@ -7,14 +7,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from kcapture.camera import Intrinsics, write_intrinsics
 from kcapture.errors import FormatError
+from kcapture.formats.camera import Intrinsics, write_intrinsics
+from kcapture.formats.rig import Rig, SensorCalib, read_rig, write_rig
 from kcapture.fusion import SensorView, make_fuser
 from kcapture.fusion.bodymodel import BoneModel
 from kcapture.fusion.filters import JointKalman, KalmanParams
 from kcapture.fusion.paper import PaperFuser
 from kcapture.fusion.robust import RobustFuser, RobustOptions, border_weight, weighted_median
-from kcapture.rig import Rig, SensorCalib, read_rig, write_rig
 from kcapture.skeleton import BONES, MIRROR_INDEX, N_JOINTS, Joint, bone_lengths
 from kcapture.transforms import apply, invert, look_at, rotation_from_axis_angle
 
@@ -257,7 +257,7 @@ def _sim_ticks(take, sim_rig):
 
 
 def _evaluate_sim(take, sim_rig, modes):
-    from kcapture.evaluation import evaluate, fused_arrays
+    from kcapture.evaluation.metrics import evaluate, fused_arrays
 
     rig, ticks = _sim_ticks(take, sim_rig)
     reports = {}
@@ -312,8 +312,8 @@ def test_real_two_kinect_logs_steadier_than_the_mean(shared_data):
     """Real Kinect v2 pairs (KinectMultiTrack, parallel sensors, already in one frame, no sensor
     poses or states): robust without its pose-based parts halves the jitter of the plain mean and
     keeps bone lengths at least as steady. The truth used: a person's bones do not change length."""
-    from kcapture.evaluation import bone_length_std, jitter
-    from kcapture.kinectmultitrack import mean_fusion, read_multitrack
+    from kcapture.evaluation.kinectmultitrack import mean_fusion, read_multitrack
+    from kcapture.evaluation.metrics import bone_length_std, jitter
 
     log = read_multitrack(next((shared_data / "kinect2x_kinectmultitrack").glob("Study_10_Kinect_0_*.csv")))
     rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
@@ -392,8 +392,8 @@ def test_bones_stay_near_truth_through_the_live_path():
     """Regression: a prediction gone astray used to shrink the measurement's weight, so the Kalman
     filter coasted a Tracked wrist a metre away from its elbow. Through the collector (time
     alignment, NaN for NotTracked joints) the fused bones must stay near the true ones."""
-    from kcapture.offline import fuse_records
-    from kcapture.protocol import encode
+    from kcapture.formats.protocol import encode
+    from kcapture.live.offline import fuse_records
     from kcapture.simulator import SimConfig, build_rig, live_stream, simulate_take
     from kcapture.skeleton import bone_lengths
 

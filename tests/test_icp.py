@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kcapture import icp
-from kcapture.camera import Intrinsics
+from kcapture.calibration import registration as icp
+from kcapture.formats.camera import Intrinsics
 from kcapture.simulator import layout, scene
 from kcapture.transforms import (
     T_cv_from_sensor,

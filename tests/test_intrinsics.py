@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcapture.board import Board, write_board
-from kcapture.camera import Intrinsics, project, read_intrinsics
+from kcapture.calibration.detection import BoardNotFound, Detection, detect_board, normalize_contrast
+from kcapture.calibration.intrinsics import calibrate, coverage_cells
 from kcapture.cli import main
-from kcapture.detection import BoardNotFound, Detection, detect_board, normalize_contrast
 from kcapture.errors import CalibrationError
-from kcapture.intrinsics import calibrate, coverage_cells
+from kcapture.formats.board import Board, write_board
+from kcapture.formats.camera import Intrinsics, project, read_intrinsics
 from kcapture.simulator.boards import render_board_image, sample_intrinsic_views, write_intrinsic_views
 from kcapture.transforms import apply, make_transform
 

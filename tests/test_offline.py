@@ -6,15 +6,15 @@ import numpy as np
 from test_alignment import make_rig, make_streams
 from test_collector import Live, _garbage, check_fused_against_truth, main_times_inside, schedule_of
 
-from kcapture.alignment import AlignerConfig
 from kcapture.cli import main
-from kcapture.fused import frame_to_json, read_fused
-from kcapture.offline import fuse_recordings, fuse_session
-from kcapture.protocol import encode
-from kcapture.recording import write_recording
-from kcapture.rig import write_rig
-from kcapture.session import Session, SessionSensor, write_session
-from kcapture.sinks import PacketRecorder
+from kcapture.formats.fused import frame_to_json, read_fused
+from kcapture.formats.protocol import encode
+from kcapture.formats.recording import write_recording
+from kcapture.formats.rig import write_rig
+from kcapture.formats.session import Session, SessionSensor, write_session
+from kcapture.live.alignment import AlignerConfig
+from kcapture.live.offline import fuse_recordings, fuse_session
+from kcapture.live.sinks import PacketRecorder
 
 
 def test_offline_fuse_equals_live_output_for_the_same_packets(tmp_path):
@@ -80,7 +80,7 @@ def test_fuse_reports_a_missing_take(tmp_path, capsys):
 
 
 def test_fuse_session_of_a_simulated_session_follows_the_truth(tmp_path):
-    from kcapture.rig import read_rig
+    from kcapture.formats.rig import read_rig
     from kcapture.simulator import SimConfig
     from kcapture.simulator import write_session as write_simulated_session
 

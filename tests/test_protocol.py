@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from kcapture.protocol import (
+from kcapture.formats.protocol import (
     BODY_SIZE,
     HEADER_SIZE,
     MAX_DATAGRAM,

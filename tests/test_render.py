@@ -197,7 +197,7 @@ def perturbed_rig(rig, angle_deg: float, shift_m: float):
 def test_true_rig_mixes_the_sensor_colours_more_than_a_perturbed_one(sim_session, renderer, tmp_path):
     from kcapture.cli import main
     from kcapture.commands import render as cmd
-    from kcapture.rig import read_rig, write_rig
+    from kcapture.formats.rig import read_rig, write_rig
 
     true_path = sim_session / "truth" / "rig.yaml"
     rig = read_rig(true_path)

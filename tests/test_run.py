@@ -16,13 +16,13 @@ import numpy as np
 import pytest
 from test_alignment import make_rig, make_streams
 
-from kcapture.alignment import AlignerConfig
 from kcapture.cli import main
-from kcapture.fused import frame_from_json, frame_to_json, read_fused
-from kcapture.offline import fuse_recordings
-from kcapture.protocol import FUSED_SENSOR_ID, decode, encode
-from kcapture.recording import read_recording, write_recording
-from kcapture.rig import write_rig
+from kcapture.formats.fused import frame_from_json, frame_to_json, read_fused
+from kcapture.formats.protocol import FUSED_SENSOR_ID, decode, encode
+from kcapture.formats.recording import read_recording, write_recording
+from kcapture.formats.rig import write_rig
+from kcapture.live.alignment import AlignerConfig
+from kcapture.live.offline import fuse_recordings
 from kcapture.simulator import SimConfig, build_rig, simulate_take
 
 ROOT = Path(__file__).resolve().parents[1]

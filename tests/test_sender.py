@@ -12,11 +12,11 @@ import pytest
 from test_alignment import make_rig, make_streams
 
 from kcapture.cli import main
-from kcapture.protocol import Frame, decode, encode, seq_delta
+from kcapture.formats.protocol import Frame, decode, encode, seq_delta
+from kcapture.formats.recording import write_recording
+from kcapture.formats.session import Session, SessionSensor, write_session
+from kcapture.live.sender import replay_schedule, rewrite_header, send_paced
 from kcapture.pykinect_sender import body_frame_to_frame
-from kcapture.recording import write_recording
-from kcapture.sender import replay_schedule, rewrite_header, send_paced
-from kcapture.session import Session, SessionSensor, write_session
 
 
 def _records(n=30, sensor_id=1, period_us=33_333, start_us=5_000_000):

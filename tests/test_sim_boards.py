@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kcapture.board import Board
-from kcapture.camera import Intrinsics, project
-from kcapture.detection import BoardNotFound, detect_board, load_gray, normalize_contrast
+from kcapture.calibration.detection import BoardNotFound, detect_board, load_gray, normalize_contrast
+from kcapture.formats.board import Board
+from kcapture.formats.camera import Intrinsics, project
 from kcapture.simulator.boards import render_board_image, sample_intrinsic_views, write_intrinsic_views
 from kcapture.transforms import apply
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from kcapture.board import Board
-from kcapture.camera import Intrinsics, depth_to_points
+from kcapture.formats.board import Board
+from kcapture.formats.camera import Intrinsics, depth_to_points
 from kcapture.simulator import scene as sc
 from kcapture.transforms import (
     T_cv_from_sensor,
@@ -112,8 +112,8 @@ def test_write_extrinsic_views_files_and_true_pose(tmp_path):
     """ir.png shows the board where the returned true pose projects it; depth frames are uint16 mm."""
     import cv2
 
-    from kcapture.camera import project
-    from kcapture.extrinsics import detect_world_board
+    from kcapture.calibration.extrinsics import detect_world_board
+    from kcapture.formats.camera import project
 
     rng = np.random.default_rng(4)
     T_a, T_b = front_back()

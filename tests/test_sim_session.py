@@ -10,14 +10,14 @@ import pytest
 import yaml
 from scipy.spatial import cKDTree
 
-from kcapture.board import read_board
-from kcapture.camera import depth_to_points, project, read_intrinsics
+from kcapture.calibration.detection import detect_board, load_gray
 from kcapture.cli import main
-from kcapture.detection import detect_board, load_gray
-from kcapture.protocol import decode
-from kcapture.recording import read_recording
-from kcapture.rig import read_rig
-from kcapture.session import read_session
+from kcapture.formats.board import read_board
+from kcapture.formats.camera import depth_to_points, project, read_intrinsics
+from kcapture.formats.protocol import decode
+from kcapture.formats.recording import read_recording
+from kcapture.formats.rig import read_rig
+from kcapture.formats.session import read_session
 from kcapture.transforms import (
     T_sensor_from_cv,
     apply,

@@ -7,7 +7,7 @@ import socket
 import numpy as np
 import pytest
 
-from kcapture.protocol import decode, encode
+from kcapture.formats.protocol import decode, encode
 from kcapture.simulator import SimConfig, build_rig, live_stream, simulate_take
 from kcapture.simulator.body import blocked_fraction, occluded_joints, occluded_joints_raycast
 from kcapture.simulator.clocks import LATENCY_RANGE_S

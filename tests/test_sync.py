@@ -5,10 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from kcapture.calibration.sync import (
+    Track,
+    estimate_dmax,
+    estimate_offset,
+    prior_from_arrivals,
+    track_from_frames,
+)
 from kcapture.errors import CalibrationError
-from kcapture.protocol import Frame
+from kcapture.formats.protocol import Frame
 from kcapture.skeleton import MIRROR_INDEX, N_JOINTS
-from kcapture.sync import Track, estimate_dmax, estimate_offset, prior_from_arrivals, track_from_frames
 from kcapture.transforms import apply, invert, look_at
 
 FPS = 30.0
@@ -155,10 +161,10 @@ def write_synthetic_session(root, offsets, rng, phases=(0.0, 0.011, 0.022)):
     """A session folder with calib_motion recordings of the synthetic motion (main, behind, side),
     a malformed datagram in each, capture phases (s) per sensor; truth/rig.yaml and
     truth/calib_joints.npz; returns the rig with true extrinsics and zero time offsets."""
-    from kcapture.protocol import encode
-    from kcapture.recording import write_recording
-    from kcapture.rig import Rig, SensorCalib, write_rig
-    from kcapture.session import Session, SessionSensor, write_session
+    from kcapture.formats.protocol import encode
+    from kcapture.formats.recording import write_recording
+    from kcapture.formats.rig import Rig, SensorCalib, write_rig
+    from kcapture.formats.session import Session, SessionSensor, write_session
 
     poses = {"k0": MAIN, "k1": BEHIND, "k2": SIDE}
     sensors = {}
@@ -187,7 +193,7 @@ def write_synthetic_session(root, offsets, rng, phases=(0.0, 0.011, 0.022)):
 
 def test_calibrate_sync_command_writes_offsets_and_dmax(tmp_path, capsys):
     from kcapture.cli import main
-    from kcapture.rig import read_rig, write_rig
+    from kcapture.formats.rig import read_rig, write_rig
 
     offsets = {"k0": -100.0, "k1": -100.0 + 0.0412, "k2": -50.3561}
     rig = write_synthetic_session(tmp_path, offsets, np.random.default_rng(11))
@@ -213,7 +219,7 @@ def test_calibrate_sync_command_writes_offsets_and_dmax(tmp_path, capsys):
 @pytest.mark.parametrize("layout,n_sensors,seed", [("front-back", 2, 0), ("ring", 4, 1)])
 def test_calibrate_sync_on_simulated_session_recovers_true_offsets(tmp_path, layout, n_sensors, seed):
     from kcapture.cli import main
-    from kcapture.rig import read_rig, write_rig
+    from kcapture.formats.rig import read_rig, write_rig
     from kcapture.simulator import SimConfig
     from kcapture.simulator.session_writer import write_simulated_session
 
@@ -252,9 +258,9 @@ def test_offset_invariants_world_change_and_swapped_roles():
 
 def test_calibrate_sync_from_one_recording_of_all_sensors(tmp_path, capsys):
     from kcapture.cli import main
-    from kcapture.protocol import encode
-    from kcapture.recording import read_recording, write_recording
-    from kcapture.rig import read_rig
+    from kcapture.formats.protocol import encode
+    from kcapture.formats.recording import read_recording, write_recording
+    from kcapture.formats.rig import read_rig
 
     offsets = {"k0": -5.0, "k1": -5.0 + 0.0173, "k2": -5.4321}  # the rig's main offset stays 0
     write_synthetic_session(tmp_path, offsets, np.random.default_rng(8))

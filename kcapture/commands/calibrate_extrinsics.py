@@ -31,9 +31,9 @@ def _log(text: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kcapture.extrinsics import calibrate_session
-    from kcapture.rig import write_rig
-    from kcapture.session import read_session
+    from kcapture.calibration.extrinsics import calibrate_session
+    from kcapture.formats.rig import write_rig
+    from kcapture.formats.session import read_session
     from kcapture.transforms import transform_difference
 
     session = read_session(args.session)

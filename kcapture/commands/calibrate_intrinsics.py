@@ -25,11 +25,17 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kcapture.board import read_board
-    from kcapture.camera import write_intrinsics
-    from kcapture.detection import load_gray
-    from kcapture.fileio import atomic_write_bytes
-    from kcapture.intrinsics import calibrate, detect_images, draw_report, find_images, report_text
+    from kcapture.calibration.detection import load_gray
+    from kcapture.calibration.intrinsics import (
+        calibrate,
+        detect_images,
+        draw_report,
+        find_images,
+        report_text,
+    )
+    from kcapture.formats.board import read_board
+    from kcapture.formats.camera import write_intrinsics
+    from kcapture.formats.fileio import atomic_write_bytes
 
     if args.min_views < 3:
         raise ValueError(f"--min-views: expected at least 3, got {args.min_views}")

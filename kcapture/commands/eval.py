@@ -70,12 +70,12 @@ def sensor_arrays(track, calib):
 
 
 def run(args: argparse.Namespace) -> int:
-    from kcapture.commands.calibrate_sync import read_track
+    from kcapture.calibration.sync_session import read_track
     from kcapture.errors import KcaptureError
-    from kcapture.evaluation import evaluate, fused_arrays, view_stats
-    from kcapture.fused import read_fused
-    from kcapture.rig import read_rig
-    from kcapture.session import read_session
+    from kcapture.evaluation.metrics import evaluate, fused_arrays, view_stats
+    from kcapture.formats.fused import read_fused
+    from kcapture.formats.rig import read_rig
+    from kcapture.formats.session import read_session
 
     modes = [m.strip() for m in (args.compare or "").split(",") if m.strip()]
     if args.fused is None and not modes and (args.no_sensors or not args.across_views):
@@ -97,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
         sources.append((args.fused.stem, fused_arrays(list(read_fused(args.fused)))))
     if modes:
         try:
-            from kcapture.offline import fuse_session
+            from kcapture.live.offline import fuse_session
         except ImportError as e:
             raise KcaptureError(f"--compare needs the offline fuser ({e})") from e
         for mode in modes:
@@ -123,7 +123,7 @@ def write_json(path: Path, rows: list) -> None:
     import json
     import math
 
-    from kcapture.fileio import atomic_write_text
+    from kcapture.formats.fileio import atomic_write_text
 
     def clean(v):
         return None if isinstance(v, float) and not math.isfinite(v) else v
@@ -135,7 +135,7 @@ def write_json(path: Path, rows: list) -> None:
 def format_across_views(stats, sources, period: float) -> str:
     """Per source: frames, bodies per frame, Tracked share, jitter, bone sd; then the mean per-joint
     distance (mm) between every two sources over the joints both track."""
-    from kcapture.evaluation import view_distance
+    from kcapture.evaluation.metrics import view_distance
 
     lines = [f"{'source':<12}{'frames':>7}{'bodies':>8}{'Tracked %':>10}{'jitter':>8}{'bone sd mm':>11}"]
     for st in stats:

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
     check_fps(args.fps)
     if args.format == "robot-angles":
         from kcapture.export.robot import load_limits, write_robot_angles
-        from kcapture.fused import read_fused
+        from kcapture.formats.fused import read_fused
 
         limits = load_limits(args.robot_limits)
         frames = list(read_fused(args.fused))

@@ -23,7 +23,7 @@ def register(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from kcapture.export.anipose import rig_intrinsics, write_anipose
-    from kcapture.rig import read_rig
+    from kcapture.formats.rig import read_rig
 
     if args.format not in FORMATS:
         raise ValueError(f"unknown format {args.format!r} (known: {', '.join(FORMATS)})")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from kcapture.commands.run import add_alignment_args
+from kcapture.commands.args import add_alignment_args
 
 
 def register(sub) -> None:
@@ -25,11 +25,11 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kcapture.alignment import AlignerConfig
-    from kcapture.fused import frame_to_json, write_fused
-    from kcapture.offline import fuse_records, merge_records, resolve_fusion
-    from kcapture.rig import read_rig
-    from kcapture.session import read_session
+    from kcapture.formats.fused import frame_to_json, write_fused
+    from kcapture.formats.rig import read_rig
+    from kcapture.formats.session import read_session
+    from kcapture.live.alignment import AlignerConfig
+    from kcapture.live.offline import fuse_records, merge_records, resolve_fusion
 
     rig = read_rig(args.rig)
     fps = args.fps

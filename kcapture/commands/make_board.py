@@ -70,8 +70,8 @@ def png_with_dpi(image, dpi: float) -> bytes:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kcapture.board import read_board
-    from kcapture.fileio import atomic_write_bytes
+    from kcapture.formats.board import read_board
+    from kcapture.formats.fileio import atomic_write_bytes
 
     if not 50 <= args.dpi <= 2400:
         raise ValueError(f"--dpi: expected 50 to 2400, got {args.dpi}")

@@ -95,9 +95,9 @@ def load_tracks(session_dir: Path, rig, take: str) -> list[SensorTrack]:
     """The rig's sensors' recordings of `take`, mapped to world time and frame (missing ones skipped)."""
     import numpy as np
 
-    from kcapture.protocol import Kind
-    from kcapture.recording import decode_recording
-    from kcapture.session import read_session
+    from kcapture.formats.protocol import Kind
+    from kcapture.formats.recording import decode_recording
+    from kcapture.formats.session import read_session
     from kcapture.transforms import apply
 
     session = read_session(session_dir)
@@ -134,8 +134,8 @@ def bodies_at(track: SensorTrack, t: float, max_dt: float = 0.1):
 
 
 def _load_skeleton_inputs(args):
-    from kcapture.fused import read_fused
-    from kcapture.rig import read_rig
+    from kcapture.formats.fused import read_fused
+    from kcapture.formats.rig import read_rig
 
     frames = list(read_fused(args.fused))
     if not frames:
@@ -151,7 +151,7 @@ def write_png(path: Path, image_rgb) -> None:
     """Write an RGB picture (h, w, 3) uint8 as PNG, atomically."""
     import cv2
 
-    from kcapture.fileio import atomic_write_bytes
+    from kcapture.formats.fileio import atomic_write_bytes
 
     ok, data = cv2.imencode(".png", image_rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:
@@ -184,7 +184,7 @@ class SkeletonScene:
         import numpy as np
 
         from kcapture import render
-        from kcapture.fused import to_arrays
+        from kcapture.formats.fused import to_arrays
 
         self.rig, self.tracks = rig, tracks
         _, fused, _ = to_arrays(frames)
@@ -233,7 +233,7 @@ class SkeletonScene:
 
 def _intrinsics_of(rig) -> dict:
     """Each sensor's intrinsics from the file rig.yaml names, or the Kinect default (for drawing)."""
-    from kcapture.camera import Intrinsics
+    from kcapture.formats.camera import Intrinsics
 
     found = rig.intrinsics_found() if rig else {}
     for name in (rig.sensors if rig else ()):
@@ -330,8 +330,8 @@ def sensor_clouds(session_dir: Path, rig, intrinsics: dict, stride: int = 2) -> 
     import cv2
     import numpy as np
 
-    from kcapture.camera import depth_to_points
-    from kcapture.session import read_session
+    from kcapture.formats.camera import depth_to_points
+    from kcapture.formats.session import read_session
     from kcapture.transforms import T_sensor_from_cv, apply
 
     if stride < 1:
@@ -388,7 +388,7 @@ def run_clouds(args: argparse.Namespace) -> int:
     import numpy as np
 
     from kcapture import render
-    from kcapture.rig import read_rig
+    from kcapture.formats.rig import read_rig
 
     rigs = [("after", args.rig)] + ([("before", args.before)] if args.before else [])
     panels = []

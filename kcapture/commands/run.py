@@ -8,29 +8,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Final
 
-DEFAULT_HOST: Final = "127.0.0.1"  # a studio listens on 0.0.0.0 by saying so
-DEFAULT_PORT: Final = 9750
-
-
-def host_port(text: str) -> tuple[str, int]:
-    """`HOST:PORT` (or `:PORT`, `PORT`) -> (host, port)."""
-    host, _, port = text.rpartition(":")
-    try:
-        number = int(port)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
-    if not 0 <= number <= 65535:
-        raise argparse.ArgumentTypeError(f"port must be 0 to 65535, got {number}")
-    return host or DEFAULT_HOST, number
-
-
-def add_alignment_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--fusion", default=None, help="fusion mode (default: robust)")
-    p.add_argument("--latency-ms", type=float, default=50.0,
-                   help="how long a tick waits for late sensors (default 50)")
-    p.add_argument("--fps", type=float, default=30.0, help="the sensors' frame rate (default 30)")
+from kcapture.commands.args import DEFAULT_HOST, DEFAULT_PORT, add_alignment_args, host_port
 
 
 def register(sub) -> None:
@@ -62,7 +41,7 @@ def register(sub) -> None:
 
 def make_sinks(args) -> list:
     """The sinks the output flags ask for; JSON lines to stdout when none is given."""
-    from kcapture.sinks import JsonlSink, UdpSink
+    from kcapture.live.sinks import JsonlSink, UdpSink
 
     sinks = []
     if args.out_jsonl or not (args.out_udp or args.out_osc or args.out_robot):
@@ -84,12 +63,12 @@ def run(args: argparse.Namespace) -> int:
     import threading
     import time
 
-    from kcapture.alignment import AlignerConfig
-    from kcapture.collector import Collector
+    from kcapture.formats.rig import read_rig
     from kcapture.fusion import make_fuser
-    from kcapture.offline import resolve_fusion
-    from kcapture.rig import read_rig
-    from kcapture.sinks import PacketRecorder
+    from kcapture.live.alignment import AlignerConfig
+    from kcapture.live.collector import Collector
+    from kcapture.live.offline import resolve_fusion
+    from kcapture.live.sinks import PacketRecorder
 
     if args.frames is not None and args.frames < 1:
         raise ValueError(f"--frames must be at least 1, got {args.frames}")
@@ -100,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     if args.rig:
         rig = read_rig(args.rig)
     else:
-        from kcapture.sender import SimulatedSensors
+        from kcapture.live.sender import SimulatedSensors
         from kcapture.simulator import SimConfig
 
         duration = args.duration or (args.frames / args.fps + 2.0 if args.frames else 20.0)
@@ -109,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
                                                loss=args.loss, fps=args.fps), duration)
         rig = simulated.rig
         if args.save_rig:
-            from kcapture.rig import write_rig
+            from kcapture.formats.rig import write_rig
 
             write_rig(args.save_rig, rig)
         print(f"kcapture run: no --rig: simulating {len(rig.sensors)} sensors ({args.layout}, "
@@ -155,7 +134,7 @@ def _serve_until_ctrl_c(collector, sock, stop, args, status) -> bool:
     import signal
     import threading
 
-    from kcapture.collector import serve
+    from kcapture.live.collector import serve
 
     interrupted = threading.Event()
 
@@ -183,7 +162,7 @@ def _serve_until_ctrl_c(collector, sock, stop, args, status) -> bool:
 
 def _bind(listen, pick_free: bool):
     """The collector's socket on `listen`; the embedded default falls back to a free port."""
-    from kcapture.collector import open_socket
+    from kcapture.live.collector import open_socket
 
     host, port = listen or (DEFAULT_HOST, DEFAULT_PORT)
     try:

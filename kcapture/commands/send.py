@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from kcapture.commands.run import host_port
+from kcapture.commands.args import host_port
 
 
 def register(sub) -> None:
@@ -26,9 +26,9 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kcapture.recording import read_recording
-    from kcapture.sender import replay_schedule, send_paced
-    from kcapture.session import read_session
+    from kcapture.formats.recording import read_recording
+    from kcapture.formats.session import read_session
+    from kcapture.live.sender import replay_schedule, send_paced
 
     if args.session:
         if not args.sensor:

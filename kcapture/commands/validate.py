@@ -32,12 +32,12 @@ def guess_kind(path: Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kcapture.board import read_board
-    from kcapture.camera import read_intrinsics
-    from kcapture.fused import read_fused
-    from kcapture.recording import decode_recording
-    from kcapture.rig import read_rig
-    from kcapture.session import read_session
+    from kcapture.formats.board import read_board
+    from kcapture.formats.camera import read_intrinsics
+    from kcapture.formats.fused import read_fused
+    from kcapture.formats.recording import decode_recording
+    from kcapture.formats.rig import read_rig
+    from kcapture.formats.session import read_session
 
     for path in args.files:
         kind = args.kind or guess_kind(path)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kcapture.errors import KcaptureError
-from kcapture.fused import FusedFrame, read_fused, to_arrays
+from kcapture.formats.fused import FusedFrame, read_fused, to_arrays
 from kcapture.skeleton import N_JOINTS
 
 

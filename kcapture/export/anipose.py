@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from kcapture.camera import Intrinsics, read_intrinsics
 from kcapture.errors import FormatError
-from kcapture.fileio import atomic_write_text
-from kcapture.rig import Rig
+from kcapture.formats.camera import Intrinsics, read_intrinsics
+from kcapture.formats.fileio import atomic_write_text
+from kcapture.formats.rig import Rig
 from kcapture.transforms import T_cv_from_sensor, invert
 
 

@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from kcapture.errors import KcaptureError
 from kcapture.export import Track, check_fps, resample
-from kcapture.fileio import atomic_write_text
+from kcapture.formats.fileio import atomic_write_text
 from kcapture.skeleton import BONES, JOINT_NAMES, N_JOINTS, PARENT, Joint, bone_lengths
 
 log = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ from typing import Final
 import numpy as np
 
 from kcapture.export import Track, resample
-from kcapture.fileio import atomic_write_bytes
+from kcapture.formats.fileio import atomic_write_bytes
 from kcapture.skeleton import JOINT_NAMES
 
 BLOCK: Final = 512  # C3D files are organised in 512-byte blocks

@@ -14,7 +14,7 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.fused import FusedBody, FusedFrame
+from kcapture.formats.fused import FusedBody, FusedFrame
 from kcapture.skeleton import JOINT_NAMES
 
 BUNDLE_TAG: Final = b"#bundle\x00"

@@ -25,8 +25,8 @@ from typing import Final
 import numpy as np
 
 from kcapture.export import select_track
-from kcapture.fileio import Keys, atomic_write_text, load_yaml_mapping
-from kcapture.fused import FusedFrame
+from kcapture.formats.fileio import Keys, atomic_write_text, load_yaml_mapping
+from kcapture.formats.fused import FusedFrame
 from kcapture.skeleton import Joint
 from kcapture.transforms import check_shape
 

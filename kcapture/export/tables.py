@@ -21,7 +21,7 @@ import numpy as np
 
 from kcapture.errors import FormatError
 from kcapture.export import Track, resample
-from kcapture.fileio import atomic_write_text
+from kcapture.formats.fileio import atomic_write_text
 from kcapture.skeleton import JOINT_NAMES, N_JOINTS
 
 TRC_UNITS: Final = {"mm": 1000.0, "m": 1.0}  # file units per metre

@@ -12,8 +12,8 @@ from typing import Protocol
 
 import numpy as np
 
-from kcapture.fused import FusedFrame
-from kcapture.rig import Rig
+from kcapture.formats.fused import FusedFrame
+from kcapture.formats.rig import Rig
 
 
 @dataclass(frozen=True, eq=False)

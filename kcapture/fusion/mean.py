@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from kcapture.fused import FusedBody, FusedFrame
+from kcapture.formats.fused import FusedBody, FusedFrame
+from kcapture.formats.rig import Rig
 from kcapture.fusion import SensorView
 from kcapture.fusion.association import Associator, dense
-from kcapture.rig import Rig
 from kcapture.skeleton import TrackingState
 
 

@@ -29,10 +29,10 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.fused import FusedBody, FusedFrame
+from kcapture.formats.fused import FusedBody, FusedFrame
+from kcapture.formats.rig import Rig
 from kcapture.fusion import SensorView
 from kcapture.fusion.association import Associator, dense
-from kcapture.rig import Rig
 from kcapture.skeleton import N_JOINTS, TrackingState
 from kcapture.transforms import check_shape
 

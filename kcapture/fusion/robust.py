@@ -30,14 +30,14 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.camera import Intrinsics
-from kcapture.fused import FusedBody, FusedFrame
+from kcapture.formats.camera import Intrinsics
+from kcapture.formats.fused import FusedBody, FusedFrame
+from kcapture.formats.rig import Rig
 from kcapture.fusion import SensorView
 from kcapture.fusion.association import Associator, dense, planar, rig_up
 from kcapture.fusion.bodymodel import BoneModel
 from kcapture.fusion.filters import JointKalman, KalmanParams
 from kcapture.fusion.leftright import LeftRight
-from kcapture.rig import Rig
 from kcapture.skeleton import BONES, END_JOINTS, N_JOINTS, PARENT, TrackingState, facing_direction
 from kcapture.transforms import T_cv_from_sensor, invert
 

@@ -12,7 +12,7 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.camera import Intrinsics, pixel_rays
+from kcapture.formats.camera import Intrinsics, pixel_rays
 from kcapture.skeleton import BONES, N_JOINTS, TrackingState
 from kcapture.transforms import T_sensor_from_cv, apply, check_shape, check_transform, invert, look_at
 

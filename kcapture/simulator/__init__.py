@@ -13,9 +13,9 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.camera import Intrinsics
-from kcapture.protocol import Frame
-from kcapture.rig import Rig, SensorCalib
+from kcapture.formats.camera import Intrinsics
+from kcapture.formats.protocol import Frame
+from kcapture.formats.rig import Rig, SensorCalib
 from kcapture.simulator import clocks
 from kcapture.simulator.body import blocked_fraction
 from kcapture.simulator.layout import LAYOUTS, sensor_poses, unit_intrinsics

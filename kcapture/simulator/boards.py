@@ -21,9 +21,9 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.board import Board
-from kcapture.camera import Intrinsics, pixel_rays, project
-from kcapture.fileio import atomic_write_bytes
+from kcapture.formats.board import Board
+from kcapture.formats.camera import Intrinsics, pixel_rays, project
+from kcapture.formats.fileio import atomic_write_bytes
 from kcapture.transforms import check_transform, make_transform, rotation_from_axis_angle
 
 TEXELS_PER_SQUARE: Final = 200     # board texture resolution; far finer than any sub-pixel footprint

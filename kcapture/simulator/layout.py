@@ -10,7 +10,7 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.camera import KINECT_DEPTH_FACTORY, KINECT_DEPTH_SIZE, Intrinsics
+from kcapture.formats.camera import KINECT_DEPTH_FACTORY, KINECT_DEPTH_SIZE, Intrinsics
 from kcapture.transforms import look_at, make_transform, rotation_from_axis_angle
 
 LAYOUTS: Final = ("front-back", "ring", "arc")

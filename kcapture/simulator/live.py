@@ -1,6 +1,6 @@
 """The simulated rig in live mode: every sensor's datagrams in the order a server would receive them.
 
-`kcapture.sender.SimulatedSensors` sends this stream over UDP in real time.
+`kcapture.live.sender.SimulatedSensors` sends this stream over UDP in real time.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from kcapture.protocol import Frame
+from kcapture.formats.protocol import Frame
 
 if TYPE_CHECKING:
     from kcapture.simulator import SimConfig, SimRig

@@ -14,9 +14,9 @@ from typing import Final
 import numpy as np
 import open3d as o3d
 
-from kcapture.board import Board
-from kcapture.camera import Intrinsics, pixel_rays, project
-from kcapture.fileio import atomic_write_bytes
+from kcapture.formats.board import Board
+from kcapture.formats.camera import Intrinsics, pixel_rays, project
+from kcapture.formats.fileio import atomic_write_bytes
 from kcapture.transforms import T_cv_from_sensor, T_sensor_from_cv, check_transform, invert
 
 DEPTH_MIN_M: Final = 0.5  # Kinect v2 depth range (design.md)
@@ -337,9 +337,9 @@ def write_extrinsics_session(root: str | os.PathLike, layout_name: str = "front-
     floor, `world_board_pose`). Returns {"world": name -> true T_world_from_sensor (world = k0),
     "board": name -> true T_board_from_sensor}.
     """
-    from kcapture.board import write_board
-    from kcapture.camera import write_intrinsics
-    from kcapture.session import Session, SessionSensor, write_session
+    from kcapture.formats.board import write_board
+    from kcapture.formats.camera import write_intrinsics
+    from kcapture.formats.session import Session, SessionSensor, write_session
     from kcapture.simulator import layout
 
     root = Path(root)

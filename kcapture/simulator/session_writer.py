@@ -16,15 +16,15 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.board import Board, write_board
-from kcapture.camera import write_intrinsics
 from kcapture.errors import KcaptureError
-from kcapture.fileio import atomic_write, atomic_write_bytes, write_yaml
-from kcapture.protocol import encode
-from kcapture.recording import write_recording
-from kcapture.rig import write_rig
-from kcapture.session import Session, SessionSensor
-from kcapture.session import write_session as write_session_yaml
+from kcapture.formats.board import Board, write_board
+from kcapture.formats.camera import write_intrinsics
+from kcapture.formats.fileio import atomic_write, atomic_write_bytes, write_yaml
+from kcapture.formats.protocol import encode
+from kcapture.formats.recording import write_recording
+from kcapture.formats.rig import write_rig
+from kcapture.formats.session import Session, SessionSensor
+from kcapture.formats.session import write_session as write_session_yaml
 from kcapture.simulator import TAKE_START_S, SimConfig, SimRig, SimTake, build_rig, lost_mask, simulate_take
 
 # The intrinsics board: large squares suit the Kinect's 512 x 424 IR camera at 1-3 m.
@@ -210,7 +210,7 @@ def _ir_to_8bit(root: Path, names: list[str]) -> None:
     store it: the detector's own contrast stretch, a monotone map that keeps the corners in place."""
     import cv2
 
-    from kcapture.detection import normalize_contrast
+    from kcapture.calibration.detection import normalize_contrast
 
     for name in names:
         views = sorted((root / name / "intrinsics").glob("*.png"))

@@ -13,7 +13,7 @@ from typing import Final
 import numpy as np
 from scipy.signal import lfilter
 
-from kcapture.camera import Intrinsics, project
+from kcapture.formats.camera import Intrinsics, project
 from kcapture.simulator.body import OCCLUDED_FRACTION
 from kcapture.skeleton import END_JOINTS, MIRROR_INDEX, N_JOINTS, Joint, TrackingState, facing_direction
 from kcapture.transforms import T_cv_from_sensor, apply

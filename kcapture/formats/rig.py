@@ -9,9 +9,9 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.camera import Intrinsics, read_intrinsics
 from kcapture.errors import FormatError
-from kcapture.fileio import Keys, load_yaml_mapping, write_yaml
+from kcapture.formats.camera import Intrinsics, read_intrinsics
+from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 from kcapture.skeleton import N_JOINTS
 from kcapture.transforms import check_transform
 

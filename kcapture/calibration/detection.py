@@ -16,8 +16,8 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.board import Board
 from kcapture.errors import FormatError, KcaptureError
+from kcapture.formats.board import Board
 
 MIN_CORNERS: Final = 6          # fewest corners for a view to constrain a homography robustly
 CLIP_PERCENTILES: Final = (0.5, 99.5)  # contrast stretch that ignores glints and dead pixels

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kcapture.fileio import Keys, load_yaml_mapping, write_yaml
+from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 
 BOARD_TYPES = ("charuco", "chessboard")
 _KEYS = {"type", "squares_x", "squares_y", "square_length", "marker_length", "dictionary",

@@ -18,9 +18,9 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.calibration.sync import Track
 from kcapture.errors import FormatError
 from kcapture.skeleton import JOINT_NAMES, N_JOINTS
-from kcapture.sync import Track
 
 MISSING: Final = -9999.0
 _META: Final = ("Scenario_Id", "Tracker_Time", "Skeleton_Time", "Kinect_Id")

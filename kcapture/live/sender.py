@@ -12,7 +12,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 
-from kcapture.protocol import HEADER_SIZE, MAGIC, encode, seq_delta
+from kcapture.formats.protocol import HEADER_SIZE, MAGIC, encode, seq_delta
 
 _SENSOR_ID = struct.Struct("<H")  # header offset 6
 _SEQ_TS = struct.Struct("<IQ")  # header offset 8: seq u32, timestamp_us u64

@@ -25,7 +25,7 @@ from typing import Final
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from kcapture.fused import FusedFrame
+from kcapture.formats.fused import FusedFrame
 from kcapture.skeleton import BONES, END_JOINTS, MIRROR_INDEX, MIRROR_PAIRS, N_JOINTS, TrackingState
 from kcapture.transforms import check_shape
 

@@ -13,15 +13,15 @@ import logging
 import os
 from collections.abc import Mapping
 
-from kcapture.alignment import AlignerConfig
-from kcapture.collector import Collector, CollectorStats
 from kcapture.errors import FormatError
-from kcapture.fused import FusedFrame
+from kcapture.formats.fused import FusedFrame
+from kcapture.formats.recording import read_recording
+from kcapture.formats.rig import Rig
+from kcapture.formats.session import Session
 from kcapture.fusion import FUSERS, make_fuser
-from kcapture.recording import read_recording
-from kcapture.rig import Rig
-from kcapture.session import Session
-from kcapture.sinks import ListSink
+from kcapture.live.alignment import AlignerConfig
+from kcapture.live.collector import Collector, CollectorStats
+from kcapture.live.sinks import ListSink
 
 log = logging.getLogger(__name__)
 

@@ -1,10 +1,10 @@
 """Extrinsic calibration: each sensor's pose from the world-origin board (the paper's sec. 4.1), refined
-by depth ICP between the sensors (`kcapture.icp`).
+by depth ICP between the sensors (`kcapture.calibration.registration`).
 
 Marker stage: ChArUco corners in `extrinsics/ir.png` -> PnP (IPPE and SQPnP starts, Levenberg-Marquardt
 refinement, with the distortion) -> `T_cv_from_board` -> `T_board_from_sensor` through `T_cv_from_sensor`.
 The world is the main sensor's camera space (the paper's `A_n = K_0 K_n^-1`) or the board frame.
-All transforms (4, 4) float64, metres. The ICP stage itself is `kcapture.icp.icp_stage`;
+All transforms (4, 4) float64, metres. The ICP stage itself is `kcapture.calibration.registration.icp_stage`;
 `calibrate_session` runs both on a session folder.
 """
 
@@ -18,9 +18,9 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.board import Board
-from kcapture.camera import Intrinsics, depth_to_points
 from kcapture.errors import CalibrationError
+from kcapture.formats.board import Board
+from kcapture.formats.camera import Intrinsics, depth_to_points
 from kcapture.transforms import T_cv_from_sensor, check_transform, invert
 
 PLANE_SIGMA_PX: Final = 0.5  # corner noise assumed when weighing image against depth
@@ -184,7 +184,7 @@ def _detect_lenient(gray: np.ndarray, board: Board):
     board far and foreshortened, often only one row of markers next to a corner decodes."""
     import cv2
 
-    from kcapture.detection import MIN_CORNERS, Detection
+    from kcapture.calibration.detection import MIN_CORNERS, Detection
 
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
@@ -210,7 +210,7 @@ def detect_world_board(path, board: Board):
     wins. Raises BoardNotFound (the plain image's reason) when none is usable."""
     import cv2
 
-    from kcapture.detection import BoardNotFound, detect_board, normalize_contrast, read_image
+    from kcapture.calibration.detection import BoardNotFound, detect_board, normalize_contrast, read_image
 
     raw = read_image(path)
     if raw.ndim == 3:
@@ -237,9 +237,9 @@ def detect_world_board(path, board: Board):
 def read_depth(path, intr: Intrinsics) -> np.ndarray:
     """A uint16 millimetre depth PNG as (h, w) float64 metres (NaN = no depth); FormatError naming
     the file when it is not a single-channel 16-bit image of the intrinsics' size."""
-    from kcapture.detection import read_image
+    from kcapture.calibration.detection import read_image
+    from kcapture.calibration.registration import depth_mm_to_m
     from kcapture.errors import FormatError
-    from kcapture.icp import depth_mm_to_m
 
     img = read_image(path)
     w, h = intr.image_size
@@ -266,10 +266,10 @@ def world_poses(board_from_sensor: dict[str, np.ndarray], world: str, main: str)
 class ExtrinsicsOutcome:
     """The calibrated rig, the marker poses, the start poses (4, 4) and the ICP stage (or None)."""
 
-    rig: object  # kcapture.rig.Rig
+    rig: object  # kcapture.formats.rig.Rig
     markers: dict[str, MarkerPose]
     T_start: dict[str, np.ndarray]
-    icp: object | None  # kcapture.icp.IcpStageResult
+    icp: object | None  # kcapture.calibration.registration.IcpStageResult
 
 
 def find_intrinsics(name: str, session_root: Path, folder: Path | None) -> Path:
@@ -297,12 +297,12 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
 
     Raises FormatError or CalibrationError naming the sensor and the file for bad input.
     """
-    from kcapture import icp as icp_mod
-    from kcapture.board import read_board
-    from kcapture.camera import read_intrinsics
-    from kcapture.detection import BoardNotFound
+    from kcapture.calibration import registration as icp_mod
+    from kcapture.calibration.detection import BoardNotFound
     from kcapture.errors import FormatError
-    from kcapture.rig import Rig, SensorCalib
+    from kcapture.formats.board import read_board
+    from kcapture.formats.camera import read_intrinsics
+    from kcapture.formats.rig import Rig, SensorCalib
 
     board = read_board(session.world_board_path)
     names = session.sensor_names

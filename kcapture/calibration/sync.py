@@ -22,7 +22,7 @@ from typing import Final
 import numpy as np
 
 from kcapture.errors import CalibrationError
-from kcapture.protocol import Frame, Kind
+from kcapture.formats.protocol import Frame, Kind
 from kcapture.skeleton import MIRROR_INDEX, MIRROR_PAIRS, N_JOINTS, TrackingState
 from kcapture.transforms import apply, check_shape, check_transform
 

@@ -13,7 +13,7 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.fileio import Keys, load_yaml_mapping, write_yaml
+from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 from kcapture.transforms import check_shape
 
 DISTORTION_MODELS: Final = {"plumb_bob": 5, "rational_polynomial": 8}

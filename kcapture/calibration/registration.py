@@ -17,8 +17,8 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.camera import Intrinsics, depth_to_points
 from kcapture.errors import CalibrationError
+from kcapture.formats.camera import Intrinsics, depth_to_points
 from kcapture.transforms import (
     T_sensor_from_cv,
     apply,

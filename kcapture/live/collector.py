@@ -2,7 +2,7 @@
 
 `Collector` is the socket-free pipeline shared by `kcapture run` (live) and `kcapture fuse`
 (offline): checks and decodes each datagram, drops and counts the bad ones by reason, aligns the
-frames in time (`kcapture.alignment`), maps them into the world frame, fuses and writes to the sinks.
+frames in time (`kcapture.live.alignment`), maps them into the world frame, fuses and writes to the sinks.
 `serve` is the thin UDP loop around it: one socket, arrival times from the monotonic clock.
 
 Drop reasons: every `ProtocolError.reason` (malformed), `unknown_sensor`, `address` (source outside
@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kcapture.alignment import RESTART_S, Aligner, AlignerConfig, Tick
+from kcapture.formats.protocol import MAX_DATAGRAM, ProtocolError, decode, seq_delta
+from kcapture.formats.rig import Rig
 from kcapture.fusion import Fuser, SensorView
-from kcapture.protocol import MAX_DATAGRAM, ProtocolError, decode, seq_delta
-from kcapture.rig import Rig
+from kcapture.live.alignment import RESTART_S, Aligner, AlignerConfig, Tick
 from kcapture.skeleton import TrackingState
 
 log = logging.getLogger(__name__)

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from kcapture.errors import FormatError
-from kcapture.fileio import atomic_write
+from kcapture.formats.fileio import atomic_write
 from kcapture.skeleton import N_JOINTS
 
 

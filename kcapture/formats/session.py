@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from kcapture.errors import FormatError
-from kcapture.fileio import Keys, load_yaml_mapping, write_yaml
-from kcapture.recording import RECORDING_SUFFIX
+from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
+from kcapture.formats.recording import RECORDING_SUFFIX
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,17 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.board import Board
-from kcapture.camera import DISTORTION_MODELS, Intrinsics
-from kcapture.detection import IMAGE_SUFFIXES, MIN_CORNERS, BoardNotFound, Detection, detect_board, load_gray
+from kcapture.calibration.detection import (
+    IMAGE_SUFFIXES,
+    MIN_CORNERS,
+    BoardNotFound,
+    Detection,
+    detect_board,
+    load_gray,
+)
 from kcapture.errors import CalibrationError, FormatError
+from kcapture.formats.board import Board
+from kcapture.formats.camera import DISTORTION_MODELS, Intrinsics
 
 OUTLIER_FACTOR: Final = 3.0     # a view is an outlier above 3x the median per-view RMS ...
 OUTLIER_MARGIN_PX: Final = 0.2  # ... and at least 0.2 px above the median (so sharp sets keep their views)

@@ -32,8 +32,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Final
 
-from kcapture.protocol import Frame, seq_delta
-from kcapture.rig import Rig
+from kcapture.formats.protocol import Frame, seq_delta
+from kcapture.formats.rig import Rig
 
 log = logging.getLogger(__name__)
 

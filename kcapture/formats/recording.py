@@ -15,8 +15,8 @@ from pathlib import Path
 from typing import Final
 
 from kcapture.errors import FormatError
-from kcapture.fileio import atomic_write
-from kcapture.protocol import Frame, ProtocolError, decode
+from kcapture.formats.fileio import atomic_write
+from kcapture.formats.protocol import Frame, ProtocolError, decode
 
 RECORDING_MAGIC: Final = b"KCREC1\n"
 RECORDING_SUFFIX: Final = ".kcrec"

@@ -19,9 +19,9 @@ from typing import Protocol
 
 import numpy as np
 
-from kcapture.fused import FusedFrame, frame_to_json
-from kcapture.protocol import FUSED_SENSOR_ID, Frame, encode
-from kcapture.recording import RecordingWriter
+from kcapture.formats.fused import FusedFrame, frame_to_json
+from kcapture.formats.protocol import FUSED_SENSOR_ID, Frame, encode
+from kcapture.formats.recording import RecordingWriter
 from kcapture.skeleton import MAX_BODIES, N_JOINTS
 
 log = logging.getLogger(__name__)

@@ -1,0 +1,3 @@
+"""The files and packets kcapture reads and writes (docs/formats.md): board, intrinsics, rig,
+session folder, fused JSON lines, the wire protocol and recordings, and the file I/O under them.
+"""
