@@ -136,7 +136,10 @@ def rigid_fit(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None
     """Weighted least-squares rigid transform `T_target_from_source` (Kabsch/Umeyama, no scale).
 
     source, target : (N, 3) corresponding points; weights : (N,) >= 0 (NaN rows get weight 0).
-    Minimises sum w_i |T source_i - target_i|^2. Raises ValueError with fewer than 3 weighted points.
+    Minimises sum w_i |T source_i - target_i|^2; a mirror image gives the best proper rotation
+    (det +1). Raises ValueError with fewer than 3 weighted points, or when the weighted points are
+    degenerate (coincident or collinear: the rotation about their line is not determined). Used by
+    the marker-free extrinsics (calibration/skeleton_extrinsics.py) and the fusion's rig correction.
     """
     source = check_shape(source, (None, 3), "source")
     target = check_shape(target, (source.shape[0], 3), "target")
@@ -149,7 +152,10 @@ def rigid_fit(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None
     p, q, w = source[valid], target[valid], w[valid] / w[valid].sum()
     p_mean, q_mean = w @ p, w @ q
     H = (p - p_mean).T @ ((q - q_mean) * w[:, None])
-    U, _, Vt = np.linalg.svd(H)
+    U, sv, Vt = np.linalg.svd(H)
+    spread = np.linalg.svd((p - p_mean) * np.sqrt(w)[:, None], compute_uv=False)
+    if spread[0] <= 1e-12 or spread[1] <= 1e-9 * spread[0] or sv[1] <= 1e-9 * max(sv[0], 1e-300):
+        raise ValueError("rigid_fit: degenerate points (coincident or collinear), rotation undetermined")
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
     R = Vt.T @ D @ U.T
     return make_transform(R, q_mean - R @ p_mean)

@@ -92,6 +92,40 @@ def test_rigid_fit_never_returns_a_reflection():
     assert np.linalg.det(rigid_fit(src, dst)[:3, :3]) == pytest.approx(1.0)
 
 
+def test_rigid_fit_weights_act_as_multiplicities_under_noise():
+    rng = np.random.default_rng(5)
+    T = random_transform(rng)
+    src = rng.normal(size=(12, 3))
+    dst = apply(T, src) + rng.normal(scale=0.01, size=(12, 3))
+    w = rng.integers(1, 4, size=12).astype(float)
+    repeated = np.repeat(np.arange(12), w.astype(int))
+    fitted = rigid_fit(src, dst, w)
+    assert np.abs(fitted - rigid_fit(src[repeated], dst[repeated])).max() < 1e-9
+    deg, m = transform_difference(fitted, T)
+    assert deg < 1.0 and m < 0.02
+    # NaN rows are ignored like weight 0
+    src_nan = np.vstack([src, [np.nan, 0, 0]])
+    dst_nan = np.vstack([dst, [0, 0, 0]])
+    assert np.abs(rigid_fit(src_nan, dst_nan, np.append(w, 1.0)) - fitted).max() < 1e-12
+
+
+def test_rigid_fit_degenerate_points_raise():
+    line = np.outer(np.linspace(0, 1, 5), [1.0, 2.0, 0.5])
+    with pytest.raises(ValueError, match="degenerate"):
+        rigid_fit(line, line + 1.0)  # collinear: rotation about the line undetermined
+    with pytest.raises(ValueError, match="degenerate"):
+        rigid_fit(np.ones((4, 3)), np.zeros((4, 3)))  # coincident
+    with pytest.raises(ValueError, match="at least 3"):
+        rigid_fit(np.eye(3), np.eye(3), np.array([1.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match=">= 0"):
+        rigid_fit(np.eye(3), np.eye(3), np.array([1.0, -1.0, 1.0]))
+    # a plane (coplanar points) is fine
+    rng = np.random.default_rng(6)
+    flat = np.column_stack([rng.normal(size=(8, 2)), np.zeros(8)])
+    T = random_transform(rng)
+    assert np.abs(rigid_fit(flat, apply(T, flat)) - T).max() < 1e-9
+
+
 def test_look_at_points_z_at_target_with_y_up():
     T = look_at(np.array([0, 1.5, -2.5]), np.array([0, 1.0, 0]))
     z = T[:3, 2]
