@@ -22,13 +22,16 @@ from kcapture.skeleton import N_JOINTS
 @dataclass(frozen=True, eq=False)
 class FusedBody:
     """One fused person. joints (25, 3) world metres, NaN where missing; state (25,) uint8;
-    confidence (25,) in [0, 1]; sources: the sensor ids that contributed."""
+    confidence (25,) in [0, 1]; sources: the sensor ids that contributed; rotations (25, 4) local
+    joint rotations as unit quaternions x, y, z, w (the BVH export's hierarchy and rest pose), NaN
+    where unknown, or None when not computed (`kcapture run --rotations`)."""
 
     id: int
     joints: np.ndarray
     state: np.ndarray
     confidence: np.ndarray
     sources: tuple[int, ...] = ()
+    rotations: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,6 +62,9 @@ def frame_to_json(frame: FusedFrame) -> str:
                            for i in range(N_JOINTS)],
             "sources": sorted(int(s) for s in b.sources),
         })
+        if b.rotations is not None:
+            bodies[-1]["rotations"] = [None if not np.all(np.isfinite(q)) else [round(float(v), 6) for v in q]
+                                       for q in b.rotations]
     return json.dumps({"frame": int(frame.frame), "t": round(float(frame.t), 6), "bodies": bodies},
                       allow_nan=False, separators=(",", ":"))
 
@@ -79,11 +85,15 @@ def frame_from_json(line: str, where: str = "fused") -> FusedFrame:
             conf = np.array(b.get("confidence", [1.0] * N_JOINTS), np.float64)
             sources = tuple(int(s) for s in b.get("sources", ()))
             body_id = int(b["id"])
+            rotations = (None if b.get("rotations") is None else
+                         np.array([[np.nan] * 4 if q is None else q for q in b["rotations"]], np.float64))
         except (KeyError, TypeError, ValueError) as e:
             raise FormatError(f"{where}: bodies[{j}]: malformed ({e})") from e
         if joints.shape != (N_JOINTS, 3) or state.shape != (N_JOINTS,) or conf.shape != (N_JOINTS,):
             raise FormatError(f"{where}: bodies[{j}]: expected 25 joints, states and confidences")
-        bodies.append(FusedBody(body_id, joints, state, conf, sources))
+        if rotations is not None and rotations.shape != (N_JOINTS, 4):
+            raise FormatError(f"{where}: bodies[{j}]: rotations: expected 25 quaternions x, y, z, w")
+        bodies.append(FusedBody(body_id, joints, state, conf, sources, rotations))
     return FusedFrame(int(d["frame"]), float(d["t"]), bodies)
 
 
