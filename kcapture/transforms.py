@@ -159,3 +159,32 @@ def rigid_fit(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None
     D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0])
     R = Vt.T @ D @ U.T
     return make_transform(R, q_mean - R @ p_mean)
+
+
+def rotation_from_rvec(rvec) -> np.ndarray:
+    """(3, 3) rotation of a rotation vector (3,) (axis times angle in radians; OpenCV's `rvec`)."""
+    rvec = check_shape(np.ravel(rvec), (3,), "rvec")
+    angle = float(np.linalg.norm(rvec))
+    if angle < 1e-15:
+        return np.eye(3)
+    return rotation_from_axis_angle(rvec / angle, angle)
+
+
+def rvec_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Rotation vector (3,) (axis times angle, radians) of a (3, 3) rotation; undoes rotation_from_rvec."""
+    R = check_shape(R, (3, 3), "R")
+    angle = float(np.radians(rotation_angle_deg(R)))
+    skew = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-12:
+        return 0.5 * skew
+    if np.pi - angle > 1e-6:
+        return angle * skew / (2.0 * np.sin(angle))
+    # near 180 deg the skew part vanishes: the axis is the column of R + I with the largest norm
+    B = R + np.eye(3)
+    axis = B[:, int(np.argmax(np.linalg.norm(B, axis=0)))]
+    return angle * axis / np.linalg.norm(axis)
+
+
+def transform_from_rvec(rvec, tvec) -> np.ndarray:
+    """4x4 transform from OpenCV's rotation vector (3,) and translation (3,) (any (3, 1) layout too)."""
+    return make_transform(rotation_from_rvec(rvec), np.ravel(np.asarray(tvec, dtype=np.float64)))

@@ -11,13 +11,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 from typing import Final
 
 import numpy as np
 
-from kcapture.errors import FormatError, KcaptureError
+from kcapture.errors import KcaptureError
 from kcapture.formats.board import Board
+from kcapture.formats.images import read_image
 
 MIN_CORNERS: Final = 6          # fewest corners for a view to constrain a homography robustly
 CLIP_PERCENTILES: Final = (0.5, 99.5)  # contrast stretch that ignores glints and dead pixels
@@ -80,20 +80,6 @@ def normalize_contrast(image: np.ndarray) -> np.ndarray:
         return np.zeros(img.shape, dtype=np.uint8)
     x = np.clip((img.astype(np.float64) - lo) / (hi - lo), 0.0, 1.0) ** gamma
     return np.round(255.0 * x).astype(np.uint8)
-
-
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """The raw image as stored (uint8 or uint16, gray or colour); FormatError naming an unreadable file."""
-    import cv2
-
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError(f"{path}: file not found")
-    data = np.fromfile(path, dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if img is None:
-        raise FormatError(f"{path}: cannot read the image (not a PNG or JPEG, or damaged)")
-    return img
 
 
 def load_gray(path: str | os.PathLike) -> np.ndarray:

@@ -21,7 +21,15 @@ import numpy as np
 from kcapture.errors import CalibrationError
 from kcapture.formats.board import Board
 from kcapture.formats.camera import Intrinsics, depth_to_points
-from kcapture.transforms import T_cv_from_sensor, check_transform, invert
+from kcapture.formats.images import depth_mm_to_m, read_depth_png
+from kcapture.transforms import (
+    T_cv_from_sensor,
+    check_transform,
+    invert,
+    rotation_from_rvec,
+    rvec_from_rotation,
+    transform_from_rvec,
+)
 
 PLANE_SIGMA_PX: Final = 0.5  # corner noise assumed when weighing image against depth
 PLANE_SIGMA_M: Final = 0.003  # depth noise of the board plane at a few metres
@@ -50,19 +58,10 @@ class MarkerPose:
         return invert(self.T_cv_from_board) @ T_cv_from_sensor
 
 
-def _to_T(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    import cv2
-
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))[0]
-    T[:3, 3] = np.ravel(tvec)
-    return T
-
-
 def _rms_px(obj: np.ndarray, img: np.ndarray, intr: Intrinsics, T: np.ndarray) -> float:
     import cv2
 
-    rvec = cv2.Rodrigues(T[:3, :3])[0]
+    rvec = rvec_from_rotation(T[:3, :3])
     proj, _ = cv2.projectPoints(obj, rvec, T[:3, 3], intr.K, intr.dist_array)
     return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
 
@@ -83,14 +82,15 @@ def solve_board_pose(object_points: np.ndarray, image_points: np.ndarray,
     candidates = []
     for flag in (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP):
         n, rvecs, tvecs, _ = cv2.solvePnPGeneric(obj, img, intr.K, intr.dist_array, flags=flag)
-        candidates += [_to_T(r, t) for r, t in zip(rvecs[:n], tvecs[:n])]
+        candidates += [transform_from_rvec(r, t) for r, t in zip(rvecs[:n], tvecs[:n])]
     candidates = [T for T in candidates if T[2, 3] > 0]
     if not candidates:
         raise CalibrationError("PnP found no solution with the board in front of the camera")
     T0 = min(candidates, key=lambda T: _rms_px(obj, img, intr, T))
     rvec, tvec = cv2.solvePnPRefineLM(obj, img, intr.K, intr.dist_array,
-                                      cv2.Rodrigues(T0[:3, :3])[0], T0[:3, 3].reshape(3, 1).copy())
-    T = _to_T(rvec, tvec)
+                                      rvec_from_rotation(T0[:3, :3]).reshape(3, 1),
+                                      T0[:3, 3].reshape(3, 1).copy())
+    T = transform_from_rvec(rvec, tvec)
     return T, _rms_px(obj, img, intr, T)
 
 
@@ -101,13 +101,13 @@ def pose_sigma(object_points: np.ndarray, image_points: np.ndarray, intr: Intrin
     import cv2
 
     obj = np.ascontiguousarray(object_points, np.float64).reshape(-1, 3)
-    rvec = cv2.Rodrigues(T_cv_from_board[:3, :3])[0].ravel()
+    rvec = rvec_from_rotation(T_cv_from_board[:3, :3])
     x0 = np.concatenate([rvec, T_cv_from_board[:3, 3]])
     _, jac = cv2.projectPoints(obj, x0[:3], x0[3:], intr.K, intr.dist_array)
     cov = max(rms_px, 0.1) ** 2 * np.linalg.inv(jac[:, :6].T @ jac[:, :6])
 
     def centre(x: np.ndarray) -> np.ndarray:  # camera centre in the board frame
-        return -cv2.Rodrigues(x[:3])[0].T @ x[3:]
+        return -rotation_from_rvec(x[:3]).T @ x[3:]
 
     step = 1e-6
     G = np.column_stack([(centre(x0 + e) - centre(x0 - e)) / (2 * step) for e in np.eye(6) * step])
@@ -154,13 +154,13 @@ def refine_with_depth_plane(pose: MarkerPose, object_points: np.ndarray, image_p
 
     def residuals(x: np.ndarray) -> np.ndarray:
         proj, _ = cv2.projectPoints(obj, x[:3], x[3:], intr.K, intr.dist_array)
-        T = _to_T(x[:3], x[3:])
+        T = transform_from_rvec(x[:3], x[3:])
         return np.concatenate([(proj.reshape(-1, 2) - img).ravel() / PLANE_SIGMA_PX,
                                plane_residual(T) / PLANE_SIGMA_M])
 
-    x0 = np.concatenate([cv2.Rodrigues(pose.T_cv_from_board[:3, :3])[0].ravel(), pose.T_cv_from_board[:3, 3]])
+    x0 = np.concatenate([rvec_from_rotation(pose.T_cv_from_board[:3, :3]), pose.T_cv_from_board[:3, 3]])
     sol = least_squares(residuals, x0, loss="huber", f_scale=3.0)
-    T = _to_T(sol.x[:3], sol.x[3:])
+    T = transform_from_rvec(sol.x[:3], sol.x[3:])
     rms = _rms_px(obj, img, intr, T)
     before = float(np.sqrt(np.mean(plane_residual(pose.T_cv_from_board) ** 2)))
     after = float(np.sqrt(np.mean(plane_residual(T) ** 2)))
@@ -237,16 +237,7 @@ def detect_world_board(path, board: Board):
 def read_depth(path, intr: Intrinsics) -> np.ndarray:
     """A uint16 millimetre depth PNG as (h, w) float64 metres (NaN = no depth); FormatError naming
     the file when it is not a single-channel 16-bit image of the intrinsics' size."""
-    from kcapture.calibration.detection import read_image
-    from kcapture.calibration.registration import depth_mm_to_m
-    from kcapture.errors import FormatError
-
-    img = read_image(path)
-    w, h = intr.image_size
-    if img.dtype != np.uint16 or img.shape != (h, w):
-        raise FormatError(f"{path}: expected {w}x{h} uint16 depth in millimetres, got "
-                          f"{'x'.join(map(str, img.shape[1::-1]))} {img.dtype}")
-    return depth_mm_to_m(img)
+    return depth_mm_to_m(read_depth_png(path, intr.image_size))
 
 
 def world_poses(board_from_sensor: dict[str, np.ndarray], world: str, main: str) -> dict[str, np.ndarray]:

@@ -27,6 +27,7 @@ from kcapture.calibration.detection import (
 from kcapture.errors import CalibrationError, FormatError
 from kcapture.formats.board import Board
 from kcapture.formats.camera import DISTORTION_MODELS, Intrinsics
+from kcapture.transforms import transform_from_rvec
 
 OUTLIER_FACTOR: Final = 3.0     # a view is an outlier above 3x the median per-view RMS ...
 OUTLIER_MARGIN_PX: Final = 0.2  # ... and at least 0.2 px above the median (so sharp sets keep their views)
@@ -166,10 +167,7 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     std_px["dist"] = [float(v) for v in np.concatenate([std[4:9], std[9:12]])[:n_dist]]
     T_cv_from_board = {}
     for name, rvec, tvec in zip(kept, rvecs, tvecs):
-        T = np.eye(4)
-        T[:3, :3] = cv2.Rodrigues(rvec)[0]
-        T[:3, 3] = np.ravel(tvec)
-        T_cv_from_board[name] = T
+        T_cv_from_board[name] = transform_from_rvec(rvec, tvec)
     ordered_rejected = {n: rejected[n] for n in views if n in rejected}
     intr = Intrinsics.from_matrix(
         K, dist, image_size, camera_name, rms_px=rms, views_used=len(kept),

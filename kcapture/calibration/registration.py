@@ -19,6 +19,7 @@ import numpy as np
 
 from kcapture.errors import CalibrationError
 from kcapture.formats.camera import Intrinsics, depth_to_points
+from kcapture.formats.images import depth_mm_to_m
 from kcapture.transforms import (
     T_sensor_from_cv,
     apply,
@@ -80,14 +81,6 @@ class PlaneConstraint:
     hessian: np.ndarray
     centre: np.ndarray
     scale_m: float
-
-
-def depth_mm_to_m(depth_mm: np.ndarray) -> np.ndarray:
-    """uint16 millimetres -> float64 metres, NaN where the sensor reported 0 (no depth)."""
-    d = np.asarray(depth_mm)
-    if d.ndim != 2:
-        raise ValueError(f"depth: expected a (height, width) image, got shape {d.shape}")
-    return np.where(d > 0, d.astype(np.float64) / 1000.0, np.nan)
 
 
 def average_depth(frames_m: Sequence[np.ndarray]) -> np.ndarray:

@@ -1,0 +1,58 @@
+"""Image files of a session: IR views (8/16-bit PNG, JPEG) and uint16 millimetre depth PNGs.
+
+One reader per kind, so every module reads them the same way and bad files fail with one message
+naming the file. Depth PNGs follow formats.md section 6: single channel, uint16, millimetres, 0 = no
+depth. Converting to metres is `depth_mm_to_m`, done once where the depth enters the math.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from kcapture.errors import FormatError
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """The raw image as stored (uint8 or uint16, gray or colour); FormatError naming an unreadable file."""
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: file not found")
+    data = np.fromfile(path, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise FormatError(f"{path}: cannot read the image (not a PNG or JPEG, or damaged)")
+    return img
+
+
+def read_depth_png(path: str | os.PathLike, image_size: tuple[int, int] | None = None) -> np.ndarray:
+    """A depth PNG as (h, w) uint16 millimetres (0 = no depth).
+
+    image_size : (width, height) the depth must have, or None for any size. Raises FormatError naming
+    the file when it is unreadable, not single-channel 16-bit, or of another size.
+    """
+    img = read_image(path)
+    shape = "x".join(map(str, img.shape[1::-1]))
+    if img.dtype != np.uint16 or img.ndim != 2:
+        channels = "" if img.ndim == 2 else f" with {img.shape[2]} channels"
+        raise FormatError(f"{path}: expected single-channel uint16 depth in millimetres, got {shape} "
+                          f"{img.dtype}{channels}")
+    if image_size is not None and img.shape != (image_size[1], image_size[0]):
+        raise FormatError(f"{path}: expected {image_size[0]}x{image_size[1]} uint16 depth in millimetres, "
+                          f"got {shape}")
+    return img
+
+
+def depth_mm_to_m(depth_mm: np.ndarray) -> np.ndarray:
+    """uint16 millimetres (h, w) -> float64 metres (h, w), NaN where the sensor reported 0 (no depth)."""
+    d = np.asarray(depth_mm)
+    if d.ndim != 2:
+        raise ValueError(f"depth: expected a (height, width) image, got shape {d.shape}")
+    return np.where(d > 0, d.astype(np.float64) / 1000.0, np.nan)
+
+
+__all__ = ["read_image", "read_depth_png", "depth_mm_to_m"]
