@@ -11,9 +11,9 @@ from __future__ import annotations
 import heapq
 import logging
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
-from kcapture.errors import FormatError
+from kcapture.errors import FormatError, UsageError, quote
 from kcapture.formats.fused import FusedFrame
 from kcapture.formats.recording import read_recording
 from kcapture.formats.rig import Rig
@@ -29,10 +29,13 @@ DEFAULT_FUSION = "robust"
 
 
 def resolve_fusion(name: str | None) -> str:
-    """`name`, or the default mode: robust when registered, else mean."""
-    if name is not None:
-        return name
-    return DEFAULT_FUSION if DEFAULT_FUSION in FUSERS else "mean"
+    """`name`, or the default mode: robust when registered, else mean. An unknown name (a user's
+    `--fusion` value) is a UsageError naming the known modes."""
+    if name is None:
+        return DEFAULT_FUSION if DEFAULT_FUSION in FUSERS else "mean"
+    if name not in FUSERS:
+        raise UsageError(f"unknown fusion mode {quote(name)} (known: {', '.join(FUSERS)})")
+    return name
 
 
 def merge_records(recordings: Mapping[str, str | os.PathLike]) -> list[tuple[int, bytes]]:
@@ -46,10 +49,16 @@ def merge_records(recordings: Mapping[str, str | os.PathLike]) -> list[tuple[int
 
 
 def fuse_records(records: list[tuple[int, bytes]], rig: Rig, fusion: str | None = None,
-                 config: AlignerConfig | None = None) -> tuple[list[FusedFrame], CollectorStats]:
-    """Fused frames and the collector's stats for (arrival_us, datagram) records."""
+                 config: AlignerConfig | None = None, *, wrap_fuser=None,
+                 sinks: Sequence = ()) -> tuple[list[FusedFrame], CollectorStats]:
+    """Fused frames and the collector's stats for (arrival_us, datagram) records. `wrap_fuser`
+    (fuser -> fuser) adds stages around the fusion (rotations, a recorder of the views); `sinks`
+    receive every fused frame too (LSL, rerun)."""
     sink = ListSink()
-    collector = Collector(rig, make_fuser(resolve_fusion(fusion), rig), [sink], config or AlignerConfig())
+    fuser = make_fuser(resolve_fusion(fusion), rig)
+    if wrap_fuser is not None:
+        fuser = wrap_fuser(fuser)
+    collector = Collector(rig, fuser, [sink, *sinks], config or AlignerConfig())
     for arrival_us, data in records:
         collector.feed(data, arrival_us)
     if records:  # as live after the senders stop: the world clock ticks on until all sensors are silent
