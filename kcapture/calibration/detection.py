@@ -1,22 +1,27 @@
 """Board detection in one image: ChArUco (OpenCV's CharucoDetector) or chessboard (findChessboardCornersSB).
 
 Images are read with `load_gray` (8- or 16-bit PNG, JPEG) and normalised robustly, because Kinect IR
-frames are 16-bit, dark and of high dynamic range. A mirrored image (as the Kinect SDK delivers them)
-is noticed: its markers decode only after a horizontal flip; the detection then says `mirrored=True`
-and gives its corners in the un-mirrored image's pixel coordinates.
+frames are 16-bit, dark and of high dynamic range. `detect_board` tries the image as it is, inverted
+(white squares black: an inverted print, a board on a dark screen, ink bright in IR), mirrored (a
+mirrored image, as the Kinect SDK delivers them, or a board seen from behind through glass) and
+inverted-mirrored, in that order, and stops at the first that finds the board. A ChArUco board's
+markers tell a mirrored image apart; a chessboard is its own mirror image, so only the first two are
+tried for it. `board.inverted` pins the print: only the inverted (True) or the normal (False) images.
+A mirrored detection gives its corners in the un-mirrored image's pixel coordinates, `seen_from_behind`
+maps them back to the file's own pixels (the board's back face, same board frame).
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
-from functools import lru_cache
+from dataclasses import dataclass, replace
+from functools import lru_cache, singledispatch
 from typing import Final
 
 import numpy as np
 
 from kcapture.errors import KcaptureError
-from kcapture.formats.board import Board
+from kcapture.formats.board import Board, CharucoBoard, Chessboard
 from kcapture.formats.images import read_image
 
 MIN_CORNERS: Final = 6          # fewest corners for a view to constrain a homography robustly
@@ -26,6 +31,7 @@ IMAGE_SUFFIXES: Final = (".png", ".jpg", ".jpeg")
 CONSISTENCY_PX: Final = 0.3    # a ChArUco corner this far from its neighbours' homography is dropped ...
 CONSISTENCY_FACTOR: Final = 3.5  # ... when it is also this many times the view's median residual
 CHESSBOARD_MAX_SIDE_PX: Final = 1000  # findChessboardCornersSB runs on a copy no larger than this
+VARIANTS: Final = ("normal", "inverted", "mirrored", "inverted-mirrored")  # the order they are tried
 
 
 class BoardNotFound(KcaptureError):
@@ -44,9 +50,11 @@ class Detection:
     ids : (N,) int corner ids (ChArUco ids, or chessboard corner index in OpenCV's order).
     image_points : (N, 2) float64 pixels, un-mirrored image coordinates.
     object_points : (N, 3) float64 metres in the board frame.
-    mirrored : the image was mirrored left to right (decoded only after a flip).
+    mirrored : the image was mirrored left to right (decoded only after a flip); image_points are
+        then those of the un-mirrored image (x' = width - 1 - x of the file).
     n_markers : ArUco markers decoded (0 for a chessboard).
     n_dropped : ChArUco corners dropped as inconsistent with their neighbours.
+    inverted : the board was found in the inverted image (white squares black).
     """
 
     ids: np.ndarray
@@ -55,10 +63,30 @@ class Detection:
     mirrored: bool = False
     n_markers: int = 0
     n_dropped: int = 0
+    inverted: bool = False
 
     @property
     def n_corners(self) -> int:
         return len(self.ids)
+
+    @property
+    def variant(self) -> str:
+        """Which image found the board: normal, inverted, mirrored or inverted-mirrored."""
+        return VARIANTS[2 * self.mirrored + self.inverted]
+
+    def seen_from_behind(self, width: int) -> Detection:
+        """A mirrored detection read as the board's back face in the file's own pixels.
+
+        The image is taken as not mirrored: the camera saw the board from behind (a board on glass, a
+        back-lit print), so the corners keep their board-frame object points (the board frame is the
+        front face's, its z axis then points towards the camera) and their pixels go back to the
+        file's x = width - 1 - x'. A detection that is not mirrored is returned unchanged.
+        """
+        if not self.mirrored:
+            return self
+        img = self.image_points.copy()
+        img[:, 0] = (width - 1) - img[:, 0]
+        return replace(self, image_points=img, mirrored=False)
 
 
 def normalize_contrast(image: np.ndarray) -> np.ndarray:
@@ -93,34 +121,64 @@ def load_gray(path: str | os.PathLike) -> np.ndarray:
     return normalize_contrast(img)
 
 
+def variants_to_try(board: Board) -> tuple[str, ...]:
+    """The images `detect_board` tries, in order: all four for a ChArUco board, normal and inverted for
+    a chessboard (its mirror image is a chessboard too); `board.inverted` keeps only its own kind."""
+    names = VARIANTS if board.has_markers else VARIANTS[:2]
+    if board.inverted is not None:
+        names = tuple(v for v in names if ("inverted" in v) == board.inverted)
+    return names
+
+
 def detect_board(gray: np.ndarray, board: Board, min_corners: int = MIN_CORNERS) -> Detection:
     """Find `board` in a (h, w) uint8 image; BoardNotFound with the reason when it is not usable.
 
-    A view is usable with at least `min_corners` corners that are not all on one line.
+    Tries `variants_to_try(board)` in order and returns the first usable detection: at least
+    `min_corners` corners that are not all on one line. Otherwise the reason is the best attempt's.
     """
     gray = np.ascontiguousarray(gray)
     if gray.ndim != 2 or gray.dtype != np.uint8:
         raise ValueError(f"gray: expected a (h, w) uint8 image, got {gray.dtype} {gray.shape}")
-    if board.type == "chessboard":
-        det = _detect_chessboard(gray, board)
-    else:
-        det = _detect_charuco(gray, board)
-        if det.n_corners < board.n_corners:
-            flipped = _detect_charuco(gray[:, ::-1].copy(), board)
-            if flipped.n_markers > det.n_markers and flipped.n_corners > det.n_corners:
-                # the flipped image is the un-mirrored one, so its pixel coordinates are the ones we give
-                det = Detection(flipped.ids, flipped.image_points, flipped.object_points, True,
-                                flipped.n_markers)
-        det = _drop_inconsistent(det, board)
-    mirror_note = " (mirrored image)" if det.mirrored else ""
+    best: Detection | None = None
+    for variant in variants_to_try(board):
+        image = 255 - gray if "inverted" in variant else gray
+        if "mirrored" in variant:
+            image = image[:, ::-1]
+        det = _detect_raw(board, np.ascontiguousarray(image))
+        det = replace(det, mirrored="mirrored" in variant, inverted="inverted" in variant)
+        if _usable(det, min_corners) is None:
+            return det
+        if best is None or (det.n_corners, det.n_markers) > (best.n_corners, best.n_markers):
+            best = det
+    raise BoardNotFound(_usable(best, min_corners), best.n_corners)
+
+
+def _usable(det: Detection, min_corners: int) -> str | None:
+    """Why a detection is not a usable view, or None."""
+    note = f" ({det.variant} image)" if det.variant != "normal" else ""
     if det.n_corners == 0:
-        found = f"{det.n_markers} markers but no corners" if det.n_markers else "no board"
-        raise BoardNotFound(found + mirror_note)
+        return (f"{det.n_markers} markers but no corners" + note) if det.n_markers else "no board"
     if det.n_corners < min_corners:
-        raise BoardNotFound(f"{det.n_corners} corners, need {min_corners}{mirror_note}", det.n_corners)
+        return f"{det.n_corners} corners, need {min_corners}{note}"
     if _collinear(det.object_points):
-        raise BoardNotFound(f"{det.n_corners} corners all on one line{mirror_note}", det.n_corners)
-    return det
+        return f"{det.n_corners} corners all on one line{note}"
+    return None
+
+
+@singledispatch
+def _detect_raw(board: Board, gray: np.ndarray) -> Detection:
+    """The corners one board implementation finds in a (h, w) uint8 image (possibly none)."""
+    raise TypeError(f"no detector for {type(board).__name__}")
+
+
+@_detect_raw.register
+def _(board: CharucoBoard, gray: np.ndarray) -> Detection:
+    return _drop_inconsistent(_detect_charuco(gray, board), board)
+
+
+@_detect_raw.register
+def _(board: Chessboard, gray: np.ndarray) -> Detection:
+    return _detect_chessboard(gray, board)
 
 
 def _drop_inconsistent(det: Detection, board: Board) -> Detection:
@@ -152,8 +210,8 @@ def _drop_inconsistent(det: Detection, board: Board) -> Detection:
     keep = ~(residual > limit)
     if keep.all():
         return det
-    return Detection(det.ids[keep], det.image_points[keep], det.object_points[keep], det.mirrored,
-                     det.n_markers, int((~keep).sum()))
+    return replace(det, ids=det.ids[keep], image_points=det.image_points[keep],
+                   object_points=det.object_points[keep], n_dropped=int((~keep).sum()))
 
 
 def _collinear(points: np.ndarray) -> bool:
@@ -214,4 +272,5 @@ def _detect_chessboard(gray: np.ndarray, board: Board) -> Detection:
 
 
 __all__ = ["BoardNotFound", "Detection", "load_gray", "read_image", "detect_board", "normalize_contrast",
+           "variants_to_try", "VARIANTS",
            "MIN_CORNERS", "IMAGE_SUFFIXES"]

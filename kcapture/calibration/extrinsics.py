@@ -225,7 +225,7 @@ def detect_world_board(path, board: Board):
             found.append(detect_board(gray, board))
         except BoardNotFound as e:
             first_error = first_error or e
-        if board.type == "charuco":
+        if board.has_markers:
             lenient = _detect_lenient(gray, board)
             if lenient is not None:
                 found.append(lenient)

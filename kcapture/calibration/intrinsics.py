@@ -117,7 +117,7 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
 
     rejected = {name: v for name, v in views.items() if isinstance(v, str)}
     kept = [name for name, v in views.items() if not isinstance(v, str)]
-    corner_kind = "ChArUco" if board.type == "charuco" else "chessboard"
+    corner_kind = board.corner_kind
     if len(kept) < min_views:
         raise CalibrationError(f"{camera_name}: {len(kept)} of {len(views)} views had at least "
                                f"{MIN_CORNERS} {corner_kind} corners; need {min_views}")
@@ -171,20 +171,11 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     ordered_rejected = {n: rejected[n] for n in views if n in rejected}
     intr = Intrinsics.from_matrix(
         K, dist, image_size, camera_name, rms_px=rms, views_used=len(kept),
-        views_rejected=tuple(ordered_rejected), board=_board_summary(board),
+        views_rejected=tuple(ordered_rejected), board=board.summary(),
         extra={"std_deviations": std_px})
     points = {n: v.image_points for n, v in views.items() if not isinstance(v, str)}
     return IntrinsicsResult(intr, rms, tuple(kept), ordered_rejected, errors, std_px, cells,
                             T_cv_from_board, points, tuple(warnings), iterations)
-
-
-def _board_summary(board: Board) -> dict:
-    """The board as formats.md section 3 records it (no type for the default ChArUco)."""
-    d = board.to_dict()
-    d.pop("legacy_pattern", None)
-    if board.type == "charuco":
-        d.pop("type")
-    return d
 
 
 def find_images(spec: str | os.PathLike) -> list[Path]:

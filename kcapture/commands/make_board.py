@@ -7,6 +7,8 @@ import struct
 import zlib
 from pathlib import Path
 
+from kcapture.errors import UsageError
+
 MM_PER_INCH = 25.4
 MARGIN_MM = 10.0   # white paper around the pattern
 CAPTION_MM = 8.0   # strip below it for the board's parameters
@@ -25,24 +27,17 @@ def register(sub) -> None:
 def board_image(board, dpi: float):
     """(H, W) uint8 printable image: the pattern at `dpi`, a white margin and a caption line."""
     import cv2
-    import numpy as np
 
     px_per_mm = dpi / MM_PER_INCH
     w = int(round(board.size_m[0] * 1000 * px_per_mm))
     h = int(round(board.size_m[1] * 1000 * px_per_mm))
-    if board.type == "charuco":
-        pattern = board.cv_board().generateImage((w, h), marginSize=0, borderBits=1)
-    else:
-        ix = (np.arange(w) * board.squares_x // w)[None, :]
-        iy = (np.arange(h) * board.squares_y // h)[:, None]
-        pattern = np.where((ix + iy) % 2 == 0, 0, 255).astype(np.uint8)
+    pattern = board.pattern_image(w, h)
+    if board.inverted:  # printed inverted on purpose (e.g. ink that is bright in the Kinect's IR)
+        pattern = 255 - pattern
     m = int(round(MARGIN_MM * px_per_mm))
     cap = int(round(CAPTION_MM * px_per_mm))
     img = cv2.copyMakeBorder(pattern, m, m + cap, m, m, cv2.BORDER_CONSTANT, value=255)
-    text = (f"{board.type} {board.squares_x}x{board.squares_y} squares, "
-            f"square {board.square_length * 1000:g} mm"
-            + (f", marker {board.marker_length * 1000:g} mm, {board.dictionary}"
-               + (", legacy pattern" if board.legacy_pattern else "") if board.type == "charuco" else "")
+    text = (board.description() + (", inverted" if board.inverted else "")
             + f"; print at 100 % ({dpi:g} dpi): pattern {board.size_m[0] * 1000:.1f} x "
               f"{board.size_m[1] * 1000:.1f} mm")
     font = cv2.FONT_HERSHEY_SIMPLEX
@@ -74,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
     from kcapture.formats.fileio import atomic_write_bytes
 
     if not 50 <= args.dpi <= 2400:
-        raise ValueError(f"--dpi: expected 50 to 2400, got {args.dpi}")
+        raise UsageError(f"--dpi: expected 50 to 2400, got {args.dpi}")
     board = read_board(args.board)
     image = board_image(board, args.dpi)
     atomic_write_bytes(args.out, png_with_dpi(image, args.dpi))

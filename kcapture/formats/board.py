@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -12,12 +13,18 @@ from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 
 BOARD_TYPES = ("charuco", "chessboard")
 _KEYS = {"type", "squares_x", "squares_y", "square_length", "marker_length", "dictionary",
-         "legacy_pattern"}
+         "legacy_pattern", "inverted"}
 
 
 @dataclass(frozen=True)
 class Board:
-    """A ChArUco board or a chessboard. Lengths in metres; `squares_x` along the board's x axis."""
+    """A calibration board: `CharucoBoard` or `Chessboard` (one interface, two implementations).
+
+    Lengths in metres; `squares_x` along the board's x axis. `Board(type, ...)` builds the
+    implementation of `type`, so `Board("chessboard", 9, 6, 0.03)` is a `Chessboard`.
+    inverted : None (the detector tries the normal and the inverted image), True (the print is
+    inverted, white squares black: only the inverted image is tried) or False (only the normal one).
+    """
 
     type: str = "charuco"
     squares_x: int = 7
@@ -26,6 +33,21 @@ class Board:
     marker_length: float = 0.030
     dictionary: str = "DICT_5X5_100"
     legacy_pattern: bool = False
+    inverted: bool | None = None
+
+    corner_kind: ClassVar[str] = ""
+    has_markers: ClassVar[bool] = False  # markers fix the orientation and tell a mirrored image apart
+
+    def __new__(cls, type: str = "charuco", *args, **kwargs):
+        impl = _IMPLEMENTATIONS.get(type)
+        if impl is None:
+            raise ValueError(f"type: expected one of {', '.join(BOARD_TYPES)}, got {type!r}")
+        if not issubclass(impl, cls):
+            raise ValueError(f"type: {type!r} is not a {cls.__name__}")
+        return object.__new__(impl)
+
+    def __getnewargs_ex__(self):
+        return (self.type,), {}
 
     @property
     def inner_corners(self) -> tuple[int, int]:
@@ -52,11 +74,26 @@ class Board:
         pts = np.stack([gx.ravel(), gy.ravel(), np.zeros(nx * ny)], axis=1)
         return pts * self.square_length
 
+    def pattern_image(self, width_px: int, height_px: int) -> np.ndarray:
+        """(height_px, width_px) uint8 printed pattern (0 black, 255 white), no margin, not inverted."""
+        raise NotImplementedError
+
+    def description(self) -> str:
+        """One line for captions: type, squares, lengths in mm."""
+        return (f"{self.type} {self.squares_x}x{self.squares_y} squares, "
+                f"square {self.square_length * 1000:g} mm")
+
+    def summary(self) -> dict:
+        """The board as formats.md section 3 records it in an intrinsics file."""
+        d = self.to_dict()
+        d.pop("legacy_pattern", None)
+        d.pop("inverted", None)
+        return d
+
     def to_dict(self) -> dict:
         d = asdict(self)
-        if self.type == "chessboard":
-            for key in ("marker_length", "dictionary", "legacy_pattern"):
-                d.pop(key)
+        if self.inverted is None:
+            d.pop("inverted")
         return d
 
     @classmethod
@@ -65,14 +102,36 @@ class Board:
         board_type = k.string("type", default="charuco", choices=BOARD_TYPES)
         sx, sy = k.integer("squares_x", minimum=2), k.integer("squares_y", minimum=2)
         square = k.number("square_length", positive=True)
+        inverted = k.boolean("inverted", False) if k.has("inverted") else None
         if board_type == "chessboard":
-            return cls("chessboard", sx, sy, square, 0.0, "", False)
+            return Chessboard("chessboard", sx, sy, square, 0.0, "", False, inverted)
         marker = k.number("marker_length", positive=True)
         if marker >= square:
             raise k.error("marker_length", f"must be smaller than square_length ({square}), got {marker}")
         dictionary = k.string("dictionary")
         _check_dictionary(dictionary, k)
-        return cls("charuco", sx, sy, square, marker, dictionary, k.boolean("legacy_pattern", False))
+        return CharucoBoard("charuco", sx, sy, square, marker, dictionary, k.boolean("legacy_pattern", False),
+                            inverted)
+
+
+@dataclass(frozen=True)
+class CharucoBoard(Board):
+    """A ChArUco board: a chessboard with ArUco markers in its white squares (OpenCV's layout)."""
+
+    corner_kind: ClassVar[str] = "ChArUco"
+    has_markers: ClassVar[bool] = True
+
+    def pattern_image(self, width_px: int, height_px: int) -> np.ndarray:
+        return self.cv_board().generateImage((int(width_px), int(height_px)), marginSize=0, borderBits=1)
+
+    def description(self) -> str:
+        return (super().description() + f", marker {self.marker_length * 1000:g} mm, {self.dictionary}"
+                + (", legacy pattern" if self.legacy_pattern else ""))
+
+    def summary(self) -> dict:
+        d = super().summary()
+        d.pop("type")  # the default type is not written
+        return d
 
     def cv_dictionary(self):
         import cv2
@@ -80,15 +139,34 @@ class Board:
         return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
 
     def cv_board(self):
-        """The `cv2.aruco.CharucoBoard` of this board (charuco only)."""
+        """The `cv2.aruco.CharucoBoard` of this board."""
         import cv2
 
-        if self.type != "charuco":
-            raise ValueError(f"a {self.type} board has no ChArUco object")
         board = cv2.aruco.CharucoBoard((self.squares_x, self.squares_y), self.square_length,
                                        self.marker_length, self.cv_dictionary())
         board.setLegacyPattern(self.legacy_pattern)
         return board
+
+
+@dataclass(frozen=True)
+class Chessboard(Board):
+    """A plain chessboard: intrinsics only (its orientation is ambiguous, formats.md section 2)."""
+
+    corner_kind: ClassVar[str] = "chessboard"
+
+    def pattern_image(self, width_px: int, height_px: int) -> np.ndarray:
+        ix = (np.arange(width_px) * self.squares_x // width_px)[None, :]
+        iy = (np.arange(height_px) * self.squares_y // height_px)[:, None]
+        return np.where((ix + iy) % 2 == 0, 0, 255).astype(np.uint8)
+
+    def to_dict(self) -> dict:
+        d = super().to_dict()
+        for key in ("marker_length", "dictionary", "legacy_pattern"):
+            d.pop(key)
+        return d
+
+
+_IMPLEMENTATIONS: dict[str, type[Board]] = {"charuco": CharucoBoard, "chessboard": Chessboard}
 
 
 def _check_dictionary(name: str, k: Keys) -> None:
@@ -109,4 +187,4 @@ def write_board(path: str | os.PathLike, board: Board) -> None:
     write_yaml(path, board.to_dict())
 
 
-__all__ = ["Board", "read_board", "write_board"]
+__all__ = ["Board", "CharucoBoard", "Chessboard", "BOARD_TYPES", "read_board", "write_board"]

@@ -47,11 +47,7 @@ def _texture(board: Board) -> tuple[np.ndarray, float]:
 
     n = TEXELS_PER_SQUARE
     w, h = board.squares_x * n, board.squares_y * n
-    if board.type == "charuco":
-        pattern = board.cv_board().generateImage((w, h), marginSize=0, borderBits=1)
-    else:
-        ix, iy = np.meshgrid(np.arange(w) // n, np.arange(h) // n)
-        pattern = np.where((ix + iy) % 2 == 0, 0, 255).astype(np.uint8)
+    pattern = board.pattern_image(w, h)
     m = int(round(PAPER_MARGIN_SQUARES * n))
     pattern = cv2.copyMakeBorder(pattern, m, m, m, m, cv2.BORDER_CONSTANT, value=255)
     albedo = BLACK_ALBEDO + (WHITE_ALBEDO - BLACK_ALBEDO) * (pattern.astype(np.float32) / 255.0)
@@ -287,7 +283,7 @@ def sample_intrinsic_views(board: Board, intr: Intrinsics, n_views: int,
     cols = int(np.ceil(np.sqrt(n_full * w / h)))
     rows = int(np.ceil(n_full / cols))
     cells = rng.permutation(rows * cols)[:n_full]
-    max_roll = np.pi if board.type == "charuco" else np.radians(30)
+    max_roll = np.pi if board.has_markers else np.radians(30)  # markers fix the orientation
     views: list[np.ndarray | None] = []
     i_full = 0
     for kind in kinds:
