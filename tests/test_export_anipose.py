@@ -11,7 +11,7 @@ from kcapture.formats.camera import Intrinsics, project, write_intrinsics
 from kcapture.formats.rig import Rig, SensorCalib, write_rig
 from kcapture.transforms import T_cv_from_sensor, apply, invert, look_at
 
-tomllib = pytest.importorskip("tomllib")  # Python 3.11+; the export itself needs no TOML library
+tomllib = pytest.importorskip("tomllib")  # Python 3.11+: an independent reader of the written TOML
 
 TARGET = np.array([0.0, -0.2, 2.5])  # where every sensor looks, world metres
 
@@ -78,11 +78,11 @@ def test_intrinsics_folder_and_missing_intrinsics(tmp_path, capsys):
 def test_bad_input_one_line_error_nothing_written(tmp_path, capsys):
     make_rig(tmp_path)
     out = tmp_path / "calibration.toml"
-    for argv, message in (
-            (["--rig", str(tmp_path / "absent.yaml"), "--format", "anipose"], "file not found"),
-            (["--rig", str(tmp_path / "calib" / "rig.yaml"), "--format", "opencv"], "unknown format"),
+    for argv, message, code in (
+            (["--rig", str(tmp_path / "absent.yaml"), "--format", "anipose"], "file not found", 1),
+            (["--rig", str(tmp_path / "calib" / "rig.yaml"), "--format", "opencv"], "unknown format", 2),
     ):
-        assert main(["export-calibration", *argv, "--out", str(out)]) == 1
+        assert main(["export-calibration", *argv, "--out", str(out)]) == code
         err = capsys.readouterr().err.strip()
         assert message in err and "\n" not in err
         assert not out.exists()
@@ -103,8 +103,10 @@ def test_same_tables_as_a_pose2sim_calibration(tmp_path, shared_data):
 
 
 @pytest.mark.parametrize("value", [float("nan"), float("inf")])
-def test_non_finite_numbers_are_refused(value):
-    from kcapture.export.anipose import _toml
+def test_non_finite_numbers_are_refused(tmp_path, value):
+    from kcapture.export.anipose import calibration_toml
 
-    with pytest.raises(ValueError, match="non-finite"):
-        _toml([1.0, value])
+    rig, intr = make_rig(tmp_path)
+    intr["k1"] = Intrinsics((512, 424), value, 364.5, 258.0, 207.0, (0.1, -0.2, 0.0, 0.0, 0.05), "k1")
+    with pytest.raises(ValueError, match=r"non-finite number in \[cam_1\] matrix"):
+        calibration_toml(rig, intr)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-FORMATS = ("bvh", "csv", "trc", "c3d", "robot-angles")
+from kcapture.errors import UsageError
+
+FORMATS = ("bvh", "csv", "trc", "c3d", "robot-angles", "rrd")
 
 
 def register(sub) -> None:
@@ -19,6 +21,8 @@ def register(sub) -> None:
     p.add_argument("--fps", type=float, default=30.0, help="frame rate of BVH, TRC and C3D (default 30)")
     p.add_argument("--person", type=int, default=None,
                    help="body id to export (default: the first body in the file)")
+    p.add_argument("--rig", type=Path, default=None,
+                   help="rig.yaml, to draw the sensors in an rrd export (optional)")
     p.add_argument("--robot-limits", type=Path, default=None,
                    help="joint limits YAML for robot-angles (default: built-in Pepper limits, "
                         "as in calibration/robot.yaml)")
@@ -29,8 +33,10 @@ def run(args: argparse.Namespace) -> int:
     from kcapture.export import check_fps, load_track
 
     if args.format not in FORMATS:
-        raise ValueError(f"unknown format {args.format!r} (known: {', '.join(FORMATS)})")
+        raise UsageError(f"unknown format {args.format!r} (known: {', '.join(FORMATS)})")
     check_fps(args.fps)
+    if args.format == "rrd":
+        return _export_rrd(args)
     if args.format == "robot-angles":
         from kcapture.export.robot import load_limits, write_robot_angles
         from kcapture.formats.fused import read_fused
@@ -65,4 +71,27 @@ def run(args: argparse.Namespace) -> int:
 
         n = write_c3d(args.out, track, args.fps)
         print(f"{args.out}: person {track.body_id}, {n} frames at {args.fps:g} fps")
+    return 0
+
+
+def _export_rrd(args: argparse.Namespace) -> int:
+    """Every fused body of the file (and the rig's sensors) as a rerun recording."""
+    from kcapture.export.rrd import RerunSink
+    from kcapture.formats.fused import read_fused
+    from kcapture.formats.rig import read_rig
+
+    if args.out.suffix != ".rrd":
+        raise UsageError(f"--out: a rerun recording ends in .rrd, got {args.out.name}")
+    rig = read_rig(args.rig) if args.rig else None
+    frames = list(read_fused(args.fused))
+    sink = RerunSink(args.out, rig, rig.intrinsics_found() if rig else None)
+    try:
+        for frame in frames:
+            sink.write(frame)
+    except BaseException:
+        sink.abort()
+        raise
+    sink.close()
+    sensors = f" and {len(rig.sensors)} sensors" if rig else ""
+    print(f"{args.out}: {len(frames)} fused frames{sensors}; open it with `rerun {args.out}`")
     return 0

@@ -6,6 +6,8 @@ import argparse
 import sys
 
 from kcapture.commands.args import add_alignment_args
+from kcapture.commands.outputs import add_output_args, make_outputs
+from kcapture.errors import FormatError
 
 
 def register(sub) -> None:
@@ -21,6 +23,7 @@ def register(sub) -> None:
     p.add_argument("--take", default="take", help="the session's take (default take)")
     add_alignment_args(p)
     p.add_argument("--out", required=True, help="fused JSON lines file (or - for stdout)")
+    add_output_args(p)
     p.set_defaults(func=run)
 
 
@@ -38,14 +41,23 @@ def run(args: argparse.Namespace) -> int:
         recordings = {name: session.recording(name, args.take) for name in session.sensor_names}
         missing = [str(p) for p in recordings.values() if not p.is_file()]
         if missing:
-            raise ValueError(f"take {args.take!r}: recording(s) not found: {', '.join(missing)}")
+            raise FormatError(f"take {args.take!r}: recording(s) not found: {', '.join(missing)}")
         if fps == 30.0:
             fps = session.fps
     else:
         recordings = {path: path for path in args.recording}
     config = AlignerConfig(fps=fps, latency_s=args.latency_ms * 1e-3)
     fusion = resolve_fusion(args.fusion)
-    frames, stats = fuse_records(merge_records(recordings), rig, fusion, config)
+    outputs = make_outputs(args, rig, fps=fps, latency_s=0.0, replay=True)
+    try:
+        frames, stats = fuse_records(merge_records(recordings), rig, fusion, config, wrap_fuser=outputs.wrap,
+                                     sinks=outputs.sinks)
+    except BaseException:
+        for sink in outputs.sinks:
+            getattr(sink, "abort", sink.close)()
+        raise
+    for sink in outputs.sinks:
+        sink.close()
     if args.out == "-":
         sys.stdout.write("".join(frame_to_json(f) + "\n" for f in frames))
     else:

@@ -10,6 +10,8 @@ import argparse
 import sys
 
 from kcapture.commands.args import DEFAULT_HOST, DEFAULT_PORT, add_alignment_args, host_port
+from kcapture.commands.outputs import add_output_args, make_outputs
+from kcapture.errors import UsageError
 
 
 def register(sub) -> None:
@@ -26,6 +28,10 @@ def register(sub) -> None:
     p.add_argument("--out-udp", type=host_port, metavar="HOST:PORT", help="fused frames as datagrams")
     p.add_argument("--out-osc", type=host_port, metavar="HOST:PORT", help="fused frames as OSC messages")
     p.add_argument("--out-robot", type=host_port, metavar="HOST:PORT", help="joint angles for a robot")
+    p.add_argument("--robot-limits", metavar="FILE",
+                   help="joint limits YAML for --out-robot (default: the built-in Pepper limits, "
+                        "as in calibration/robot.yaml)")
+    add_output_args(p)
     p.add_argument("--record", metavar="FILE", help="record every datagram received (.kcrec)")
     p.add_argument("--frames", type=int, help="stop after N fused frames")
     p.add_argument("--duration", type=float, help="stop after S seconds")
@@ -44,7 +50,8 @@ def make_sinks(args) -> list:
     from kcapture.live.sinks import JsonlSink, UdpSink
 
     sinks = []
-    if args.out_jsonl or not (args.out_udp or args.out_osc or args.out_robot):
+    if args.out_jsonl or not (args.out_udp or args.out_osc or args.out_robot or args.out_lsl
+                              or args.out_rerun):
         sinks.append(JsonlSink(args.out_jsonl or "-"))
     if args.out_udp:
         sinks.append(UdpSink(*args.out_udp))
@@ -55,7 +62,7 @@ def make_sinks(args) -> list:
     if args.out_robot:
         from kcapture.export.robot import RobotSink
 
-        sinks.append(RobotSink(*args.out_robot))
+        sinks.append(RobotSink(*args.out_robot, limits_path=args.robot_limits))
     return sinks
 
 
@@ -71,9 +78,9 @@ def run(args: argparse.Namespace) -> int:
     from kcapture.live.sinks import PacketRecorder
 
     if args.frames is not None and args.frames < 1:
-        raise ValueError(f"--frames must be at least 1, got {args.frames}")
+        raise UsageError(f"--frames must be at least 1, got {args.frames}")
     if args.duration is not None and not args.duration > 0:
-        raise ValueError(f"--duration must be positive, got {args.duration}")
+        raise UsageError(f"--duration must be positive, got {args.duration}")
     config = AlignerConfig(fps=args.fps, latency_s=args.latency_ms * 1e-3)
     simulated = None
     if args.rig:
@@ -105,9 +112,12 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     try:
         sinks = make_sinks(args)
+        outputs = make_outputs(args, rig, fps=args.fps, latency_s=config.latency_s)
+        sinks += outputs.sinks
         recorder = PacketRecorder(args.record) if args.record else None
-        collector = Collector(rig, fuser, sinks, config, clock=time.monotonic, recorder=recorder,
-                              max_frames=args.frames)
+        collector = Collector(rig, outputs.wrap(fuser), sinks, config, clock=time.monotonic,
+                              recorder=recorder, max_frames=args.frames)
+        outputs.attach(collector)
         status = StatusLine(collector, sys.stderr)
         if simulated is not None:
             simulated.start((host, port), stop, tail_s=config.inactive_after_s + 0.5)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kcapture.errors import KcaptureError
+from kcapture.errors import KcaptureError, UsageError
 from kcapture.formats.fused import FusedFrame, read_fused, to_arrays
 from kcapture.skeleton import N_JOINTS
 
@@ -68,9 +68,9 @@ def load_track(path: str | os.PathLike, person: int | None = None) -> Track:
 
 
 def check_fps(fps: float) -> float:
-    """A frame rate in frames per second, finite and > 0, else ValueError."""
+    """A frame rate in frames per second, finite and > 0, else UsageError (a ValueError)."""
     if not (np.isfinite(fps) and fps > 0):
-        raise ValueError(f"frame rate must be a positive number of frames per second, got {fps}")
+        raise UsageError(f"frame rate must be a positive number of frames per second, got {fps}")
     return float(fps)
 
 

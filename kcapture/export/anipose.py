@@ -4,17 +4,17 @@ One table per sensor, `[cam_<i>]` in rig order, with `name`, `size` [width, heig
 (3x3 K), `distortions` (OpenCV order), `rotation` (Rodrigues vector) and `translation` (metres) of
 anipose's world-to-camera transform in the OpenCV camera frame: `x_cv = R x_world + t`, i.e.
 `T_cv_from_world = T_cv_from_sensor @ inv(T_world_from_sensor)`; then `[metadata]`.
-The world is kcapture's world frame, unchanged. The TOML is written by hand (no writer in the
-standard library); numbers keep full float64 precision.
+The world is kcapture's world frame, unchanged. The TOML is written by tomli-w (the standard
+library only reads TOML); numbers keep full float64 precision.
 """
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
 import numpy as np
+import tomli_w
 from scipy.spatial.transform import Rotation
 
 from kcapture.errors import FormatError
@@ -46,19 +46,13 @@ def rig_intrinsics(rig: Rig, rig_path: str | os.PathLike,
     return out
 
 
-def _toml(value) -> str:
-    """A TOML value: a string (JSON escapes are valid TOML), bool, number or (nested) list."""
-    if isinstance(value, str):
-        return json.dumps(value)
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, np.integer)):
-        return str(int(value))
-    if isinstance(value, (float, np.floating)):
-        if not np.isfinite(value):
-            raise ValueError(f"non-finite number {value} in a calibration")
-        return repr(float(value))
-    return "[" + ", ".join(_toml(v) for v in value) + "]"
+def _check_finite(tables: dict) -> None:
+    """TOML could hold nan and inf, but no calibration reader expects them: refuse them here."""
+    for table, values in tables.items():
+        for key, value in values.items():
+            numbers = np.asarray(value, dtype=object).ravel()
+            if any(isinstance(v, (float, np.floating)) and not np.isfinite(v) for v in numbers):
+                raise ValueError(f"non-finite number in [{table}] {key} of the calibration")
 
 
 def anipose_tables(rig: Rig, intrinsics: dict[str, Intrinsics]) -> dict[str, dict]:
@@ -85,10 +79,9 @@ def calibration_toml(rig: Rig, intrinsics: dict[str, Intrinsics]) -> str:
     missing = [n for n in rig.sensors if n not in intrinsics]
     if missing:
         raise ValueError(f"no intrinsics for sensor(s) {', '.join(missing)}")
-    parts = []
-    for table, values in anipose_tables(rig, intrinsics).items():
-        parts.append(f"[{table}]\n" + "".join(f"{k} = {_toml(v)}\n" for k, v in values.items()))
-    return "\n".join(parts)
+    tables = anipose_tables(rig, intrinsics)
+    _check_finite(tables)
+    return tomli_w.dumps(tables)
 
 
 def write_anipose(path: str | os.PathLike, rig: Rig, intrinsics: dict[str, Intrinsics]) -> None:

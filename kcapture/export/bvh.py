@@ -168,7 +168,7 @@ def solve_rotations(skeleton: BvhSkeleton, joints: np.ndarray) -> np.ndarray:
     without NaN. Leaves take their parent's rotation."""
     F = len(joints)
     rotations = np.zeros((F, N_JOINTS, 3, 3))
-    for j in _tree_order():
+    for j in tree_order():
         parent = PARENT[j]
         R_parent = rotations[:, parent] if parent >= 0 else np.tile(np.eye(3), (F, 1, 1))
         if not CHILDREN[j]:
@@ -188,7 +188,7 @@ def solve_rotations(skeleton: BvhSkeleton, joints: np.ndarray) -> np.ndarray:
     return rotations
 
 
-def _tree_order() -> list[int]:
+def tree_order() -> list[int]:
     """Joints depth first from the root, children in BONES order (the BVH channel order)."""
     order, stack = [], [ROOT]
     while stack:
@@ -198,11 +198,31 @@ def _tree_order() -> list[int]:
     return order
 
 
+def local_from_global(rotations: np.ndarray) -> np.ndarray:
+    """Local rotations (F, 25, 3, 3), each joint's rotation in its parent's frame, from global
+    ones (world from rest); the root's local rotation is its global one."""
+    local = np.empty_like(rotations)
+    for j in range(N_JOINTS):
+        parent = PARENT[j]
+        local[:, j] = (rotations[:, j] if parent < 0
+                       else np.swapaxes(rotations[:, parent], -1, -2) @ rotations[:, j])
+    return local
+
+
+def global_from_local(local: np.ndarray) -> np.ndarray:
+    """Global rotations (F, 25, 3, 3) composed down the tree from local ones."""
+    out = np.empty_like(local)
+    for j in tree_order():
+        parent = PARENT[j]
+        out[:, j] = local[:, j] if parent < 0 else out[:, parent] @ local[:, j]
+    return out
+
+
 def forward_kinematics(skeleton: BvhSkeleton, root_positions: np.ndarray,
                        rotations: np.ndarray) -> np.ndarray:
     """Joint positions (F, 25, 3) m from root positions (F, 3) and global rotations (F, 25, 3, 3)."""
     out = np.zeros(rotations.shape[:2] + (3,))
-    for j in _tree_order():
+    for j in tree_order():
         parent = PARENT[j]
         out[:, j] = (root_positions if parent < 0
                      else out[:, parent] + rotations[:, parent] @ skeleton.offsets[j])
@@ -256,12 +276,8 @@ def bvh_text(motion: BvhMotion) -> str:
         lines.append(f"{pad}}}")
 
     emit(ROOT, 0)
-    order = _tree_order()
-    R = motion.rotations
-    local = np.empty_like(R)
-    for j in order:
-        parent = PARENT[j]
-        local[:, j] = R[:, j] if parent < 0 else np.swapaxes(R[:, parent], -1, -2) @ R[:, j]
+    order = tree_order()
+    local = local_from_global(motion.rotations)
     G = len(motion.t)
     with warnings.catch_warnings():  # at gimbal lock scipy picks one of the equivalent triples
         warnings.simplefilter("ignore", UserWarning)

@@ -1,0 +1,157 @@
+"""Fused bodies as a Lab Streaming Layer outlet (pylsl; its wheel ships liblsl).
+
+Stream type `MoCap`, nominal rate = the sensors' frame rate, float32 samples of 1 + 6 x 101 channels:
+`Frame` (the fused frame number), then per person slot k = 0..5: `P{k}_Id` (the fused body id, 0
+when the slot is empty) and for each of the 25 joints `P{k}_{Joint}_X|Y|Z` (world metres, NaN when
+missing) and `P{k}_{Joint}_State` (0 missing, 1 Inferred, 2 Tracked). A body keeps its slot while
+it is present; a new body takes the lowest free slot.
+
+Metadata (`desc`), as the XDF / LSL mocap convention has it: `channels/channel` with `label`,
+`marker` (the joint), `type` (PositionX, PositionY, PositionZ, TrackingState, BodyId, FrameNumber)
+and `unit`; `setup/skeleton` with the joint names and bones (parent, child); `reference` with the
+world frame's description; `acquisition` with the manufacturer and the timestamp mapping.
+
+Timestamps: LSL's clock is the host's monotonic clock (`pylsl.local_clock()`). A fused frame at
+world time t is stamped `t + offset`, the offset fixed when the first frame is pushed so that this
+frame's stamp is the moment it was pushed less the collector's buffering latency (`latency_s`): the
+stamps keep exact world-time intervals and lie within the network latency of capture time.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Final
+
+import numpy as np
+
+from kcapture.formats.fused import FusedFrame
+from kcapture.skeleton import BONES, JOINT_NAMES, MAX_BODIES, N_JOINTS
+
+log = logging.getLogger(__name__)
+
+STREAM_TYPE: Final = "MoCap"
+PER_SLOT: Final = 1 + N_JOINTS * 4  # id, then x, y, z, state per joint
+N_CHANNELS: Final = 1 + MAX_BODIES * PER_SLOT
+LINGER_S: Final = 0.5  # at close, time for liblsl's sender thread to deliver what was pushed
+
+
+def channel_layout() -> list[tuple[str, str, str, str]]:
+    """(label, marker, type, unit) of every channel, in sample order."""
+    out = [("Frame", "", "FrameNumber", "")]
+    for k in range(MAX_BODIES):
+        out.append((f"P{k}_Id", "", "BodyId", ""))
+        for name in JOINT_NAMES:
+            out += [(f"P{k}_{name}_{axis}", name, f"Position{axis}", "meters") for axis in "XYZ"]
+            out.append((f"P{k}_{name}_State", name, "TrackingState", ""))
+    return out
+
+
+class SlotMap:
+    """Stable person slots: a body id keeps its slot while present; new ids take the lowest free one."""
+
+    def __init__(self, n_slots: int = MAX_BODIES):
+        self.slots: list[int | None] = [None] * n_slots
+
+    def assign(self, ids: list[int]) -> dict[int, int]:
+        """Slot of each id present now (ids beyond the free slots are left out)."""
+        present = set(ids)
+        self.slots = [s if s in present else None for s in self.slots]
+        for i in ids:
+            if i not in self.slots and None in self.slots:
+                self.slots[self.slots.index(None)] = i
+        return {i: k for k, i in enumerate(self.slots) if i is not None}
+
+
+def frame_sample(frame: FusedFrame, slots: dict[int, int]) -> np.ndarray:
+    """The (N_CHANNELS,) float32 sample of a fused frame for the given id -> slot map."""
+    sample = np.full(N_CHANNELS, np.nan, np.float32)
+    sample[0] = frame.frame
+    body_at = {slots[int(b.id)]: b for b in frame.bodies if int(b.id) in slots}
+    for k in range(MAX_BODIES):
+        base = 1 + k * PER_SLOT
+        body = body_at.get(k)
+        block = sample[base + 1:base + PER_SLOT].reshape(N_JOINTS, 4)
+        if body is None:
+            sample[base] = 0
+            block[:, 3] = 0
+            continue
+        sample[base] = body.id
+        state = np.asarray(body.state)
+        present = (state > 0) & np.isfinite(body.joints).all(axis=-1)
+        block[:, :3] = np.where(present[:, None], body.joints, np.nan)
+        block[:, 3] = np.where(present, state, 0)
+    return sample
+
+
+def stream_info(name: str, fps: float, source_id: str, world: str):
+    """The pylsl StreamInfo with the mocap metadata."""
+    import pylsl
+
+    info = pylsl.StreamInfo(name, STREAM_TYPE, N_CHANNELS, fps, pylsl.cf_float32, source_id)
+    desc = info.desc()
+    channels = desc.append_child("channels")
+    for label, marker, kind, unit in channel_layout():
+        ch = channels.append_child("channel")
+        ch.append_child_value("label", label)
+        if marker:
+            ch.append_child_value("marker", marker)
+        ch.append_child_value("type", kind)
+        if unit:
+            ch.append_child_value("unit", unit)
+    skeleton = desc.append_child("setup").append_child("skeleton")
+    joints = skeleton.append_child("joints")
+    for joint in JOINT_NAMES:
+        joints.append_child_value("joint", joint)
+    bones = skeleton.append_child("bones")
+    for parent, child in BONES:
+        bone = bones.append_child("bone")
+        bone.append_child_value("parent", JOINT_NAMES[parent])
+        bone.append_child_value("child", JOINT_NAMES[child])
+    ref = desc.append_child("reference")
+    ref.append_child_value("frame", world)
+    ref.append_child_value("axes", "right-handed, metres; the rig's world frame (docs/formats.md)")
+    acq = desc.append_child("acquisition")
+    acq.append_child_value("manufacturer", "Microsoft")
+    acq.append_child_value("model", "Kinect v2 (fused by kcapture)")
+    acq.append_child_value("timestamps", "world time + an offset fixed at the first frame (docs/exports.md)")
+    return info
+
+
+class LslSink:
+    """Live sink pushing each fused frame as one LSL sample. With `wait_for_consumer_s`, the first
+    write waits that long for an inlet (a replay by `kcapture fuse` that nobody hears is pointless)."""
+
+    def __init__(self, name: str, fps: float = 30.0, world: str = "world", latency_s: float = 0.0,
+                 wait_for_consumer_s: float = 0.0, clock=None):
+        import pylsl
+
+        if not name:
+            raise ValueError("LSL stream name must not be empty")
+        self.name = name
+        self.outlet = pylsl.StreamOutlet(stream_info(name, fps, f"kcapture-{name}", world))
+        self.clock = clock or pylsl.local_clock
+        self.latency_s = latency_s
+        self.wait_for_consumer_s = wait_for_consumer_s
+        self.offset: float | None = None
+        self.slots = SlotMap()
+        self.pushed = 0
+
+    def write(self, frame: FusedFrame) -> None:
+        if self.offset is None:
+            if self.wait_for_consumer_s > 0 and not self.outlet.wait_for_consumers(self.wait_for_consumer_s):
+                log.warning("lsl %s: no inlet connected within %.0f s; pushing anyway", self.name,
+                            self.wait_for_consumer_s)
+            self.offset = self.clock() - self.latency_s - frame.t
+        ids = [int(b.id) for b in frame.bodies]
+        sample = frame_sample(frame, self.slots.assign(ids))
+        self.outlet.push_sample(sample, frame.t + self.offset)
+        self.pushed += 1
+
+    def close(self) -> None:
+        import time
+
+        if self.outlet is None:
+            return
+        if self.pushed and self.outlet.have_consumers():
+            time.sleep(LINGER_S)  # liblsl sends from its own thread: let the last samples leave
+        self.outlet = None

@@ -1,0 +1,87 @@
+"""Live joint rotations of fused bodies: the BVH export's hierarchy, rest pose and solver, per frame.
+
+Each fused body gets `rotations` (25, 4): every joint's local rotation (in its parent's frame; the
+root's in the world frame) as a unit quaternion x, y, z, w, mapping the BVH rest pose (a T-pose in
+the world's axes, `kcapture.export.bvh`) onto the observed pose. Forward kinematics of these
+rotations with the body's rest skeleton gives back the fused joints, as the BVH round trip does.
+
+The rest skeleton (bone offsets) of a body id is the median of its first `rest_frames` fused frames
+in which all 25 joints are present, then fixed; before the first such frame it comes from the frame
+itself. A joint's rotation is unknown (NaN) in a frame where the joint or one of its children is
+missing (a leaf: where the joint is missing).
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import replace
+from typing import Final
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from kcapture.export.bvh import CHILDREN, BvhSkeleton, build_skeleton, local_from_global, solve_rotations
+from kcapture.formats.fused import FusedBody, FusedFrame
+
+REST_FRAMES: Final = 30  # one second of complete frames fixes a body's rest skeleton
+
+
+def quaternions_from_matrices(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) x, y, z, w of rotation matrices (..., 3, 3); NaN stays NaN."""
+    out = np.full(R.shape[:-2] + (4,), np.nan)
+    flat, ok = R.reshape(-1, 3, 3), np.isfinite(R).all(axis=(-1, -2)).reshape(-1)
+    if ok.any():
+        out.reshape(-1, 4)[ok] = Rotation.from_matrix(flat[ok]).as_quat()
+    return out
+
+
+def known_rotations(joints: np.ndarray) -> np.ndarray:
+    """(F, 25) bool: where a joint's rotation is determined by joints (F, 25, 3) (NaN where missing):
+    the joint and all its children present."""
+    present = np.isfinite(joints).all(axis=-1)
+    known = present.copy()
+    for j, children in CHILDREN.items():
+        for c in children:
+            known[:, j] &= present[:, c]
+    return known
+
+
+def local_quaternions(skeleton: BvhSkeleton, joints: np.ndarray) -> np.ndarray:
+    """Local joint rotations (F, 25, 4) x, y, z, w for joints (F, 25, 3), NaN where unknown."""
+    local = local_from_global(solve_rotations(skeleton, joints))
+    q = quaternions_from_matrices(local)
+    q[~known_rotations(joints)] = np.nan
+    return q
+
+
+class WithRotations:
+    """A fuser that adds `rotations` to every body the wrapped fuser returns (`kcapture.fusion.Fuser`)."""
+
+    def __init__(self, fuser, rest_frames: int = REST_FRAMES):
+        if rest_frames < 1:
+            raise ValueError(f"rest_frames: expected at least 1, got {rest_frames}")
+        self.fuser = fuser
+        self.rest_frames = rest_frames
+        self._complete: dict[int, list[np.ndarray]] = {}  # body id -> complete frames seen (<= rest_frames)
+        self._skeletons: dict[int, BvhSkeleton] = {}
+
+    def skeleton(self, body_id: int) -> BvhSkeleton | None:
+        """The rest skeleton used for `body_id` so far (None before its first frame)."""
+        return self._skeletons.get(body_id)
+
+    def step(self, frame: int, t: float, views) -> FusedFrame:
+        fused = self.fuser.step(frame, t, views)
+        return FusedFrame(fused.frame, fused.t, [self._with_rotations(b) for b in fused.bodies])
+
+    def _with_rotations(self, body: FusedBody) -> FusedBody:
+        joints = np.where((np.asarray(body.state) > 0)[:, None], body.joints, np.nan)
+        seen = self._complete.setdefault(int(body.id), [])
+        if len(seen) < self.rest_frames and np.isfinite(joints).all():
+            seen.append(joints)
+            self._skeletons[int(body.id)] = build_skeleton(np.stack(seen))
+        skeleton = self._skeletons.get(int(body.id))
+        if skeleton is None:  # no complete frame yet: this frame's own shape
+            with warnings.catch_warnings():  # medians of the missing joints' bones are NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                skeleton = build_skeleton(joints[None])
+        return replace(body, rotations=local_quaternions(skeleton, joints[None])[0])
