@@ -196,18 +196,19 @@ def perturbed_rig(rig, angle_deg: float, shift_m: float):
 @pytest.mark.slow
 def test_true_rig_mixes_the_sensor_colours_more_than_a_perturbed_one(sim_session, renderer, tmp_path):
     from kcapture.cli import main
-    from kcapture.commands import render as cmd
     from kcapture.formats.rig import read_rig, write_rig
+    from kcapture.render.clouds import colour_mixing_of, sensor_clouds
+    from kcapture.render.skeletons import drawing_intrinsics
 
     true_path = sim_session / "truth" / "rig.yaml"
     rig = read_rig(true_path)
-    intrinsics = cmd._intrinsics_of(rig)
+    intrinsics = drawing_intrinsics(rig)
     mixing = {}
     for label, candidate in (("true", rig), ("perturbed", perturbed_rig(rig, 3.0, 0.08))):
-        clouds = cmd.sensor_clouds(sim_session, candidate, intrinsics, stride=3)
+        clouds = sensor_clouds(sim_session, candidate, intrinsics, stride=3)
         if label == "true":
             center, radius = render.framing(np.concatenate(list(clouds.values())), 1.5, 1.0)
-        mixing[label] = cmd.colour_mixing_of(renderer, candidate, clouds, center, radius)
+        mixing[label] = colour_mixing_of(renderer, candidate, clouds, center, radius)
     # measured here: about 0.38 against 0.03 at 480 x 270
     assert mixing["true"] > 0.2 and mixing["true"] > 3 * mixing["perturbed"], mixing
     write_rig(sim_session / "truth" / "rig_perturbed.yaml", perturbed_rig(rig, 3.0, 0.08))

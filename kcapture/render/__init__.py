@@ -8,7 +8,9 @@ machine without a GPU that is Mesa's llvmpipe from the Debian package mesa-vulka
 
 Modules: `scene` (cameras, primitives, reading pictures back; pure numpy), `offscreen` (the render
 worker process's Open3D drawing), `renderer` (`Renderer`, which runs and restarts that worker, and
-`check_renderer`).
+`check_renderer`), `tracks` (a take's recorded sensor bodies in the world frame), `skeletons` (the
+pictures of a take: `SkeletonScene`), `clouds` (the sensors' depth clouds of a calibration and how
+much their colours mix).
 """
 
 from kcapture.render.renderer import Renderer, RendererUnavailable, check_renderer
@@ -36,6 +38,7 @@ from kcapture.render.scene import (
     look_at_camera,
     pinhole,
     primitive_points,
+    sensor_colour,
     skeleton_primitives,
 )
 
@@ -43,4 +46,4 @@ __all__ = ["VIEWS", "SENSOR_COLOURS", "FUSED_COLOUR", "AXIS_COLOURS", "BACKGROUN
            "RendererUnavailable", "Renderer", "pinhole", "look_at_camera", "camera_preset", "framing",
            "estimate_up", "Spheres", "Sticks", "Lines", "Cloud", "dim", "skeleton_primitives",
            "axes_primitives", "grid_primitives", "frustum_primitives", "cloud_primitive",
-           "primitive_points", "label_colours", "colour_mixing", "check_renderer"]
+           "primitive_points", "label_colours", "colour_mixing", "check_renderer", "sensor_colour"]

@@ -13,7 +13,7 @@ from typing import Final
 import numpy as np
 
 from kcapture.formats.camera import Intrinsics, pixel_rays
-from kcapture.skeleton import BONES, N_JOINTS, TrackingState
+from kcapture.skeleton import BONES, N_JOINTS, Joint, TrackingState
 from kcapture.transforms import T_sensor_from_cv, apply, check_shape, check_transform, invert, look_at
 
 VIEWS: Final = ("front", "top", "iso")
@@ -27,6 +27,11 @@ AXIS_COLOURS: Final = ((0.9, 0.1, 0.1), (0.1, 0.75, 0.1), (0.1, 0.2, 0.95))  # X
 SENSOR_COLOURS: Final = ((0.95, 0.45, 0.05), (0.10, 0.45, 0.95), (0.15, 0.70, 0.25), (0.80, 0.15, 0.70),
                          (0.05, 0.70, 0.75), (0.85, 0.70, 0.05), (0.55, 0.30, 0.10), (0.45, 0.45, 0.95))
 INFERRED_DIM: Final = 0.5  # an Inferred joint's colour moves this far towards the background
+
+
+def sensor_colour(index: int) -> tuple[float, float, float]:
+    """The colour of the sensor at position `index` in the rig (the palette repeats after 8)."""
+    return SENSOR_COLOURS[index % len(SENSOR_COLOURS)]
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -126,7 +131,7 @@ def estimate_up(joints: np.ndarray) -> np.ndarray:
     """The world's vertical (3,) from skeletons (..., 25, 3): mean SpineBase -> SpineShoulder
     direction; (0, 1, 0) when no torso is available."""
     joints = check_shape(joints, (..., N_JOINTS, 3), "joints").reshape(-1, N_JOINTS, 3)
-    spine = joints[:, 20] - joints[:, 0]
+    spine = joints[:, Joint.SpineShoulder] - joints[:, Joint.SpineBase]
     spine = spine[np.isfinite(spine).all(axis=1)]
     norms = np.linalg.norm(spine, axis=1)
     spine = spine[norms > 0.1] / norms[norms > 0.1, None]
