@@ -225,7 +225,7 @@ def _charuco_detector(board: Board):
     import cv2
 
     # OpenCV's defaults: the ChArUco corners get their own cornerSubPix; refining the marker corners
-    # first only moves that start (it changed the real tutorial set's fx by 0.4 %, not its accuracy).
+    # first only moves that start (see docs/decisions.md, "Detection: OpenCV's default corner refinement").
     charuco_params = cv2.aruco.CharucoParameters()
     charuco_params.tryRefineMarkers = True  # recover markers missed at the first pass from the board layout
     return (cv2.aruco.CharucoDetector(board.cv_board(), charuco_params, cv2.aruco.DetectorParameters()),

@@ -297,8 +297,8 @@ FACING_DEG: Final = 120.0
 SIGMA_LIMIT: Final = 3.0  # an ICP correction beyond 3 sigma of the marker estimate is a slip
 # A direction whose PlaneConstraint eigenvalue is below 1 % of the largest is weakly constrained: the
 # clouds slide along it with little change of the residual, so ICP moving a marker start along it is not
-# evidence. Measured weak motion: sample session 71 mm (its ICP pose 0.48 deg, 71 mm off the truth), arc
-# seed 1 of benchmarks/icp.py 25 mm (a 46 mm slip); pairs ICP corrects in the tests at most 12 mm.
+# evidence. MAX_WEAK_CORRECTION_M lies above the weak motion of ICP corrections that are right and below
+# that of slips (see docs/decisions.md, "ICP: weak-motion guard instead of solution remapping").
 WEAK_RATIO: Final = 0.01
 MAX_WEAK_CORRECTION_M: Final = 0.02
 
