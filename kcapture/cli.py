@@ -14,7 +14,7 @@ import logging
 import sys
 
 from kcapture import __version__
-from kcapture.errors import KcaptureError
+from kcapture.errors import KcaptureError, UsageError
 
 # Subcommand modules, in the order `kcapture --help` lists them.
 COMMAND_MODULES = (
@@ -47,7 +47,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI. Returns 0 on success, 1 on a failed run, 2 on a usage error."""
+    """Run the CLI. Returns 0 on success, 1 on a failed run, 2 on a usage error, 130 on Ctrl-C.
+
+    Errors, one way: a `KcaptureError` (bad input file, failed estimate) and an `OSError` (a file
+    that cannot be read or written, a port that cannot be bound) are one line and exit 1; a
+    `UsageError` (a bad flag value) is one line and exits 2, as argparse's own usage errors do;
+    anything else is a bug, reported as one "internal error" line with a hint to rerun with
+    `--debug`, which shows the traceback instead.
+    """
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -57,15 +64,27 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2
+    prefix = f"kcapture {args.command}"
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("kcapture: interrupted", file=sys.stderr)
         return 130
-    except (KcaptureError, ValueError, OSError) as e:
+    except UsageError as e:
         if args.debug:
             raise
-        print(f"kcapture {args.command}: error: {one_line(e)}", file=sys.stderr)
+        print(f"{prefix}: error: {one_line(e)}", file=sys.stderr)
+        return 2
+    except (KcaptureError, OSError) as e:
+        if args.debug:
+            raise
+        print(f"{prefix}: error: {one_line(e)}", file=sys.stderr)
+        return 1
+    except Exception as e:  # a bug, not the user's mistake
+        if args.debug:
+            raise
+        print(f"{prefix}: internal error: {type(e).__name__}: {one_line(e)} "
+              "(a bug in kcapture; rerun with --debug for the traceback)", file=sys.stderr)
         return 1
 
 
@@ -92,9 +111,11 @@ def configure_logging(debug: bool = False) -> None:
     root.setLevel(logging.DEBUG if debug else logging.INFO)
 
 
-def one_line(error: BaseException) -> str:
+def one_line(error: BaseException, limit: int = 300) -> str:
+    """The first line of an error's message, at most `limit` characters."""
     text = str(error).strip() or type(error).__name__
-    return text.splitlines()[0]
+    line = text.splitlines()[0]
+    return line if len(line) <= limit else line[:limit] + "..."
 
 
 if __name__ == "__main__":

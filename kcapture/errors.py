@@ -1,4 +1,10 @@
-"""The project's error types. The CLI prints them as one line and exits 1."""
+"""The project's error types.
+
+The CLI prints a `KcaptureError` as one line and exits 1 (a `UsageError` exits 2). Any other
+exception is a bug: the CLI reports it as an internal error with a hint to rerun with `--debug`.
+"""
+
+import reprlib
 
 
 class KcaptureError(Exception):
@@ -11,3 +17,26 @@ class FormatError(KcaptureError, ValueError):
 
 class CalibrationError(KcaptureError):
     """An estimator could not produce a result; the message gives the counts."""
+
+
+class UsageError(KcaptureError, ValueError):
+    """A bad command-line value (out of range, unknown name, flags that do not go together).
+
+    The CLI reports it as one line and exits 2, as argparse does for its own usage errors.
+    """
+
+
+MAX_QUOTE = 60  # characters of a value quoted in an error message
+_REPR = reprlib.Repr()
+_REPR.maxlevel, _REPR.maxlist, _REPR.maxtuple, _REPR.maxdict, _REPR.maxset = 2, 6, 6, 4, 6
+_REPR.maxstring = _REPR.maxother = _REPR.maxlong = MAX_QUOTE
+
+
+def quote(value: object, limit: int = MAX_QUOTE) -> str:
+    """A short `repr(value)`: at most `limit` characters, nested containers elided.
+
+    Error messages quote values from files and packets through this, so that a huge value (an
+    expanded YAML alias bomb, a megabyte string) gives a short line, built in constant time.
+    """
+    text = _REPR.repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."

@@ -159,11 +159,11 @@ def test_export_bad_input_one_line_error_nothing_written(tmp_path, capsys, fmt):
         "fps 0": ["--fused", str(tmp_path / "f.jsonl"), "--format", fmt, "--fps", "0"],
     }
     for what, argv in cases.items():
-        assert main(["export", *argv, "--out", str(out)]) == 1, what
+        assert main(["export", *argv, "--out", str(out)]) == (2 if what == "fps 0" else 1), what
         err = capsys.readouterr().err.strip()
         assert err.startswith("kcapture export: error:") and "\n" not in err, (what, err)
         assert not out.exists(), what
-    assert main(["export", "--fused", str(tmp_path / "f.jsonl"), "--format", "xls", "--out", str(out)]) == 1
+    assert main(["export", "--fused", str(tmp_path / "f.jsonl"), "--format", "xls", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()
     assert "unknown format 'xls'" in err and "\n" not in err
     assert list(tmp_path.iterdir()) == [tmp_path / "f.jsonl"]

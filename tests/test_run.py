@@ -136,7 +136,7 @@ def test_run_errors_are_one_line(tmp_path, capsys):
     assert "missing.yaml: file not found" in capsys.readouterr().err
     assert main(["run", "--listen", "nowhere"]) == 2
     write_rig(tmp_path / "rig.yaml", make_rig(2))
-    assert main(["run", "--rig", str(tmp_path / "rig.yaml"), "--fusion", "nope"]) == 1
+    assert main(["run", "--rig", str(tmp_path / "rig.yaml"), "--fusion", "nope"]) == 2  # a bad flag value
     assert "unknown fusion mode 'nope'" in capsys.readouterr().err
 
 

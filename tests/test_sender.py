@@ -108,7 +108,7 @@ def test_send_command_streams_a_session_sensor(tmp_path, capsys):
     rx.close()
     assert got == [f for _, f, _ in streams["k1"]]
     assert f"sent {len(got)} datagrams" in capsys.readouterr().err
-    assert main(["send", "--session", str(tmp_path), "--to", f"127.0.0.1:{port}"]) == 1
+    assert main(["send", "--session", str(tmp_path), "--to", f"127.0.0.1:{port}"]) == 2  # no --sensor
 
 
 def _stand_in_body(tracking_id, positions, states, tracked=True):

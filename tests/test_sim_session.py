@@ -104,7 +104,7 @@ def test_deterministic_for_a_seed(tmp_path):
 ])
 def test_bad_options_one_line_and_nothing_written(tmp_path, capsys, bad, message):
     out = tmp_path / "never"
-    assert _simulate(out, "--no-images", *bad) == 1
+    assert _simulate(out, "--no-images", *bad) == 2  # bad flag values are usage errors
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not out.exists() and list(tmp_path.iterdir()) == []

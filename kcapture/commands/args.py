@@ -21,8 +21,26 @@ def host_port(text: str) -> tuple[str, int]:
     return host or DEFAULT_HOST, number
 
 
+def bounded_float(low: float, high: float):
+    """An argparse type: a finite number in [low, high] (NaN, inf and 1e9 are usage errors, exit 2)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text[:40]!r}") from None
+        if not low <= value <= high:  # False for NaN
+            raise argparse.ArgumentTypeError(f"expected {low:g} to {high:g}, got {text[:40]}")
+        return value
+    return parse
+
+
+MAX_FPS: Final = 240.0  # above any depth sensor's body-tracking rate; bounds the ticks per second
+MAX_LATENCY_MS: Final = 10_000.0
+
+
 def add_alignment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fusion", default=None, help="fusion mode (default: robust)")
-    p.add_argument("--latency-ms", type=float, default=50.0,
+    p.add_argument("--latency-ms", type=bounded_float(0.0, MAX_LATENCY_MS), default=50.0,
                    help="how long a tick waits for late sensors (default 50)")
-    p.add_argument("--fps", type=float, default=30.0, help="the sensors' frame rate (default 30)")
+    p.add_argument("--fps", type=bounded_float(1.0, MAX_FPS), default=30.0,
+                   help="the sensors' frame rate (default 30)")

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from kcapture.errors import UsageError
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -38,7 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from kcapture.formats.fileio import atomic_write_bytes
 
     if args.min_views < 3:
-        raise ValueError(f"--min-views: expected at least 3, got {args.min_views}")
+        raise UsageError(f"--min-views: expected at least 3, got {args.min_views}")
     name = args.camera_name or args.out.stem
     board = read_board(args.board)
     paths = find_images(args.images)

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from kcapture.errors import KcaptureError
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
                                                         args.f_max_s, args.prior)
     else:
         if rig.world not in rig.sensors:
-            raise ValueError(f"{args.rig}: world is {rig.world!r}; with --recording the main sensor is "
+            raise KcaptureError(f"{args.rig}: world is {rig.world!r}; with --recording the main sensor is "
                              "the rig's world sensor, so use --session")
         rig, results, dmax, main, n_main = sync_tracks(read_tracks(args.recording, rig), rig, rig.world,
                                                        args.fps, args.f_max_s, args.prior)

@@ -6,6 +6,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from kcapture.errors import UsageError
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -79,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
 
     modes = [m.strip() for m in (args.compare or "").split(",") if m.strip()]
     if args.fused is None and not modes and (args.no_sensors or not args.across_views):
-        raise ValueError("nothing to evaluate: give --fused FILE or --compare MODES")
+        raise UsageError("nothing to evaluate: give --fused FILE or --compare MODES")
     session = read_session(args.session)
     truth = None if args.across_views else read_truth(truth_path(session, args.take))
     need_rig = modes or not args.no_sensors

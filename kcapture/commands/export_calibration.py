@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from kcapture.errors import UsageError
+
 FORMATS = ("anipose",)
 
 
@@ -26,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
     from kcapture.formats.rig import read_rig
 
     if args.format not in FORMATS:
-        raise ValueError(f"unknown format {args.format!r} (known: {', '.join(FORMATS)})")
+        raise UsageError(f"unknown format {args.format!r} (known: {', '.join(FORMATS)})")
     rig = read_rig(args.rig)
     intrinsics = rig_intrinsics(rig, args.rig, args.intrinsics)
     write_anipose(args.out, rig, intrinsics)

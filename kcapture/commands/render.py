@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import dataclass
 from pathlib import Path
+
+from kcapture.errors import FormatError, KcaptureError, UsageError
 
 log = logging.getLogger(__name__)
 
@@ -79,69 +80,16 @@ def register(sub) -> None:
 # Inputs
 
 
-@dataclass(frozen=True, eq=False)
-class SensorTrack:
-    """One sensor's recorded bodies in the world frame: t (N,) world seconds, sorted; per frame
-    joints (B, 25, 3) world metres and states (B, 25)."""
-
-    name: str
-    index: int  # the sensor's position in the rig, which picks its colour
-    t: object
-    joints: list
-    states: list
-
-
-def load_tracks(session_dir: Path, rig, take: str) -> list[SensorTrack]:
-    """The rig's sensors' recordings of `take`, mapped to world time and frame (missing ones skipped)."""
-    import numpy as np
-
-    from kcapture.formats.protocol import Kind
-    from kcapture.formats.recording import decode_recording
-    from kcapture.formats.session import read_session
-    from kcapture.transforms import apply
-
-    session = read_session(session_dir)
-    tracks = []
-    for index, (name, calib) in enumerate(rig.sensors.items()):
-        path = session.recording(name, take)
-        if not path.is_file():
-            log.warning("%s: no recording %s; its skeletons are not drawn", name, path)
-            continue
-        t, joints, states = [], [], []
-        for frame in decode_recording(path)[0]:
-            if frame.kind != Kind.BODY_FRAME:
-                continue
-            t.append(frame.timestamp_s + calib.time_offset)
-            joints.append(apply(calib.T_world_from_sensor, frame.positions))
-            states.append(frame.states)
-        order = np.argsort(t, kind="stable")
-        tracks.append(SensorTrack(name, index, np.asarray(t)[order], [joints[i] for i in order],
-                                  [states[i] for i in order]))
-    return tracks
-
-
-def bodies_at(track: SensorTrack, t: float, max_dt: float = 0.1):
-    """The track's bodies in its frame nearest to world time t: joints (B, 25, 3), states (B, 25);
-    none when no frame lies within max_dt seconds."""
-    import numpy as np
-
-    if len(track.t) == 0:
-        return np.zeros((0, 25, 3)), np.zeros((0, 25), np.uint8)
-    i = int(np.argmin(np.abs(track.t - t)))
-    if abs(track.t[i] - t) > max_dt:
-        return np.zeros((0, 25, 3)), np.zeros((0, 25), np.uint8)
-    return track.joints[i], track.states[i]
-
-
 def _load_skeleton_inputs(args):
     from kcapture.formats.fused import read_fused
     from kcapture.formats.rig import read_rig
+    from kcapture.render.tracks import load_tracks
 
     frames = list(read_fused(args.fused))
     if not frames:
-        raise ValueError(f"{args.fused}: no fused frames")
+        raise FormatError(f"{args.fused}: no fused frames")
     if (args.session is None) != (args.rig is None):
-        raise ValueError("--session and --rig go together (the rig maps the recordings to the world)")
+        raise UsageError("--session and --rig go together (the rig maps the recordings to the world)")
     rig = read_rig(args.rig) if args.rig else None
     tracks = load_tracks(args.session, rig, args.take) if rig else []
     return frames, rig, tracks
@@ -155,7 +103,7 @@ def write_png(path: Path, image_rgb) -> None:
 
     ok, data = cv2.imencode(".png", image_rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
     if not ok:
-        raise ValueError(f"{path}: OpenCV could not encode the picture")
+        raise KcaptureError(f"{path}: OpenCV could not encode the picture")
     atomic_write_bytes(path, data.tobytes())
 
 
@@ -176,84 +124,18 @@ def _caption(image, lines: list[tuple[str, tuple]], origin=(12, 28)) -> None:
 # Skeletons
 
 
-class SkeletonScene:
-    """Builds the skeleton pictures of one take with a camera fixed over the whole take."""
-
-    def __init__(self, frames, rig, tracks, view: str, size: tuple[int, int], rig_intrinsics=None,
-                 focus=None):
-        import numpy as np
-
-        from kcapture import render
-        from kcapture.formats.fused import to_arrays
-
-        self.rig, self.tracks = rig, tracks
-        _, fused, _ = to_arrays(frames)
-        for fr in frames:  # every body of a several-person take counts for the framing
-            fused = np.concatenate([fused] + [b.joints[None] for b in fr.bodies[1:]])
-        self.up = render.estimate_up(fused)
-        feet = fused[:, [14, 15, 18, 19]] @ self.up
-        # framed on the `focus` frame when given (one picture), else on the whole take (a sequence)
-        shown = fused if focus is None else np.array([b.joints for b in focus.bodies]).reshape(-1, 3)
-        center, radius = render.framing(shown, min_radius=1.1)
-        floor = float(np.nanmin(feet)) if np.isfinite(feet).any() else float(center @ self.up) - 0.9
-        self.floor_center = center + (floor - center @ self.up) * self.up
-        self.camera = render.camera_preset(view, center, radius, size, up=self.up)
-        self.static = (render.grid_primitives(self.floor_center, self.up, size_m=6.0)
-                       + render.axes_primitives(0.4))
-        if rig is not None:
-            for i, calib in enumerate(rig.sensors.values()):
-                intr = (rig_intrinsics or {}).get(calib.name)
-                if intr is not None:
-                    self.static += render.frustum_primitives(
-                        calib.T_world_from_sensor, intr, render.SENSOR_COLOURS[i % 8], depth_m=0.25)
-
-    def primitives(self, frame) -> list:
-        from kcapture import render
-
-        out = list(self.static)
-        for track in self.tracks:
-            joints, states = bodies_at(track, frame.t)
-            colour = render.SENSOR_COLOURS[track.index % len(render.SENSOR_COLOURS)]
-            for b in range(len(joints)):
-                out += render.skeleton_primitives(joints[b], states[b], colour, joint_radius=0.018,
-                                                  bone_width_px=2.5)
-        for body in frame.bodies:
-            out += render.skeleton_primitives(body.joints, body.state, render.FUSED_COLOUR,
-                                              joint_radius=0.032, bone_width_px=5.0)
-        return out
-
-    def legend(self, frame) -> list[tuple[str, tuple]]:
-        from kcapture import render
-
-        lines = [(f"frame {frame.frame}  t {frame.t:.3f} s  {len(frame.bodies)} fused", render.FUSED_COLOUR)]
-        lines += [(f"{t.name}", render.SENSOR_COLOURS[t.index % len(render.SENSOR_COLOURS)])
-                  for t in self.tracks]
-        return lines
-
-
-def _intrinsics_of(rig) -> dict:
-    """Each sensor's intrinsics from the file rig.yaml names, or the Kinect default (for drawing)."""
-    from kcapture.formats.camera import Intrinsics
-
-    found = rig.intrinsics_found() if rig else {}
-    for name in (rig.sensors if rig else ()):
-        if name not in found:
-            log.info("%s: no intrinsics file next to the rig; drawing with the Kinect v2 default", name)
-            found[name] = Intrinsics.kinect_default(name)
-    return found
-
-
 def run_skeleton(args: argparse.Namespace) -> int:
     import time
 
     from kcapture.render import Renderer
+    from kcapture.render.skeletons import SkeletonScene, drawing_intrinsics
 
     frames, rig, tracks = _load_skeleton_inputs(args)
     chosen = [fr for fr in frames if fr.frame == args.frame]
     if not chosen:
-        raise ValueError(f"{args.fused}: no fused frame {args.frame} "
+        raise KcaptureError(f"{args.fused}: no fused frame {args.frame} "
                          f"(frames {frames[0].frame} to {frames[-1].frame})")
-    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, _intrinsics_of(rig),
+    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, drawing_intrinsics(rig),
                           focus=chosen[0])
     start = time.perf_counter()
     with Renderer(args.size) as renderer:
@@ -285,11 +167,12 @@ def run_sequence(args: argparse.Namespace) -> int:
     import numpy as np
 
     from kcapture.render import Renderer
+    from kcapture.render.skeletons import SkeletonScene, drawing_intrinsics
 
     if args.every < 1:
-        raise ValueError(f"--every: expected a positive number of frames, got {args.every}")
+        raise UsageError(f"--every: expected a positive number of frames, got {args.every}")
     frames, rig, tracks = _load_skeleton_inputs(args)
-    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, _intrinsics_of(rig))
+    scene = SkeletonScene(frames, rig, tracks, args.view, args.size, drawing_intrinsics(rig))
     chosen = frames[::args.every]
     dt = np.diff([fr.t for fr in frames])
     fps = 1.0 / float(np.median(dt)) / args.every if len(dt) and np.median(dt) > 0 else 30.0 / args.every
@@ -325,63 +208,6 @@ def run_sequence(args: argparse.Namespace) -> int:
 # Clouds
 
 
-def sensor_clouds(session_dir: Path, rig, intrinsics: dict, stride: int = 2) -> dict:
-    """Each sensor's extrinsics/depth.png as points (N, 3) in the world frame of `rig`."""
-    import cv2
-    import numpy as np
-
-    from kcapture.formats.camera import depth_to_points
-    from kcapture.formats.session import read_session
-    from kcapture.transforms import T_sensor_from_cv, apply
-
-    if stride < 1:
-        raise ValueError(f"--stride: expected a positive integer, got {stride}")
-    session = read_session(session_dir)
-    clouds = {}
-    for name, calib in rig.sensors.items():
-        path = session.extrinsics_dir(name) / "depth.png"
-        depth_mm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if depth_mm is None:
-            log.warning("%s: no depth picture %s; its cloud is not drawn", name, path)
-            continue
-        intr = intrinsics[name]
-        if depth_mm.ndim != 2 or (depth_mm.shape[1], depth_mm.shape[0]) != intr.image_size:
-            raise ValueError(f"{path}: expected a {intr.image_size[0]}x{intr.image_size[1]} depth picture, "
-                             f"got shape {depth_mm.shape}")
-        points_cv = depth_to_points(intr, depth_mm.astype(float) / 1000.0)[::stride, ::stride]
-        points = points_cv.reshape(-1, 3)
-        clouds[name] = apply(calib.T_world_from_sensor @ T_sensor_from_cv,
-                             points[np.isfinite(points).all(axis=1)])
-    return clouds
-
-
-def cloud_primitives(rig, clouds: dict, intrinsics: dict) -> list:
-    """Clouds (one colour per sensor, in rig order), the sensors' frusta and the world axes."""
-    from kcapture import render
-
-    out = render.axes_primitives(0.5, 0.015)
-    for i, (name, calib) in enumerate(rig.sensors.items()):
-        colour = render.SENSOR_COLOURS[i % len(render.SENSOR_COLOURS)]
-        if name in clouds:
-            out.append(render.cloud_primitive(clouds[name], colour, 3.0))
-        out += render.frustum_primitives(calib.T_world_from_sensor, intrinsics[name], colour, 0.4, 2.5)
-    return out
-
-
-def colour_mixing_of(renderer, rig, clouds: dict, center, radius: float) -> float:
-    """How much the sensors' colours mix, seen from above with the clouds alone (points of 4 px):
-    a shared surface interleaves the colours of sensors that agree (`render.colour_mixing`)."""
-    from kcapture import render
-
-    names = list(rig.sensors)
-    colours = [render.SENSOR_COLOURS[i % len(render.SENSOR_COLOURS)] for i in range(len(names))]
-    camera = render.camera_preset("top", center, radius, renderer.image_size)
-    image = renderer.render([render.cloud_primitive(clouds[n], colours[i], 4.0)
-                             for i, n in enumerate(names) if n in clouds], camera)
-    labels = render.label_colours(image, renderer.displayed_colours(colours))
-    return render.colour_mixing(labels, len(names), radius_px=2)
-
-
 def run_clouds(args: argparse.Namespace) -> int:
     import time
 
@@ -389,6 +215,8 @@ def run_clouds(args: argparse.Namespace) -> int:
 
     from kcapture import render
     from kcapture.formats.rig import read_rig
+    from kcapture.render.clouds import cloud_primitives, colour_mixing_of, sensor_clouds
+    from kcapture.render.skeletons import drawing_intrinsics
 
     rigs = [("after", args.rig)] + ([("before", args.before)] if args.before else [])
     panels = []
@@ -397,10 +225,10 @@ def run_clouds(args: argparse.Namespace) -> int:
     try:
         for label, path in rigs:
             rig = read_rig(path)
-            intrinsics = _intrinsics_of(rig)
+            intrinsics = drawing_intrinsics(rig)
             clouds = sensor_clouds(args.session, rig, intrinsics, args.stride)
             if not clouds:
-                raise ValueError(f"{args.session}: no sensor of {path.name} has an extrinsics/depth.png")
+                raise FormatError(f"{args.session}: no sensor of {path.name} has an extrinsics/depth.png")
             if renderer is None:  # one camera for both pictures, framed on the "after" clouds
                 center, radius = render.framing(np.concatenate(list(clouds.values())), 1.5, 1.0)
                 camera = render.camera_preset(args.view, center, radius, args.size)
@@ -408,7 +236,7 @@ def run_clouds(args: argparse.Namespace) -> int:
             image = renderer.render(cloud_primitives(rig, clouds, intrinsics), camera)
             mixing = colour_mixing_of(renderer, rig, clouds, center, radius)
             _caption(image, [(f"{label}: {path.name}  colour mixing {mixing:.2f}", render.FUSED_COLOUR)]
-                     + [(name, render.SENSOR_COLOURS[i % 8]) for i, name in enumerate(rig.sensors)])
+                     + [(name, render.sensor_colour(i)) for i, name in enumerate(rig.sensors)])
             panels.append((label, image, mixing, sum(len(c) for c in clouds.values())))
     finally:
         if renderer is not None:

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from kcapture.commands.args import host_port
+from kcapture.errors import FormatError, UsageError
 
 
 def register(sub) -> None:
@@ -32,19 +33,19 @@ def run(args: argparse.Namespace) -> int:
 
     if args.session:
         if not args.sensor:
-            raise ValueError("--session needs --sensor (the sensor to stream)")
+            raise UsageError("--session needs --sensor (the sensor to stream)")
         session = read_session(args.session)
         path = session.recording(session.sensor(args.sensor).id, args.take)
         sensor_id = args.sensor_id if args.sensor_id is not None else session.sensor(args.sensor).sensor_id
     else:
         if args.sensor:
-            raise ValueError("--sensor goes with --session")
+            raise UsageError("--sensor goes with --session")
         path, sensor_id = args.recording, args.sensor_id
     if sensor_id is not None and not 0 <= sensor_id < 65535:
-        raise ValueError(f"--sensor-id must be 0 to 65534, got {sensor_id}")
+        raise UsageError(f"--sensor-id must be 0 to 65534, got {sensor_id}")
     records = list(read_recording(path))
     if not records:
-        raise ValueError(f"{path}: the recording is empty")
+        raise FormatError(f"{path}: the recording is empty")
     pace = f"{args.rate:g} Hz" if args.rate else "the recorded pace"
     print(f"kcapture send: {len(records)} datagrams from {path} to {args.to[0]}:{args.to[1]} at {pace}"
           f"{f' x{args.speed:g}' if args.speed != 1 else ''}{', looping' if args.loop else ''}",

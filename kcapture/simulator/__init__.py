@@ -13,6 +13,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.errors import UsageError
 from kcapture.formats.camera import Intrinsics
 from kcapture.formats.protocol import Frame
 from kcapture.formats.rig import Rig, SensorCalib
@@ -45,18 +46,18 @@ class SimConfig:
 
     def __post_init__(self):
         if self.layout not in LAYOUTS:
-            raise ValueError(f"layout: unknown layout {self.layout!r} (known: {', '.join(LAYOUTS)})")
+            raise UsageError(f"layout: unknown layout {self.layout!r} (known: {', '.join(LAYOUTS)})")
         if not isinstance(self.n_sensors, int) or not 1 <= self.n_sensors <= MAX_SENSORS:
-            raise ValueError(f"sensors: expected 1 to {MAX_SENSORS} sensors, got {self.n_sensors}")
+            raise UsageError(f"sensors: expected 1 to {MAX_SENSORS} sensors, got {self.n_sensors}")
         if not isinstance(self.n_people, int) or not 1 <= self.n_people <= MAX_PEOPLE:
-            raise ValueError(f"people: expected 1 to {MAX_PEOPLE} people, got {self.n_people}")
+            raise UsageError(f"people: expected 1 to {MAX_PEOPLE} people, got {self.n_people}")
         object.__setattr__(self, "motions", check_motions(self.motions))
         if not self.duration > 0:
-            raise ValueError(f"duration: expected a positive number of seconds, got {self.duration}")
+            raise UsageError(f"duration: expected a positive number of seconds, got {self.duration}")
         if not 0.0 <= self.loss < 1.0:
-            raise ValueError(f"loss: expected a probability in [0, 1), got {self.loss}")
+            raise UsageError(f"loss: expected a probability in [0, 1), got {self.loss}")
         if not self.fps > 0:
-            raise ValueError(f"fps: expected a positive frame rate, got {self.fps}")
+            raise UsageError(f"fps: expected a positive frame rate, got {self.fps}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,7 +163,7 @@ def simulate_take(config: SimConfig, sim_rig: SimRig, motions=None, duration: fl
     motions = check_motions(config.motions if motions is None else motions)
     duration = float(config.duration if duration is None else duration)
     if not duration > 0:
-        raise ValueError(f"duration: expected a positive number of seconds, got {duration}")
+        raise UsageError(f"duration: expected a positive number of seconds, got {duration}")
     seed = config.seed if seed is None else seed
     stream = int(round(start * 1000))
     choreo = Choreography.random(np.random.default_rng([seed, 2]), config.n_people, motions, start, duration)

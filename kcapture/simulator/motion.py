@@ -12,6 +12,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.errors import UsageError
 from kcapture.skeleton import N_JOINTS, Joint
 
 MOTIONS: Final = ("calib", "walk", "turn", "arms", "squat", "pass", "stand")
@@ -238,10 +239,10 @@ def check_motions(motions) -> tuple[str, ...]:
     """Validate motion names; ValueError names the unknown one and the known ones."""
     motions = tuple(motions)
     if not motions:
-        raise ValueError("motions: need at least one motion")
+        raise UsageError("motions: need at least one motion")
     for m in motions:
         if m not in _MOTION_FUNCS:
-            raise ValueError(f"unknown motion {m!r} (known: {', '.join(MOTIONS)})")
+            raise UsageError(f"unknown motion {m!r} (known: {', '.join(MOTIONS)})")
     return motions
 
 
