@@ -243,3 +243,23 @@ def test_robot_sink_sends_json_datagrams_and_follows_one_body(receiver):
     assert got[1]["angles"]["LShoulderRoll"] == pytest.approx(1.562)
     assert got[2]["angles"]["LShoulderPitch"] == pytest.approx(np.pi / 2, abs=0.02)  # 1 s: within speed
     assert got[2]["angles"]["LShoulderRoll"] == pytest.approx(0.0087)  # roll 0, clamped to Pepper's min
+
+
+def test_osc_sink_sends_known_rotations_as_quaternions(receiver):
+    from dataclasses import replace
+
+    rng = np.random.default_rng(5)
+    J = rng.uniform(-2, 2, (N_JOINTS, 3))
+    q = rng.normal(size=(N_JOINTS, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q[7] = np.nan  # HandLeft's rotation unknown
+    frame = _frame(3, 0.1, [(4, J, np.full(N_JOINTS, 2, np.uint8))])
+    frame.bodies[0] = replace(frame.bodies[0], rotations=q)
+    sink = OscSink("127.0.0.1", receiver.getsockname()[1])
+    sink.write(frame)
+    sink.close()
+    by_address = dict(decode_osc(receiver.recv(65536)))
+    assert len(by_address) == 25 + 24 and "/bodies/4/rotations/HandLeft" not in by_address
+    for j, name in enumerate(JOINT_NAMES):
+        if j != 7:
+            assert np.allclose(by_address[f"/bodies/4/rotations/{name}"], q[j], atol=1e-6)

@@ -130,14 +130,18 @@ def _rest_frame(p0: np.ndarray, s0: np.ndarray) -> np.ndarray:
 
 
 def _kabsch(rest: np.ndarray, observed: np.ndarray) -> np.ndarray:
-    """Rotations (F, 3, 3) minimising sum_c |R rest_c - observed_c|^2; rest (C, 3), observed (F, C, 3)."""
+    """Rotations (F, 3, 3) minimising sum_c |R rest_c - observed_c|^2; rest (C, 3), observed (F, C, 3);
+    NaN where an observed child is NaN."""
     H = np.einsum("ci,fcj->fij", rest, observed)
-    U, _, Vt = np.linalg.svd(H)
+    out = np.full_like(H, np.nan)  # NaN where a child is missing (live rotations)
+    ok = np.isfinite(H).all(axis=(1, 2))
+    U, _, Vt = np.linalg.svd(H[ok])
     d = np.sign(np.linalg.det(np.swapaxes(Vt, -1, -2) @ np.swapaxes(U, -1, -2)))
-    D = np.zeros_like(H)
+    D = np.zeros_like(H[ok])
     D[:, 0, 0] = D[:, 1, 1] = 1.0
     D[:, 2, 2] = np.where(d == 0, 1.0, d)
-    return np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+    out[ok] = np.swapaxes(Vt, -1, -2) @ D @ np.swapaxes(U, -1, -2)
+    return out
 
 
 def build_skeleton(joints: np.ndarray) -> BvhSkeleton:
