@@ -151,7 +151,58 @@ def main() -> int:
             dt = timed(fn)
             print(f"{name:14s} {1000 * dt:8.1f} ms  {len(frames) / dt:9.0f} frames/s  "
                   f"{dt / base:5.2f} x baseline")
+        live_outputs(frames, tmp)
     return 0
+
+
+def live_outputs(frames: list[FusedFrame], tmp: Path) -> None:
+    """Per-frame cost of each live output against encoding the frame as a JSON line."""
+    from kcapture.export.osc import body_bundle
+    from kcapture.export.rotations import WithRotations
+    from kcapture.formats.fused import frame_to_json
+
+    frames = [fr for fr in frames if fr.bodies]
+
+    class Replay:
+        def __init__(self):
+            self.it = iter(frames)
+
+        def step(self, frame, t, views):
+            return next(self.it)
+
+    def per_frame(fn, items) -> float:
+        start = time.perf_counter()
+        for item in items:
+            fn(item)
+        return (time.perf_counter() - start) / len(items)
+
+    base = per_frame(frame_to_json, frames)
+    stage = WithRotations(Replay())
+    rotated = []
+    costs = {"rotations stage": per_frame(lambda fr: rotated.append(stage.step(fr.frame, fr.t, [])), frames),
+             "json line with rotations": per_frame(frame_to_json, rotated),
+             "osc bundle (python-osc)": per_frame(lambda fr: [body_bundle(b) for b in fr.bodies], frames),
+             "osc bundle with rotations": per_frame(lambda fr: [body_bundle(b) for b in fr.bodies], rotated)}
+    try:
+        from kcapture.export.lsl import LslSink
+
+        lsl = LslSink("kcapture-benchmark", fps=30.0)
+        costs["lsl push"] = per_frame(lsl.write, frames)
+        lsl.close()
+    except ImportError:
+        print("(pylsl not installed: no LSL figure)")
+    try:
+        from kcapture.export.rrd import RerunSink
+
+        rrd = RerunSink(tmp / "b.rrd")
+        costs["rerun log (.rrd)"] = per_frame(rrd.write, frames)
+        rrd.close()
+    except ImportError:
+        print("(rerun-sdk not installed: no rerun figure)")
+    print(f"\nlive outputs per fused frame ({len(frames)} frames of one body); "
+          f"baseline JSON line {1e6 * base:.0f} us")
+    for name, dt in costs.items():
+        print(f"{name:28s} {1e6 * dt:8.0f} us  {dt / base:6.2f} x baseline")
 
 
 if __name__ == "__main__":

@@ -43,9 +43,16 @@ CHILDREN: Final = {j: tuple(c for p, c in BONES if p == j) for j in range(N_JOIN
 ROOT: Final = int(Joint.SpineBase)
 
 
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """u x v over the last axis (3,); np.cross's axis handling costs more than the product here."""
+    return np.stack([u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1],
+                     u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2],
+                     u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]], axis=-1)
+
+
 def _normal(a: int, b: int, c: int):
     """The plane normal (b - a) x (c - b) of a limb (upper and lower bone)."""
-    return lambda J: np.cross(J[:, b] - J[:, a], J[:, c] - J[:, b])
+    return lambda J: _cross(J[:, b] - J[:, a], J[:, c] - J[:, b])
 
 
 def _diff(a: int, b: int):
@@ -122,11 +129,11 @@ def _frame(primary: np.ndarray, twist: np.ndarray, fallback: np.ndarray) -> np.n
     bad = ~(n_perp > MIN_TWIST_SIN * n_twist) | ~np.isfinite(n_perp)
     perp[bad] = (fallback - np.sum(fallback * e1, -1, keepdims=True) * e1)[bad]
     e2, _ = _unit(perp)
-    return np.stack([e1, e2, np.cross(e1, e2)], axis=-1)
+    return np.stack([e1, e2, _cross(e1, e2)], axis=-1)
 
 
 def _rest_frame(p0: np.ndarray, s0: np.ndarray) -> np.ndarray:
-    return np.column_stack([p0, s0, np.cross(p0, s0)])
+    return np.column_stack([p0, s0, _cross(p0, s0)])
 
 
 def _kabsch(rest: np.ndarray, observed: np.ndarray) -> np.ndarray:
