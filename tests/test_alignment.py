@@ -126,7 +126,9 @@ def test_clean_streams_one_tick_per_main_frame_with_every_sensor():
     assert all(set(t.frames) == {"k0", "k1", "k2"} for t in middle)
     assert all(t.reason == "complete" for t in middle)
     # Complete ticks are emitted on the arrival of their last frame (latency 8 ms + jitter), without
-    # waiting for the frame after it.
+    # waiting for the frame after it; except at the start, where the main sensor's first frames are
+    # held until `confirm_frames` of them agree on its clock (then released together, none lost).
+    middle = middle[AlignerConfig().confirm_frames:]
     last = [max(a for s in streams.values() for a, f, _ in s if f is t.frames.get(f"k{f.sensor_id}"))
             for t in middle]
     assert np.allclose([t.ready_s for t in middle], last)
@@ -232,7 +234,12 @@ def test_clock_jump_is_resynchronised_from_seq(caplog):
     check_ticks(ticks, capture_times(streams))  # the frames still land at their true capture times
     assert al.stats()["k1"].resyncs == 1
     inside = [t for t in ticks if t.t < 100 + 119 * PERIOD]
-    assert all(set(t.frames) == {"k0", "k1"} for t in inside[1:])
+    # The jumped frames are held until `confirm_frames` agree (one forged datagram cannot make a
+    # jump); with a 50 ms wait the ticks of the first ones go without k1, every other has it.
+    confirm = AlignerConfig().confirm_frames
+    held = [t for t in inside[1:] if 100 + 49.5 * PERIOD < t.t < 100 + (49.5 + confirm) * PERIOD]
+    assert all(set(t.frames) == {"k0", "k1"} for t in inside[1:] if t not in held)
+    assert sum("k1" not in t.frames for t in held) < confirm
 
 
 def test_repeated_clock_jumps_drop_the_sensor(caplog):
@@ -247,7 +254,9 @@ def test_repeated_clock_jumps_drop_the_sensor(caplog):
     assert st.resyncs == 4 and st.clock_dropped == 120 - 40
     after = [t for t in ticks if 100 + 41 * PERIOD < t.t < 100 + 119 * PERIOD]
     assert len(after) == 119 - 41 and all(set(t.frames) == {"k0"} for t in after)
-    assert all(t.reason == "complete" for t in after)  # nobody waits for a dropped sensor
+    # Nobody waits for a dropped sensor (once the 4th jump is confirmed, `confirm_frames` later).
+    confirm = AlignerConfig().confirm_frames
+    assert all(t.reason == "complete" for t in after if t.t > 100 + (40 + confirm) * PERIOD)
 
 
 def test_sender_restart_resyncs_by_arrival_time():

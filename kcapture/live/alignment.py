@@ -3,7 +3,8 @@
 Pure logic with an injected clock: the caller passes each frame with its arrival time on the
 collector's monotonic clock (seconds) and calls `advance(now)` when no packet comes. No sockets.
 
-- World time = sensor time + `time_offset` (+ a correction after a detected clock jump).
+Ticks:
+- World time = sensor time + `time_offset` (+ the corrections below; `kcapture.live.clock`).
 - Ticks follow the main sensor's frames; where a main frame is lost, or while the main sensor is
   silent, they continue on its 30 Hz grid (a world clock).
 - Each tick takes, per sensor, the frame nearest in world time within half a frame (the paper's
@@ -14,9 +15,24 @@ collector's monotonic clock (seconds) and calls `advance(now)` when no packet co
   would be farther from the tick (this saves up to a frame of latency).
 - A sensor silent for more than `inactive_after_s` is inactive (nobody waits for it); its next frame
   makes it active again.
-- A clock jump (timestamps that disagree with `seq` by more than `jump_threshold_s`) is re-synchronised
-  from `seq` with a warning; a sensor that jumps more than `max_resyncs` times is dropped.
-  A sender restart (seq going far back) re-synchronises from the arrival times.
+
+Clocks, judged with both clocks (the sensor's timestamps and the arrival times); `seq` is a hint:
+- A frame's arrival lag (arrival - world time) is checked against the sensor's lag floor. Within
+  `offset_tolerance_frames` it is good, whatever happened in between: a gap in sensor time matched by
+  the same gap in arrivals is a pause or a stall (the mapping is kept, the frames missing counted).
+- A frame out of line is held, not used. If `confirm_frames` held frames agree on one new lag (within
+  1.5 frames) before a good frame comes, the sensor's clock changed: a clock jump (re-synchronised
+  exactly from `seq` when seq runs on with the arrivals, else from the arrival times) or, when seq and
+  timestamp both went back, a sender restart (re-based from the arrival times). A good frame first
+  means the held ones were delayed (kept, usually late) or forged (dropped as implausible). A sensor
+  that jumps more than `max_resyncs` times is dropped.
+- A sensor's first frames: checked against the lag of the sensors already trusted (the main one
+  first); off by more than the tolerance, they are held until `confirm_frames` agree, then the offset
+  is re-estimated from the arrivals (a warning names the sensor and the size) and kept for the run.
+  Without any trusted sensor (the start), `confirm_frames` frames must agree with one another; other
+  sensors wait up to `inactive_after_s` for the main sensor to set the reference.
+- The drift of each sensor against the main one is estimated online from the arrival lags (a robust
+  line over `drift_window_s`, applied once it spans `drift_min_span_s`).
 
 Every decision depends only on the frames pushed and their arrival times (time-driven events are
 processed in time order), so a replay of the same packets with the same arrival times gives the same
@@ -34,17 +50,20 @@ from typing import Final
 
 from kcapture.formats.protocol import Frame, seq_delta
 from kcapture.formats.rig import Rig
+from kcapture.live.clock import ClockHealth, Held, SensorClock, find_cluster
 
 log = logging.getLogger(__name__)
 
 EPS_S: Final = 1e-6  # float slack when comparing world times (one microsecond, the wire resolution)
-RESTART_S: Final = 10.0  # a seq step back (or forward) of more than this many seconds of frames is a restart
-MAX_SEGMENTS: Final = 8  # clock-correction segments kept per sensor (for reordered frames across a jump)
+RESTART_S: Final = 10.0  # the collector's duplicate window restarts after a seq step of this many seconds
+CONSISTENT_FRAMES: Final = 1.5  # held frames agree on a new lag within this many frame periods
+MAX_FILL_S: Final = 10.0  # a tick grid never fills a gap wider than this (it restarts instead)
 
 
 @dataclass(frozen=True)
 class AlignerConfig:
-    """fps: nominal frame rate (Hz); latency_s: the wait for late sensors; the rest as in the module doc."""
+    """fps: nominal frame rate (Hz); latency_s: the wait for late sensors; jump_threshold_s: a gap in
+    sensor time longer than this is reported as a pause; the rest as in the module doc."""
 
     fps: float = 30.0
     latency_s: float = 0.050
@@ -53,13 +72,21 @@ class AlignerConfig:
     max_resyncs: int = 3
     buffer_frames: int = 64
     lag_window_s: float = 2.0
+    confirm_frames: int = 4
+    offset_tolerance_frames: float = 3.0
+    drift_window_s: float = 60.0
+    drift_min_span_s: float = 20.0
 
     def __post_init__(self):
-        for name in ("fps", "latency_s", "inactive_after_s", "jump_threshold_s", "lag_window_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"AlignerConfig.{name} must be positive, got {getattr(self, name)!r}")
+        for name in ("fps", "latency_s", "inactive_after_s", "jump_threshold_s", "lag_window_s",
+                     "offset_tolerance_frames", "drift_window_s", "drift_min_span_s"):
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise ValueError(f"AlignerConfig.{name} must be positive and finite, got {value!r}")
         if self.buffer_frames < 2:
             raise ValueError(f"AlignerConfig.buffer_frames must be at least 2, got {self.buffer_frames}")
+        if self.confirm_frames < 2:
+            raise ValueError(f"AlignerConfig.confirm_frames must be at least 2, got {self.confirm_frames}")
 
     @property
     def period(self) -> float:
@@ -95,30 +122,24 @@ class TrackStats:
     restarts: int
     used: int  # frames that went into a tick
     active: bool
+    implausible: int = 0  # held as out of line with the clock and never confirmed
+    clock: ClockHealth | None = None
 
 
 class _Track:
     """One sensor's buffer (sorted by world time) and clock state."""
 
-    def __init__(self, name: str, time_offset: float):
+    def __init__(self, name: str, time_offset: float, config: AlignerConfig):
         self.name = name
-        self.time_offset = time_offset
+        self.clock = SensorClock(time_offset, config.period, config.drift_window_s, config.drift_min_span_s)
         self.times: list[float] = []
         self.items: list[tuple[float, Frame]] = []  # (arrival_s, frame), parallel to times
         self.latest_t = -math.inf
         self.last_arrival: float | None = None
         self.inactive_seen = True  # the inactivity event was already processed (or never active)
-        self.segments: list[tuple[int, float]] = []  # (first seq, correction s), oldest first
-        self.ref: tuple[int, int] | None = None  # (seq, timestamp_us) of the newest-seq frame
         self.lag: deque[tuple[float, float]] = deque()  # (arrival, arrival - world t), increasing lag
-        self.aligned = self.late = self.clock_dropped = self.resyncs = self.restarts = self.used = 0
+        self.aligned = self.late = self.clock_dropped = self.used = 0
         self.dropped = False
-
-    def correction(self, seq: int) -> float:
-        for first, corr in reversed(self.segments):
-            if seq_delta(seq, first) >= 0:
-                return corr
-        return self.segments[0][1] if self.segments else 0.0
 
     def lag_min(self, now: float, window: float) -> float:
         while self.lag and self.lag[0][0] < now - window:
@@ -135,7 +156,8 @@ class Aligner:
     config: AlignerConfig = field(default_factory=AlignerConfig)
 
     def __post_init__(self):
-        self._tracks = {name: _Track(name, s.time_offset) for name, s in self.rig.sensors.items()}
+        self._tracks = {name: _Track(name, s.time_offset, self.config)
+                        for name, s in self.rig.sensors.items()}
         self.main = self.rig.world if self.rig.world in self.rig.sensors else next(iter(self.rig.sensors))
         self._pending: deque[float] = deque()
         self._last_t: float | None = None  # world time of the last tick materialised
@@ -148,6 +170,10 @@ class Aligner:
         self._lag_mins: dict[str, float] = {}
         self._next_cache: tuple[float, float] | None = None  # (t_prev, next tick time)
         self._count = 0
+        self._first_arrival: float | None = None
+        period = self.config.period
+        self._tol = self.config.offset_tolerance_frames * period
+        self._consistent = CONSISTENT_FRAMES * period
 
     # ---- public ----
 
@@ -155,39 +181,25 @@ class Aligner:
         """Add one decoded frame of sensor `name` that arrived at `arrival_s` (collector clock, s)."""
         arrival_s = float(arrival_s)
         ticks = self.advance(arrival_s)
+        if self._first_arrival is None:
+            self._first_arrival = arrival_s
         tr = self._tracks[name]
         if tr.dropped:
             tr.clock_dropped += 1
             return ticks
-        t = self._world_time(tr, frame, arrival_s)
-        if tr.dropped:
-            tr.clock_dropped += 1
-            return ticks
-        if tr.inactive_seen and tr.last_arrival is not None:
-            log.info("alignment: %s is back after %.1f s", tr.name, arrival_s - tr.last_arrival)
-        tr.last_arrival = arrival_s
-        tr.inactive_seen = False
-        self._next_event = min(self._next_event, arrival_s + self.config.inactive_after_s)
-        lag = arrival_s - t
-        while tr.lag and tr.lag[-1][1] >= lag:
-            tr.lag.pop()
-        tr.lag.append((arrival_s, lag))
-        # Each sensor's window minimum is refreshed when it sends; the estimate is the least of them.
-        self._lag_mins[name] = tr.lag_min(arrival_s, self.config.lag_window_s)
-        self._lag_est = min(self._lag_mins.values())
-        if self._last_emitted is not None and t < self._last_emitted - EPS_S:
-            tr.late += 1
-        else:
-            i = bisect.bisect_right(tr.times, t)
-            tr.times.insert(i, t)
-            tr.items.insert(i, (arrival_s, frame))
-            if len(tr.times) > self.config.buffer_frames:
-                del tr.times[0], tr.items[0]
-            tr.latest_t = max(tr.latest_t, t)
-            tr.aligned += 1
-            if name == self.main:
-                self._anchor = t if self._anchor is None else max(self._anchor, t)
-                self._next_cache = None  # the next tick may snap to this frame
+        was_locked = tr.clock.locked
+        accepted = self._check(tr, frame, arrival_s)
+        inserted = bool(accepted)
+        if tr.clock.locked and not was_locked:  # a new reference: sensors waiting for one may lock
+            for other in self._tracks.values():
+                if not other.clock.locked and other.clock.held and not other.dropped:
+                    for a, f, t in self._acquire(other, arrival_s):
+                        self._insert(other, f, a, t)
+                        inserted = True
+        for a, f, t in accepted:
+            self._insert(tr, f, a, t)
+        if not inserted:
+            return ticks  # held: nothing usable changed
         if not self._pending and name != self.main and self._active(self._tracks[self.main], arrival_s):
             return ticks  # this frame neither completes a tick nor moves the horizon
         return ticks + self._step(arrival_s)
@@ -225,48 +237,191 @@ class Aligner:
         return [self._emit(self._now, "flush") for _ in range(len(self._pending))]
 
     def stats(self) -> dict[str, TrackStats]:
-        return {name: TrackStats(tr.aligned, tr.late, tr.clock_dropped, tr.resyncs, tr.restarts, tr.used,
-                                 self._active(tr, self._now))
-                for name, tr in self._tracks.items()}
+        out = {}
+        for name, tr in self._tracks.items():
+            c, active = tr.clock, self._active(tr, self._now)
+            state = ("dropped" if tr.dropped else "acquiring" if not c.locked else "holding" if c.held
+                     else "ok" if active else "inactive")
+            out[name] = TrackStats(tr.aligned, tr.late, tr.clock_dropped, c.resyncs, c.restarts, tr.used,
+                                   active, c.implausible, c.health(state))
+        return out
 
     # ---- clock ----
 
-    def _world_time(self, tr: _Track, frame: Frame, arrival_s: float) -> float:
-        """World time of a frame (s), detecting clock jumps and restarts from seq and timestamp."""
-        seq, ts = frame.seq, frame.timestamp_us
-        base = ts * 1e-6 + tr.time_offset
-        period = self.config.period
-        if tr.ref is None:
-            tr.ref = (seq, ts)
-            tr.segments = [(seq, 0.0)]
-            return base
-        d = seq_delta(seq, tr.ref[0])
-        if abs(d) * period > RESTART_S:
-            tr.restarts += 1
-            lag = tr.lag_min(arrival_s, math.inf)
-            corr = float(arrival_s - lag - base) if math.isfinite(lag) else 0.0
-            log.warning("alignment: %s restarted (seq %d after %d); re-synchronised by arrival time",
-                        tr.name, seq, tr.ref[0])
-            tr.ref, tr.segments = (seq, ts), [(seq, corr)]
-            tr.lag.clear()
-            self._clear(tr)
-            return base + corr
-        if d > 0:
-            residual = (ts - tr.ref[1]) * 1e-6 - d * period
-            if abs(residual) > self.config.jump_threshold_s:
-                tr.resyncs += 1
-                if tr.resyncs > self.config.max_resyncs:
-                    tr.dropped = True
-                    self._clear(tr)
-                    log.warning("alignment: %s clock jumped %+.3f s, its %d-th jump: sensor dropped",
-                                tr.name, residual, tr.resyncs)
-                    return base
-                corr = tr.segments[-1][1] - residual
-                tr.segments = (tr.segments + [(seq, corr)])[-MAX_SEGMENTS:]
-                log.warning("alignment: %s clock jumped %+.3f s at seq %d; re-synchronised from seq",
-                            tr.name, residual, seq)
-            tr.ref = (seq, ts)
-        return base + tr.correction(seq)
+    def _check(self, tr: _Track, frame: Frame, arrival: float) -> list[tuple[float, Frame, float]]:
+        """The frames of `tr` that become usable with this one: [(arrival, frame, world t)]."""
+        c = tr.clock
+        c.held.append(Held(arrival, frame))
+        if len(c.held) > self.config.buffer_frames:
+            del c.held[0]
+            c.implausible += 1
+        if not c.locked:
+            return self._acquire(tr, arrival)
+        ts = frame.timestamp_us * 1e-6
+        t = c.world(ts)
+        if abs(arrival - t - c.floor()) <= self._tol:  # in line with the mapping (a pause included)
+            c.held.pop()
+            out = self._resolve(tr)
+            self._note(tr, frame, arrival, t)
+            return out + [(arrival, frame, t)]
+        return self._confirm_change(tr)
+
+    def _reference(self, tr: _Track, now: float) -> float | None | str:
+        """The lag floor `tr` is checked against: the main sensor's, else the least of the other trusted
+        sensors'; None when there is none (tr sets the reference); "wait" while a non-main sensor should
+        still give the main one time to start."""
+        main = self._tracks[self.main]
+        if tr is not main and main.clock.locked and not main.dropped:
+            return main.clock.floor()
+        others = [o.clock.floor() for o in self._tracks.values()
+                  if o is not tr and o.clock.locked and not o.dropped]
+        if others:
+            return min(others)
+        if tr is not main and not main.dropped and now - self._first_arrival < self.config.inactive_after_s:
+            return "wait"
+        return None
+
+    def _acquire(self, tr: _Track, now: float) -> list[tuple[float, Frame, float]]:
+        """Try to trust `tr`'s clock from its held frames (at collector time `now`)."""
+        c = tr.clock
+        ref = self._reference(tr, now)
+        if ref == "wait":
+            return []
+        newest = c.held[-1].frame
+        lags = [h.arrival - c.world(h.frame.timestamp_us * 1e-6) for h in c.held]
+        if ref is not None and abs(lags[-1] - ref) <= self._tol:
+            c.lock(newest.timestamp_us * 1e-6)
+            return self._release(tr, ref)
+        cluster = find_cluster(lags, [h.frame.timestamp_us for h in c.held], self._consistent,
+                               self.config.confirm_frames, len(lags) - 1)
+        if not cluster:
+            return []
+        lag = min(lags[i] for i in cluster)
+        if ref is not None:
+            size = lag - ref
+            c.offset += size
+            c.reestimates += 1
+            who = "the main sensor" if self._tracks[self.main].clock.locked else "the other sensors"
+            log.warning("alignment: %s: time_offset is off by %+.3f s against the arrival lag of %s; "
+                        "re-estimated from the arrival times (within a frame), kept until the next "
+                        "calibrate-sync", tr.name, size, who)
+            lag = ref
+        c.lock(c.held[cluster[0]].frame.timestamp_us * 1e-6)
+        return self._release(tr, lag)
+
+    def _confirm_change(self, tr: _Track) -> list[tuple[float, Frame, float]]:
+        """Held frames out of line with the mapping: a new clock once enough agree."""
+        c = tr.clock
+        held = c.held
+        lags = [h.arrival - c.world(h.frame.timestamp_us * 1e-6) for h in held]
+        cluster = find_cluster(lags, [h.frame.timestamp_us for h in held], self._consistent,
+                               self.config.confirm_frames, len(held) - 1)
+        if not cluster:
+            return []
+        floor = c.floor()
+        first = held[cluster[0]].frame
+        ts = first.timestamp_us * 1e-6
+        old_t = c.world(ts)
+        seq0, ts0_us, t0 = c.ref
+        by_seq = [t0 + seq_delta(held[i].frame.seq, seq0) * self.config.period for i in cluster]
+        seq_ok = all(seq_delta(held[i].frame.seq, seq0) > 0 for i in cluster) and all(
+            abs(held[i].arrival - w - floor) <= self._consistent for i, w in zip(cluster, by_seq))
+        restart = seq_delta(first.seq, seq0) < 0  # a clock jump keeps seq counting
+        if seq_ok and not restart:
+            new_t, how = by_seq[0], "seq"
+        else:
+            new_t, how = old_t + min(lags[i] for i in cluster) - floor, "the arrival times"
+        if restart:
+            c.restarts += 1
+            log.warning("alignment: %s restarted (seq %d after %d, clock %+.3f s); re-based from the "
+                        "arrival times", tr.name, first.seq, seq0, (first.timestamp_us - ts0_us) * 1e-6)
+        else:
+            c.resyncs += 1
+            jump = old_t - new_t
+            if c.resyncs > self.config.max_resyncs:
+                tr.dropped = True
+                tr.clock_dropped += len(held)
+                held.clear()
+                self._clear(tr)
+                log.warning("alignment: %s clock jumped %+.3f s, its %d-th jump: sensor dropped",
+                            tr.name, jump, c.resyncs)
+                return []
+            log.warning("alignment: %s clock jumped %+.3f s at seq %d; re-synchronised from %s",
+                        tr.name, jump, first.seq, how)
+        c.rebase(ts, new_t)
+        return self._release(tr, floor)
+
+    def _release(self, tr: _Track, floor: float) -> list[tuple[float, Frame, float]]:
+        """The held frames in line with the (new) mapping, given its lag floor; the rest dropped."""
+        c = tr.clock
+        out = []
+        for h in c.held:
+            t = c.world(h.frame.timestamp_us * 1e-6)
+            if abs(h.arrival - t - floor) <= self._tol:
+                out.append((h.arrival, h.frame, t))
+            else:
+                c.implausible += 1
+        c.held = []
+        for a, f, t in out:
+            self._note(tr, f, a, t)
+        return out
+
+    def _resolve(self, tr: _Track) -> list[tuple[float, Frame, float]]:
+        """A good frame came: the held ones were delayed (kept, their mapping holds) or forged."""
+        c = tr.clock
+        out = []
+        floor = c.floor()
+        for h in c.held:
+            t = c.world(h.frame.timestamp_us * 1e-6)
+            lag = h.arrival - t - floor
+            if 0 < lag <= self.config.buffer_frames * self.config.period:
+                out.append((h.arrival, h.frame, t))
+            elif lag > 0:
+                tr.late += 1
+            else:
+                c.implausible += 1
+        c.held = []
+        return out
+
+    def _note(self, tr: _Track, frame: Frame, arrival: float, t: float) -> None:
+        c = tr.clock
+        if c.ref is not None:
+            gap = (frame.timestamp_us - c.ref[1]) * 1e-6
+            if gap >= self.config.jump_threshold_s:
+                c.pauses += 1
+                log.info("alignment: %s paused %.2f s (its clock and the arrivals agree): mapping kept, "
+                         "%d frames missing", tr.name, gap, max(0, round(gap / self.config.period) - 1))
+        main_slope = self._tracks[self.main].clock.slope
+        c.note(frame, arrival, t, None if tr.name == self.main else main_slope or 0.0)
+
+    def _insert(self, tr: _Track, frame: Frame, arrival_s: float, t: float) -> None:
+        """Put a usable frame into the sensor's buffer (or count it late)."""
+        if tr.inactive_seen and tr.last_arrival is not None:
+            log.info("alignment: %s is back after %.1f s", tr.name, arrival_s - tr.last_arrival)
+        if tr.last_arrival is None or arrival_s > tr.last_arrival:
+            tr.last_arrival = arrival_s
+        tr.inactive_seen = False
+        self._next_event = min(self._next_event, tr.last_arrival + self.config.inactive_after_s)
+        lag = arrival_s - t
+        while tr.lag and tr.lag[-1][1] >= lag:
+            tr.lag.pop()
+        tr.lag.append((arrival_s, lag))
+        # Each sensor's window minimum is refreshed when it sends; the estimate is the least of them.
+        self._lag_mins[tr.name] = tr.lag_min(tr.last_arrival, self.config.lag_window_s)
+        self._lag_est = min(self._lag_mins.values())
+        if self._last_emitted is not None and t < self._last_emitted - EPS_S:
+            tr.late += 1
+            return
+        i = bisect.bisect_right(tr.times, t)
+        tr.times.insert(i, t)
+        tr.items.insert(i, (arrival_s, frame))
+        if len(tr.times) > self.config.buffer_frames:
+            del tr.times[0], tr.items[0]
+        tr.latest_t = max(tr.latest_t, t)
+        tr.aligned += 1
+        if tr.name == self.main:
+            self._anchor = t if self._anchor is None else max(self._anchor, t)
+            self._next_cache = None  # the next tick may snap to this frame
 
     def _clear(self, tr: _Track) -> None:
         self._next_cache = None
@@ -325,7 +480,8 @@ class Aligner:
             self._restart = False
             self._pending.append(first)
             self._last_t = first
-        while True:
+        limit = round(MAX_FILL_S * self.config.fps)
+        for _ in range(limit):
             if self._next_cache is None or self._next_cache[0] != self._last_t:
                 self._next_cache = (self._last_t, self._next_tick_time(self._last_t))
             t = self._next_cache[1]
@@ -333,6 +489,11 @@ class Aligner:
                 return
             self._pending.append(t)
             self._last_t = t
+        # Unreachable with checked clocks; a guard against a burst of output frames all the same.
+        log.warning("alignment: world time leapt %.1f s past the tick grid; the grid skips ahead",
+                    horizon - self._last_t)
+        self._last_t = horizon
+        self._next_cache = None
 
     def _first_tick(self) -> float | None:
         main = self._tracks[self.main]

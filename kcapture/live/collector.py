@@ -28,6 +28,7 @@ from kcapture.formats.protocol import MAX_DATAGRAM, ProtocolError, decode, seq_d
 from kcapture.formats.rig import Rig
 from kcapture.fusion import Fuser, SensorView
 from kcapture.live.alignment import RESTART_S, Aligner, AlignerConfig, Tick
+from kcapture.live.clock import ClockHealth
 from kcapture.skeleton import TrackingState
 
 log = logging.getLogger(__name__)
@@ -67,10 +68,11 @@ class SensorReport:
     """What happened to one sensor's datagrams."""
 
     received: int  # decoded frames with this sensor id (duplicates and late ones included)
-    dropped: dict[str, int]  # reason -> count: address, duplicate, late, clock
+    dropped: dict[str, int]  # reason -> count: address, duplicate, late, clock, implausible
     used: int  # frames that went into a fused tick
     resyncs: int
     active: bool
+    clock: ClockHealth | None = None  # the aligner's view of the sensor's clock (kcapture.live.clock)
 
 
 @dataclass(frozen=True)
@@ -101,7 +103,8 @@ class CollectorStats:
         for name, r in self.sensors.items():
             drops = ", ".join(f"{k} {v}" for k, v in sorted(r.dropped.items()) if v) or "none"
             lines.append(f"  {name}: received {r.received}, used {r.used}, dropped: {drops}"
-                         + (f", clock re-syncs {r.resyncs}" if r.resyncs else ""))
+                         + (f", clock re-syncs {r.resyncs}" if r.resyncs else "")
+                         + (f", clock: {r.clock.summary()}" if r.clock and r.clock.summary() else ""))
         if self.malformed:
             lines.append("  malformed: " + ", ".join(f"{k} {v}" for k, v in sorted(self.malformed.items())))
         if self.unknown_sensor:
@@ -239,8 +242,9 @@ class Collector:
         for name in self.rig.sensors:
             tr = track[name]
             dropped = {"address": self.dropped[name]["address"], "duplicate": self.dropped[name]["duplicate"],
-                       "late": tr.late, "clock": tr.clock_dropped}
-            sensors[name] = SensorReport(self.received[name], dropped, tr.used, tr.resyncs, tr.active)
+                       "late": tr.late, "clock": tr.clock_dropped, "implausible": tr.implausible}
+            sensors[name] = SensorReport(self.received[name], dropped, tr.used, tr.resyncs, tr.active,
+                                         tr.clock)
 
         def pct(values, q):
             return float(np.percentile(values, q)) if values else math.nan
