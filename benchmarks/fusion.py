@@ -69,10 +69,15 @@ def single_sensor(take, sim_rig, name: str) -> SourceReport:
     return evaluate(name, take.capture_world_t[name], ids, joints, states, take.t, take.joints, take.present)
 
 
-def run_fuser(name: str, fuser, tick_list, take) -> tuple[SourceReport, float]:
+def run_fuser_frames(fuser, tick_list) -> tuple[list, float]:
+    """The fused frames of every tick and the seconds per step."""
     start = time.perf_counter()
     frames = [fuser.step(n, t, views) for n, t, views in tick_list]
-    per_frame = (time.perf_counter() - start) / len(tick_list)
+    return frames, (time.perf_counter() - start) / len(tick_list)
+
+
+def run_fuser(name: str, fuser, tick_list, take) -> tuple[SourceReport, float]:
+    frames, per_frame = run_fuser_frames(fuser, tick_list)
     t, ids, joints, states = fused_arrays(frames)
     return evaluate(name, t, ids, joints, states, take.t, take.joints, take.present), per_frame
 

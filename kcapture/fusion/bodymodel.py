@@ -15,6 +15,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.fusion.people import PersonTable
 from kcapture.skeleton import BONES, N_JOINTS
 
 WARMUP: Final = 30  # samples averaged plainly before the exponential average takes over
@@ -23,65 +24,82 @@ ITERATIONS: Final = 3  # Jacobi sweeps over the bones when enforcing
 
 
 _BONES: Final = np.asarray(BONES)
+# (24, 25) incidence of each bone's parent and child joint, to sum per-bone corrections per joint.
+_PARENT_OF: Final = np.eye(N_JOINTS)[_BONES[:, 0]]
+_CHILD_OF: Final = np.eye(N_JOINTS)[_BONES[:, 1]]
+MIN_TOTAL_MOBILITY: Final = 1e-9  # keeps the share of two fixed joints (mobility 0) finite
+MIN_LENGTH_M: Final = 1e-6  # a bone shorter than this has no direction to correct along
 
 
 class BoneModel:
-    """Bone lengths of G people (one row each), learnt and enforced on (G, 25, 3) arrays."""
+    """Bone lengths of many people (one `PersonTable` row each), learnt and enforced on (G, 25, 3)
+    arrays of G people at once (`observe_many`, `enforce_many`) or one person (`observe`, `enforce`)."""
 
     def __init__(self, rate: float = 0.02, outlier_frac: float = 0.25):
         self.rate = rate
         self.outlier_frac = outlier_frac
-        self.lengths: dict[int, np.ndarray] = {}  # person id -> (24,) metres, NaN unknown
-        self.counts: dict[int, np.ndarray] = {}  # person id -> (24,) samples used
+        self.table = PersonTable(lengths=((len(BONES),), np.nan), counts=((len(BONES),), 0.0))
+
+    @property
+    def lengths(self) -> dict[int, np.ndarray]:
+        """person id -> (24,) learnt bone lengths (m), NaN unknown (a copy)."""
+        return {p: self.table.lengths[self.table.row(p)].copy() for p in self.table.ids}
 
     def observe(self, person: int, joints: np.ndarray, trusted: np.ndarray) -> None:
         """Learn from one person's joints (25, 3) where `trusted` (25,) bool marks good joints."""
-        L = self.lengths.setdefault(person, np.full(len(BONES), np.nan))
-        n = self.counts.setdefault(person, np.zeros(len(BONES)))
-        ok = trusted[_BONES[:, 0]] & trusted[_BONES[:, 1]]
-        sample = np.linalg.norm(joints[_BONES[:, 1]] - joints[_BONES[:, 0]], axis=-1)
+        self.observe_many([person], joints[None], trusted[None])
+
+    def observe_many(self, people, joints: np.ndarray, trusted: np.ndarray) -> None:
+        """Learn from G people's (ids) joints (G, 25, 3) where `trusted` (G, 25) marks good joints."""
+        rows = self.table.rows(people)
+        L, n = self.table.lengths[rows], self.table.counts[rows]
+        ok = trusted[:, _BONES[:, 0]] & trusted[:, _BONES[:, 1]]
+        sample = np.linalg.norm(joints[:, _BONES[:, 1]] - joints[:, _BONES[:, 0]], axis=-1)
         with np.errstate(invalid="ignore"):
             off = np.abs(sample - L) > self.outlier_frac * L
         ok &= np.isfinite(sample) & ~((n >= WARMUP) & off)
         gain = np.where(n < WARMUP, 1.0 / (n + 1), self.rate)
-        L[ok] = np.where(n[ok] == 0, sample[ok], L[ok] + gain[ok] * (sample[ok] - L[ok]))
-        n[ok] += 1
+        L = np.where(ok, np.where(n == 0, sample, L + gain * (sample - L)), L)
+        self.table.lengths[rows], self.table.counts[rows] = L, n + ok
 
     def forget(self, keep: set[int]) -> None:
         """Drop the people not in `keep`."""
-        for person in [p for p in self.lengths if p not in keep]:
-            del self.lengths[person], self.counts[person]
+        self.table.forget(keep)
 
     def enforce(self, person: int, joints: np.ndarray, mobility: np.ndarray) -> np.ndarray:
-        """joints (25, 3) with the learnt bones' lengths restored softly; a copy.
+        """One person's joints (25, 3) with the learnt bones' lengths restored softly (see
+        `enforce_many`); a copy."""
+        if person not in self.table:
+            return joints.copy()
+        return self.enforce_many([person], joints[None], mobility[None])[0]
 
-        mobility (25,) in [0, 1]: how freely a joint may move (small for a well-seen joint). Each
+    def enforce_many(self, people, joints: np.ndarray, mobility: np.ndarray) -> np.ndarray:
+        """G people's joints (G, 25, 3) with the learnt bones' lengths restored softly; a copy.
+
+        mobility (G, 25) in [0, 1]: how freely a joint may move (small for a well-seen joint). Each
         bone's length error is corrected by the larger mobility of its two joints, shared between
         them in proportion to their mobilities (a distance constraint of position-based dynamics),
-        over ITERATIONS Jacobi sweeps. Bones not yet learnt, or with a missing joint, are left alone.
+        over ITERATIONS Jacobi sweeps. Bones not yet learnt (or of a person never observed), or with
+        a missing joint, are left alone.
         """
-        out = joints.copy()
-        L = self.lengths.get(person)
-        if L is None:
-            return out
-        ready = self.counts[person] >= MIN_SAMPLES
-        parent, child = _BONES[ready, 0], _BONES[ready, 1]
-        target = L[ready]
-        m_p, m_c = mobility[parent], mobility[child]
-        total = np.maximum(m_p + m_c, 1e-9)
+        rows = self.table.find(people)
+        known = rows >= 0
+        L = np.where(known[:, None], self.table.lengths[np.maximum(rows, 0)], np.nan)
+        ready = known[:, None] & (self.table.counts[np.maximum(rows, 0)] >= MIN_SAMPLES)  # (G, 24)
+        m_p, m_c = mobility[:, _BONES[:, 0]], mobility[:, _BONES[:, 1]]
+        total = np.maximum(m_p + m_c, MIN_TOTAL_MOBILITY)
         strength = np.maximum(m_p, m_c)
+        share_p, share_c = m_p / total, m_c / total
+        out = joints.copy()
         for _ in range(ITERATIONS):
-            vec = out[child] - out[parent]
+            vec = out[:, _BONES[:, 1]] - out[:, _BONES[:, 0]]
             length = np.linalg.norm(vec, axis=-1)
-            ok = np.isfinite(length) & (length > 1e-6)
-            err = np.where(ok, length - target, 0.0)
-            direction = np.where(ok[:, None], vec / np.where(ok, length, 1.0)[:, None], 0.0)
-            step = (strength * err)[:, None] * direction
-            delta = np.zeros_like(out)
-            counts = np.zeros(N_JOINTS)
-            np.add.at(delta, parent, step * (m_p / total)[:, None])
-            np.add.at(delta, child, -step * (m_c / total)[:, None])
-            np.add.at(counts, parent, ok)
-            np.add.at(counts, child, ok)
-            out = out + delta / np.maximum(counts, 1)[:, None]
+            ok = ready & np.isfinite(length) & (length > MIN_LENGTH_M)
+            err = np.where(ok, length - np.where(ok, L, 0.0), 0.0)
+            direction = np.where(ok[..., None], vec / np.where(ok, length, 1.0)[..., None], 0.0)
+            step = (strength * err)[..., None] * direction  # (G, 24, 3)
+            delta = (np.einsum("bj,gbk->gjk", _PARENT_OF, step * share_p[..., None])
+                     - np.einsum("bj,gbk->gjk", _CHILD_OF, step * share_c[..., None]))
+            counts = ok.astype(np.float64) @ (_PARENT_OF + _CHILD_OF)  # (G, 25)
+            out = out + delta / np.maximum(counts, 1)[..., None]
         return out

@@ -15,6 +15,8 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.fusion.people import PersonTable
+
 INIT_SPEED_SIGMA: Final = 1.0  # m/s, prior spread of a joint's velocity when it first appears
 
 
@@ -29,59 +31,87 @@ class KalmanParams:
     max_dt_s: float = 0.5
 
 
-class JointKalman:
-    """Constant-velocity Kalman filters for n joints (n = 25 for a body)."""
+class KalmanBank:
+    """Constant-velocity Kalman filters for many people of n joints each (n = 25 for a body), one
+    row of a `PersonTable` per person; each person has its own filter time."""
 
     def __init__(self, n: int, params: KalmanParams = KalmanParams()):
         self.params = params
         self.q = np.broadcast_to(np.asarray(params.accel_psd, np.float64), (n,)).copy()
-        self.p = np.full((n, 3), np.nan)
-        self.v = np.zeros((n, 3))
-        self.cov = np.zeros((n, 3))  # P00, P01, P11 per joint
-        self.last_seen = np.full(n, -np.inf)
-        self.t: float | None = None
+        self.table = PersonTable(p=((n, 3), np.nan), v=((n, 3), 0.0), cov=((n, 3), 0.0),
+                                 last_seen=((n,), -np.inf), t=((), np.nan))
+
+    def forget(self, keep: set[int]) -> None:
+        """Drop the people not in `keep`."""
+        self.table.forget(keep)
+
+    def predict(self, people, t: float) -> np.ndarray:
+        """Predicted positions (G, n, 3) of people (G ids) at world time t (s), NaN for unknown joints
+        (and for a person never updated or not updated for max_dt_s); no state change."""
+        tab = self.table
+        rows = tab.rows(people)
+        last = tab.t[rows]
+        with np.errstate(invalid="ignore"):
+            valid = np.isfinite(last) & ~(t - last > self.params.max_dt_s)
+        dt = np.where(valid, t - np.where(valid, last, 0.0), np.nan)
+        return tab.p[rows] + tab.v[rows] * dt[:, None, None]
+
+    def update(self, people, t: float, z: np.ndarray, var: np.ndarray) -> np.ndarray:
+        """Advance people (G ids) to t and fuse measurements z (G, n, 3) with variance var (G, n) m^2
+        (NaN z = none). Returns the filtered positions (G, n, 3), NaN where a joint is unknown."""
+        tab = self.table
+        rows = tab.rows(people)
+        last = tab.t[rows]
+        with np.errstate(invalid="ignore"):
+            restart = ~np.isfinite(last) | (t - last > self.params.max_dt_s) | (t < last)
+        dt = np.where(restart, 0.0, t - np.where(restart, 0.0, last))[:, None]  # (G, 1)
+        p, v, cov, last_seen = tab.p[rows], tab.v[rows], tab.cov[rows], tab.last_seen[rows]
+        p[restart] = np.nan
+        last_seen[restart] = -np.inf
+        tab.t[rows] = t
+        q = self.q
+        p00, p01, p11 = cov[..., 0], cov[..., 1], cov[..., 2]
+        p = p + v * dt[..., None]
+        p00 = p00 + 2 * dt * p01 + dt * dt * p11 + q * dt**3 / 3
+        p01 = p01 + dt * p11 + q * dt**2 / 2
+        p11 = p11 + q * dt
+        seen = np.isfinite(z).all(-1) & np.isfinite(var)
+        known = np.isfinite(p).all(-1)
+        new = seen & ~known
+        upd = seen & known
+        s = p00 + np.where(upd, var, 1.0)
+        k0, k1 = np.where(upd, p00 / s, 0.0), np.where(upd, p01 / s, 0.0)
+        innov = np.where(upd[..., None], z - p, 0.0)
+        p = np.where(upd[..., None], p + k0[..., None] * innov, p)
+        v = np.where(upd[..., None], v + k1[..., None] * innov, v)
+        p00, p01, p11 = (1 - k0) * p00, (1 - k0) * p01, p11 - k1 * p01
+        p[new] = z[new]
+        v[new] = 0.0
+        p00, p01 = np.where(new, var, p00), np.where(new, 0.0, p01)
+        p11 = np.where(new, INIT_SPEED_SIGMA**2, p11)
+        last_seen[seen] = t
+        lost = t - last_seen > self.params.max_coast_s
+        p[lost] = np.nan
+        v[lost] = 0.0
+        tab.p[rows], tab.v[rows], tab.last_seen[rows] = p, v, last_seen
+        tab.cov[rows] = np.stack([p00, p01, p11], axis=-1)
+        return p
+
+
+class JointKalman:
+    """Constant-velocity Kalman filters for n joints of one person (a one-row `KalmanBank`)."""
+
+    def __init__(self, n: int, params: KalmanParams = KalmanParams()):
+        self.params = params
+        self._bank = KalmanBank(n, params)
 
     def predict(self, t: float) -> np.ndarray:
         """Predicted positions (n, 3) at world time t (s), NaN for unknown joints; no state change."""
-        if self.t is None or t - self.t > self.params.max_dt_s:
-            return np.full_like(self.p, np.nan)
-        return self.p + self.v * (t - self.t)
+        return self._bank.predict([0], t)[0]
 
     def update(self, t: float, z: np.ndarray, var: np.ndarray) -> np.ndarray:
         """Advance to t and fuse measurements z (n, 3) with variance var (n,) m^2 (NaN z = none).
 
         Returns the filtered positions (n, 3), NaN where a joint is unknown.
         """
-        if self.t is None or t - self.t > self.params.max_dt_s or t < self.t:
-            self.p[:] = np.nan
-            self.last_seen[:] = -np.inf
-            dt = 0.0
-        else:
-            dt = t - self.t
-        self.t = t
-        q = self.q
-        p00, p01, p11 = self.cov.T
-        self.p = self.p + self.v * dt
-        p00 = p00 + 2 * dt * p01 + dt * dt * p11 + q * dt**3 / 3
-        p01 = p01 + dt * p11 + q * dt**2 / 2
-        p11 = p11 + q * dt
-        seen = np.isfinite(z).all(-1) & np.isfinite(var)
-        known = np.isfinite(self.p).all(-1)
-        new = seen & ~known
-        upd = seen & known
-        s = p00 + np.where(upd, var, 1.0)
-        k0, k1 = np.where(upd, p00 / s, 0.0), np.where(upd, p01 / s, 0.0)
-        innov = np.where(upd[:, None], z - self.p, 0.0)
-        self.p = np.where(upd[:, None], self.p + k0[:, None] * innov, self.p)
-        self.v = np.where(upd[:, None], self.v + k1[:, None] * innov, self.v)
-        p00, p01, p11 = (1 - k0) * p00, (1 - k0) * p01, p11 - k1 * p01
-        self.p[new] = z[new]
-        self.v[new] = 0.0
-        p00, p01 = np.where(new, var, p00), np.where(new, 0.0, p01)
-        p11 = np.where(new, INIT_SPEED_SIGMA**2, p11)
-        self.cov = np.stack([p00, p01, p11], axis=-1)
-        self.last_seen[seen] = t
-        lost = t - self.last_seen > self.params.max_coast_s
-        self.p[lost] = np.nan
-        self.v[lost] = 0.0
-        return self.p.copy()
+        return self._bank.update([0], t, z[None], np.asarray(var, np.float64)[None])[0]

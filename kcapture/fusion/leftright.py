@@ -17,12 +17,12 @@ feet is taken as facing the sensor that tracks most of its joints.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Final
 
 import numpy as np
 
 from kcapture.fusion.association import planar
+from kcapture.fusion.people import PersonTable
 from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState
 
 HYSTERESIS: Final = 0.3  # |cos| under which a test is ambiguous: label test, then geometry, then last
@@ -38,70 +38,80 @@ YAW_RATE_DECAY: Final = 0.8  # per tick without any facing measurement
 _FEET: Final = ((Joint.AnkleLeft, Joint.FootLeft), (Joint.AnkleRight, Joint.FootRight))
 
 
-@dataclass(eq=False)
-class _Person:
-    facing: np.ndarray  # (3,) unit, floor plane
-    t: float
-    yaw_rate: float = 0.0  # rad/s about up
-    back: dict[int, bool] = field(default_factory=dict)  # sensor id -> seen from behind
-    feet_score: float = 0.0
+MIN_NORM: Final = 1e-9  # a shorter vector has no direction
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 1e-9, v / n, np.nan)
+        return np.where(n > MIN_NORM, v / n, np.nan)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot products over the last axis (..., 3) x (..., 3) -> (...), broadcasting."""
+    return (a * b).sum(-1)
 
 
 def torso_normals(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
-    """Torso normal per sensor as labelled, in the floor plane, and its weight.
+    """Torso normal per body as labelled, in the floor plane, and its weight.
 
     The left-to-right axes of the shoulders and of the hips (weight 1 for a pair both Tracked,
     INFERRED_PAIR_WEIGHT for one with an Inferred joint, 0 for a missing one), averaged and crossed
-    with up, the convention of `skeleton.facing_direction`. joints (S, 25, 3), states (S, 25) ->
-    normals (S, 3) unit, NaN without a usable pair; weight (S,) in [0, 2]."""
+    with up, the convention of `skeleton.facing_direction`. joints (..., 25, 3), states (..., 25) ->
+    normals (..., 3) unit, NaN without a usable pair; weight (...) in [0, 2]."""
     pairs = ((Joint.ShoulderLeft, Joint.ShoulderRight), (Joint.HipLeft, Joint.HipRight))
-    lateral = np.stack([joints[:, a] - joints[:, b] for a, b in pairs])  # (2, S, 3)
-    st = np.stack([np.minimum(states[:, a], states[:, b]) for a, b in pairs])  # (2, S)
+    lateral = np.stack([joints[..., a, :] - joints[..., b, :] for a, b in pairs])  # (2, ..., 3)
+    st = np.stack([np.minimum(states[..., a], states[..., b]) for a, b in pairs])  # (2, ...)
     w = np.select([st == TrackingState.Tracked, st == TrackingState.Inferred],
                   [1.0, INFERRED_PAIR_WEIGHT], 0.0)
     w = np.where(np.isfinite(lateral).all(-1), w, 0.0)
     total = w.sum(0)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(w[..., None] > 0, lateral * w[..., None], 0.0).sum(0) / total[:, None]
+        mean = np.where(w[..., None] > 0, lateral * w[..., None], 0.0).sum(0) / total[..., None]
     return _unit(planar(np.cross(mean, up), up)), total
 
 
-def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray) -> np.ndarray:
+def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
     """Label-free forward cue: sum over sensors of (foot - ankle), both sides, floor plane.
 
-    joints (S, 25, 3), states (S, 25) -> the mean per contributing foot (3,) m, NaN if none, and the
-    number of feet that contributed."""
-    total, n = np.zeros(3), 0
+    joints (S, ..., 25, 3), states (S, ..., 25) -> the mean per contributing foot (..., 3) m, NaN
+    if none, and the number of feet that contributed (...)."""
+    total, n = 0.0, 0
     for ankle, foot in _FEET:
-        ok = (states[:, ankle] == TrackingState.Tracked) & (states[:, foot] == TrackingState.Tracked)
-        if ok.any():
-            total += planar(joints[ok, foot] - joints[ok, ankle], up).sum(0)
-            n += int(ok.sum())
-    return (total / n if n else np.full(3, np.nan)), n
+        ok = ((states[..., ankle] == TrackingState.Tracked) & (states[..., foot] == TrackingState.Tracked)
+              & np.isfinite(joints[..., foot, :] - joints[..., ankle, :]).all(-1))
+        step = planar(joints[..., foot, :] - joints[..., ankle, :], up)
+        total = total + np.where(ok[..., None], step, 0.0).sum(0)
+        n = n + ok.sum(0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where((n > 0)[..., None], total / np.maximum(n, 1)[..., None], np.nan), n
 
 
 class LeftRight:
-    """Per-person facing and per-sensor front/back decision; `correct` swaps back views."""
+    """Per-person facing and per-sensor front/back decision; `correct` swaps back views, of one
+    person, `correct_many` of all the people of a tick at once."""
 
     def __init__(self, hysteresis: float = HYSTERESIS, use_feet: bool = True):
         self.hysteresis = hysteresis
         self.use_feet = use_feet
-        self._people: dict[int, _Person] = {}
+        # back: per sensor column (see _columns), 1 seen from behind, 0 from the front, NaN unknown
+        self.table = PersonTable(facing=((3,), np.nan), t=((), np.nan), yaw_rate=((), 0.0),
+                                 feet_score=((), 0.0), back=((0,), np.nan))
+        self._column: dict[int, int] = {}
 
     def facing(self, person: int) -> np.ndarray | None:
         """The person's facing direction (3,) in the floor plane, or None if unknown."""
-        p = self._people.get(person)
-        return None if p is None else p.facing
+        r = self.table.row(person)
+        return None if r is None else self.table.facing[r].copy()
+
+    def facings(self, people) -> np.ndarray:
+        """Facing directions (G, 3) of people (G ids), NaN rows for the unknown."""
+        rows = self.table.find(people)
+        return np.where((rows >= 0)[:, None], self.table.facing[np.maximum(rows, 0)], np.nan)
 
     def forget(self, keep: set[int]) -> None:
         """Drop the people not in `keep`."""
-        self._people = {k: p for k, p in self._people.items() if k in keep}
+        self.table.forget(keep)
 
     def correct(self, person: int, t: float, sensor_ids: list[int], sensor_pos: np.ndarray,
                 joints: np.ndarray, states: np.ndarray, up: np.ndarray):
@@ -110,83 +120,116 @@ class LeftRight:
         sensor_pos (S, 3) world; joints (S, 25, 3) world metres, NaN rows for sensors that do not
         see the person; states (S, 25). Returns joints, states (swapped copies) and back (S,) bool.
         """
-        S = len(sensor_ids)
-        seen = np.isfinite(joints).all(-1).any(-1)
-        normals, weight = torso_normals(joints, states, up)
-        feet, n_feet = (feet_direction(joints[seen], states[seen], up) if self.use_feet
-                        else (np.full(3, np.nan), 0))
-        feet_ok = bool(np.linalg.norm(feet) > FEET_MIN_M) if n_feet else False
-        feet_unit = _unit(feet) if feet_ok else None
-        p = self._people.get(person)
-        if p is None:
-            p = self._new_person(normals, states, feet if feet_ok else None, t)
-            if p is None:
-                return joints, states, np.zeros(S, bool)
-            self._people[person] = p
+        j, s, back = self.correct_many([person], t, sensor_ids, sensor_pos, joints[:, None],
+                                       states[:, None], up)
+        return j[:, 0], s[:, 0], back[:, 0]
+
+    def _columns(self, sensor_ids: list[int]) -> np.ndarray:
+        """Column of each sensor id in the `back` table, adding columns for new sensors."""
+        for sid in sensor_ids:
+            if sid not in self._column:
+                self._column[sid] = len(self._column)
+        if self.table.back.shape[1] < len(self._column):
+            self.table.widen("back", (len(self._column),))
+        return np.array([self._column[sid] for sid in sensor_ids], np.int64)
+
+    def correct_many(self, people, t: float, sensor_ids: list[int], sensor_pos: np.ndarray,
+                     joints: np.ndarray, states: np.ndarray, up: np.ndarray):
+        """`correct` for G people (ids) at once: joints (S, G, 25, 3), states (S, G, 25) ->
+        joints, states (swapped copies) and back (S, G) bool."""
+        S, G = joints.shape[:2]
+        cols = self._columns(list(sensor_ids))
+        tab = self.table
+        seen = np.isfinite(joints).all(-1).any(-1)  # (S, G)
+        normals, weight = torso_normals(joints, states, up)  # (S, G, 3), (S, G)
+        if self.use_feet:
+            feet, n_feet = feet_direction(np.where(seen[..., None, None], joints, np.nan),
+                                          np.where(seen[..., None], states, 0), up)
+            with np.errstate(invalid="ignore"):
+                feet_ok = (n_feet > 0) & (np.linalg.norm(feet, axis=-1) > FEET_MIN_M)
         else:
-            self._update_facing(p, t, normals, weight, feet_unit, min(n_feet, 2) * FEET_WEIGHT, up)
-        dots = normals @ p.facing
-        centre = np.nanmean(joints[seen], axis=(0, 1)) if seen.any() else np.zeros(3)
-        geo = _unit(planar(sensor_pos - centre, up)) @ p.facing
+            feet, n_feet, feet_ok = np.full((G, 3), np.nan), np.zeros(G, np.int64), np.zeros(G, bool)
+        feet_unit = np.where(feet_ok[:, None], _unit(feet), np.nan)
+        found = tab.find(people)
+        old = found >= 0
+        facing = np.where(old[:, None], tab.facing[np.maximum(found, 0)], np.nan)
+        new_facing = self._new_facing(normals, states, feet_unit)  # NaN where no usable normal
+        active = old | np.isfinite(new_facing).all(-1)
+        rows = np.full(G, -1, np.int64)
+        rows[active] = tab.rows([p for p, a in zip(people, active) if a])
+        if old.any():
+            r = rows[old]
+            facing[old], tab.yaw_rate[r] = _update_facing(
+                facing[old], t - tab.t[r], tab.yaw_rate[r], normals[:, old], weight[:, old],
+                feet_unit[old], np.minimum(n_feet[old], 2) * FEET_WEIGHT, up)
+        facing[~old] = new_facing[~old]
+        a_rows = rows[active]
+        tab.t[a_rows] = t
+        dots = _dot(normals, facing[None])  # (S, G)
+        finite = np.isfinite(joints).all(-1) & seen[..., None]  # (S, G, 25)
+        n_pts = finite.sum((0, 2))
+        centre = np.where(finite[..., None], joints, 0.0).sum((0, 2)) / np.maximum(n_pts, 1)[:, None]
+        geo = _dot(_unit(planar(sensor_pos[:, None] - centre[None], up)), facing[None])  # (S, G)
         h = self.hysteresis
-        last = np.array([p.back.get(sid, np.nan) for sid in sensor_ids], np.float64)
+        last = np.full((S, G), np.nan)
+        last[:, active] = tab.back[a_rows][:, cols].T
         with np.errstate(invalid="ignore"):
             fallback = np.where(np.isnan(last), geo < 0, last > 0.5)
             back = np.where(np.abs(dots) > h, dots < 0, np.where(np.abs(geo) > h, geo < 0, fallback))
-        back &= seen
-        p.back.update({sid: bool(b) for sid, b, ok in zip(sensor_ids, back, seen) if ok})
-        if feet_unit is not None:
-            agree = float(p.facing @ feet_unit)
-            p.feet_score = FEET_DECAY * p.feet_score - agree
-            if p.feet_score > FEET_FLIP_SCORE:
-                p.facing = -p.facing
-                p.back = {sid: not b for sid, b in p.back.items()}
-                p.feet_score = 0.0
-        joints = np.where(back[:, None, None], joints[:, MIRROR_INDEX], joints)
-        states = np.where(back[:, None], states[:, MIRROR_INDEX], states)
+        back &= seen & active[None]
+        decided = tab.back[a_rows][:, cols]  # (A, S)
+        tab.back[a_rows[:, None], cols[None]] = np.where(seen[:, active].T, back[:, active].T, decided)
+        # the feet flip a facing that persistently points backwards
+        agree = np.where(feet_ok, _dot(facing, np.nan_to_num(feet_unit)), 0.0)
+        score = np.where(feet_ok[active], FEET_DECAY * tab.feet_score[a_rows] - agree[active],
+                         tab.feet_score[a_rows])
+        flip = score > FEET_FLIP_SCORE
+        tab.facing[a_rows] = np.where(flip[:, None], -facing[active], facing[active])
+        tab.back[a_rows[flip]] = 1.0 - tab.back[a_rows[flip]]  # NaN (unknown) stays NaN
+        tab.feet_score[a_rows] = np.where(flip, 0.0, score)
+        joints = np.where(back[..., None, None], joints[:, :, MIRROR_INDEX], joints)
+        states = np.where(back[..., None], states[:, :, MIRROR_INDEX], states)
         return joints, states, back
 
     @staticmethod
-    def _update_facing(p: _Person, t: float, normals: np.ndarray, weight: np.ndarray,
-                       feet: np.ndarray | None, feet_weight: float, up: np.ndarray) -> None:
-        """Predict the facing with the yaw rate, then blend in the sign-resolved normals and the
-        feet's forward direction."""
-        dt = max(t - p.t, 0.0)
-        predicted = _rotate(p.facing, up, p.yaw_rate * dt)
-        p.t = t
-        ok = np.isfinite(normals).all(-1) & (weight > 0)
-        signs = np.where(normals[ok] @ predicted >= 0, 1.0, -1.0)
-        total = (normals[ok] * (signs * weight[ok])[:, None]).sum(0)
-        if feet is not None:
-            total = total + feet_weight * feet
-        measured = _unit(total)
-        if not np.isfinite(measured).all():
-            p.facing = predicted
-            p.yaw_rate *= YAW_RATE_DECAY
-            return
-        new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * measured)
-        if dt > 0:
-            turn = float(np.arctan2(np.cross(p.facing, new) @ up, p.facing @ new)) / dt
-            p.yaw_rate = float(np.clip((1 - YAW_RATE_GAIN) * p.yaw_rate + YAW_RATE_GAIN * turn,
-                                       -MAX_YAW_RATE, MAX_YAW_RATE))
-        p.facing = new
-
-    @staticmethod
-    def _new_person(normals: np.ndarray, states: np.ndarray, feet: np.ndarray | None,
-                    t: float) -> _Person | None:
-        ok = np.isfinite(normals).all(-1)
-        if not ok.any():
-            return None
-        if feet is not None:
-            ref = _unit(feet)
-        else:
-            tracked = np.where(ok, (states == TrackingState.Tracked).sum(-1), -1)
-            ref = normals[int(np.argmax(tracked))]
-        signs = np.where(normals[ok] @ ref >= 0, 1.0, -1.0)
-        facing = _unit((normals[ok] * signs[:, None]).sum(0))
-        return _Person(facing if np.isfinite(facing).all() else ref, t)
+    def _new_facing(normals: np.ndarray, states: np.ndarray, feet_unit: np.ndarray) -> np.ndarray:
+        """A new person's facing (G, 3): the normals (S, G, 3) sign-resolved against the feet
+        (G, 3) unit, NaN where unusable, or else against the sensor that tracks most joints; NaN
+        where no sensor has a usable normal."""
+        ok = np.isfinite(normals).all(-1)  # (S, G)
+        tracked = np.where(ok, (states == TrackingState.Tracked).sum(-1), -1)
+        best = normals[np.argmax(tracked, axis=0), np.arange(normals.shape[1])]  # (G, 3)
+        ref = np.where(np.isfinite(feet_unit).all(-1)[:, None], feet_unit, best)
+        signs = np.where(_dot(normals, ref[None]) >= 0, 1.0, -1.0)
+        facing = _unit(np.where(ok[..., None], normals * signs[..., None], 0.0).sum(0))
+        facing = np.where(np.isfinite(facing).all(-1)[:, None], facing, ref)
+        return np.where(ok.any(0)[:, None], facing, np.nan)
 
 
-def _rotate(v: np.ndarray, up: np.ndarray, angle: float) -> np.ndarray:
-    """v (3,) turned by angle (rad) about the unit axis up (3,) (Rodrigues)."""
-    return v * np.cos(angle) + np.cross(up, v) * np.sin(angle) + up * (up @ v) * (1 - np.cos(angle))
+def _update_facing(facing: np.ndarray, dt: np.ndarray, yaw_rate: np.ndarray, normals: np.ndarray,
+                   weight: np.ndarray, feet: np.ndarray, feet_weight: np.ndarray, up: np.ndarray):
+    """Predict G facings (G, 3) with their yaw rates (G,) over dt (G,) s, then blend in the
+    sign-resolved normals (S, G, 3) of weight (S, G) and the feet's forward direction (G, 3) unit
+    (NaN where none) of weight (G,). Returns the new facings (G, 3) and yaw rates (G,)."""
+    dt = np.maximum(dt, 0.0)
+    predicted = _rotate(facing, up, yaw_rate * dt)
+    ok = np.isfinite(normals).all(-1) & (weight > 0)
+    signs = np.where(_dot(normals, predicted[None]) >= 0, 1.0, -1.0)
+    total = np.where(ok[..., None], normals * (signs * weight)[..., None], 0.0).sum(0)
+    has_feet = np.isfinite(feet).all(-1)
+    total = total + np.where(has_feet[:, None], feet_weight[:, None] * np.nan_to_num(feet), 0.0)
+    measured = _unit(total)
+    has = np.isfinite(measured).all(-1)
+    new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * np.nan_to_num(measured))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        turn = np.arctan2(_dot(np.cross(facing, new), up), _dot(facing, new)) / dt
+    rate = np.clip((1 - YAW_RATE_GAIN) * yaw_rate + YAW_RATE_GAIN * turn, -MAX_YAW_RATE, MAX_YAW_RATE)
+    rate = np.where(dt > 0, rate, yaw_rate)
+    return (np.where(has[:, None], new, predicted),
+            np.where(has, rate, yaw_rate * YAW_RATE_DECAY))
+
+
+def _rotate(v: np.ndarray, up: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """v (..., 3) turned by angle (...) rad about the unit axis up (3,) (Rodrigues)."""
+    c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
+    return v * c + np.cross(up, v) * s + up * (v @ up)[..., None] * (1 - c)

@@ -36,12 +36,17 @@ from kcapture.formats.rig import Rig
 from kcapture.fusion import SensorView
 from kcapture.fusion.association import Associator, dense, planar, rig_up
 from kcapture.fusion.bodymodel import BoneModel
-from kcapture.fusion.filters import JointKalman, KalmanParams
+from kcapture.fusion.filters import KalmanBank, KalmanParams
 from kcapture.fusion.leftright import LeftRight
+from kcapture.fusion.people import PersonTable
 from kcapture.skeleton import BONES, END_JOINTS, N_JOINTS, PARENT, TrackingState, facing_direction
 from kcapture.transforms import T_cv_from_sensor, invert
 
-PREDICTION_FLOOR: Final = 1e-3
+PREDICTION_FLOOR: Final = 1e-3  # keeps an observation far from the prediction from weighing 0
+MIN_EVIDENCE: Final = 1e-9  # evidence floor, keeps the measurement variance finite
+PREDICTED_CONFIDENCE: Final = 0.1  # a joint only the filter's prediction carries: there, barely trusted
+SCREEN_MARGIN: Final = 0.999  # outlier screening a hair wider than the gate: rounding cannot hide one
+MIN_DEPTH_M: Final = 0.1  # a point nearer the camera plane than this (or behind it) is not in the image
 # Body model mobility of a joint fused from >= 2 Tracked observations, from 1, from none.
 MOBILITY: Final = (0.1, 0.3, 0.9)
 TRUSTED_SOURCES: Final = 2  # Tracked observations a joint needs to teach the body model
@@ -115,14 +120,27 @@ def reject_outliers(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarr
     has_pred = np.isfinite(predicted).all(-1)
     pts = np.concatenate([joints, np.where(has_pred[..., None], predicted, np.nan)[None]], 0)
     w_all = np.concatenate([weights, np.where(has_pred, mean_w, 0.0)[None]], 0)
+    # Each reference lies in the box around the weighed points, so no observation of a joint whose
+    # box is within gate_m across can be dropped: only the others need the medians.
+    pos = (w_all > 0)[..., None]
+    with np.errstate(invalid="ignore"):
+        across = np.linalg.norm(np.where(pos, pts, -np.inf).max(0) - np.where(pos, pts, np.inf).min(0),
+                                axis=-1)
+    candidate = (across > SCREEN_MARGIN * gate_m) & ((n_used + has_pred) >= 2) & (n_used > 0)
+    if not candidate.any():
+        return weights
+    g, j = np.nonzero(candidate)
+    pts, w_all, used, obs = pts[:, g, j], w_all[:, g, j], used[:, g, j], joints[:, g, j]  # (K, N, ...)
     others = np.broadcast_to(w_all[None], (S,) + w_all.shape).copy()
     others[np.arange(S), np.arange(S)] = 0.0  # leave each sensor out of its own reference
-    ref = _weighted_median(pts, others)  # (S, G, 25, 3)
-    dev = np.where(used, np.linalg.norm(joints - ref, axis=-1), np.nan)
+    ref = _weighted_median(pts, others)  # (S, N, 3)
+    dev = np.where(used, np.linalg.norm(obs - ref, axis=-1), np.nan)
     dev = np.where(np.isfinite(dev), dev, -1.0)
     worst = np.argmax(dev, axis=0)
-    drop = (np.arange(S)[:, None, None] == worst[None]) & (dev > gate_m) & ((n_used + has_pred) >= 2)
-    return np.where(drop, 0.0, weights)
+    drop = (np.arange(S)[:, None] == worst[None]) & (dev > gate_m)
+    out = weights.copy()
+    out[:, g, j] = np.where(drop, 0.0, weights[:, g, j])
+    return out
 
 
 def border_weight(joints: np.ndarray, T_sensor_from_world: np.ndarray, intrinsics: list[Intrinsics],
@@ -135,7 +153,7 @@ def border_weight(joints: np.ndarray, T_sensor_from_world: np.ndarray, intrinsic
     K = np.array([[i.fx, i.fy, i.cx, i.cy, i.image_size[0], i.image_size[1]] for i in intrinsics])
     K = K[:, None, None, :]
     with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.where(p[..., 2] > 0.1, p[..., 2], np.nan)
+        z = np.where(p[..., 2] > MIN_DEPTH_M, p[..., 2], np.nan)
         u = K[..., 0] * p[..., 0] / z + K[..., 2]
         v = K[..., 1] * p[..., 1] / z + K[..., 3]
         margin = np.minimum(np.minimum(u, K[..., 4] - 1 - u), np.minimum(v, K[..., 5] - 1 - v))
@@ -143,8 +161,55 @@ def border_weight(joints: np.ndarray, T_sensor_from_world: np.ndarray, intrinsic
     return np.where(np.isfinite(w), w, 0.0)
 
 
+@dataclass(eq=False)
+class Tick:
+    """What the stages of one robust step hand each other, over S sensors x G people x 25 joints.
+
+    ids (G,) fused person ids; groups, views as the associator gave them; joints (S, G, 25, 3) world
+    metres, NaN where unseen; states (S, G, 25); back (S, G) seen from behind (labels swapped);
+    sensor_pos (S, 3) and T_world (S, 4, 4) of the views' sensors; up (3,) the rig's up axis;
+    predicted (G, 25, 3) the filter's prediction, NaN where none."""
+
+    t: float
+    groups: list
+    views: list
+    ids: list[int]
+    joints: np.ndarray
+    states: np.ndarray
+    back: np.ndarray
+    T_world: np.ndarray
+    up: np.ndarray
+    predicted: np.ndarray | None = None
+
+    @property
+    def present(self) -> np.ndarray:
+        """(S, G, 25) observations with a position."""
+        return np.isfinite(self.joints).all(-1)
+
+    @property
+    def sensor_pos(self) -> np.ndarray:
+        return self.T_world[:, :3, 3]
+
+
+@dataclass(frozen=True, eq=False)
+class Measurement:
+    """The weighted mean of one tick: joints (G, 25, 3) NaN where no weight; total (G, 25) sum of
+    weights; evidence (G, 25) the strength of the measurement (weights but the prediction's);
+    n_tracked (G, 25) Tracked observations used; state (G, 25) as measured."""
+
+    joints: np.ndarray
+    total: np.ndarray
+    evidence: np.ndarray
+    n_tracked: np.ndarray
+    state: np.ndarray
+
+
 class RobustFuser:
-    """The robust fusion. intrinsics: sensor name -> Intrinsics for the border weight (optional)."""
+    """The robust fusion. intrinsics: sensor name -> Intrinsics for the border weight (optional).
+
+    `step` runs the stages in order (each a method, all G people at once): `_associate`,
+    `_correct_leftright`, `_predict`, `_weights`, `_reject`, `_measure`, `_filter`, `_hold_unseen`,
+    `_body_model`, `_bodies`."""
 
     def __init__(self, rig: Rig, options: RobustOptions = RobustOptions(),
                  intrinsics: dict[str, Intrinsics] | None = None, associator: Associator | None = None):
@@ -154,132 +219,180 @@ class RobustFuser:
         self.associator = associator or Associator()
         self.leftright = LeftRight()
         self.bones = BoneModel()
-        self._filters: dict[int, JointKalman] = {}
-        self._offsets: dict[int, np.ndarray] = {}  # person -> (25, 3) last fused joint - parent
+        self.kalman = KalmanBank(N_JOINTS, options.kalman)
+        self._offsets = PersonTable(offset=((N_JOINTS, 3), np.nan))  # last fused joint - parent
         self._kinect = Intrinsics.kinect_default()
+        self._border_cache: tuple[np.ndarray, np.ndarray] | None = None
 
     def _intrinsics(self, name: str) -> Intrinsics:
         return self.intrinsics.get(name) or self._kinect
 
     def step(self, frame: int, t: float, views: list[SensorView]) -> FusedFrame:
         o = self.options
+        tick = self._associate(t, views)
+        if tick is None:
+            return FusedFrame(frame, t, [])
+        if o.leftright:
+            self._correct_leftright(tick)
+        tick.predicted = self._predict(tick)
+        evidence, agree = self._weights(tick)
+        weights = self._reject(tick, evidence * agree) if o.outliers else evidence * agree
+        m = self._measure(tick, weights, evidence)
+        out = m.joints
+        if o.filter:
+            out = self._hold_unseen(tick, self._filter(tick, m), m.total <= 0)
+        state = np.where(np.isfinite(out).all(-1), np.maximum(m.state, TrackingState.Inferred),
+                         TrackingState.NotTracked)
+        if o.bodymodel:
+            out = self._body_model(tick, out, state, m.n_tracked)
+        return FusedFrame(frame, t, self._bodies(tick, out, state, m))
+
+    def _associate(self, t: float, views: list[SensorView]) -> Tick | None:
+        """Group the views' bodies into people (stable ids), forget the people no longer tracked,
+        and gather the observations as dense arrays; None when nobody is seen."""
         groups = self.associator.update(t, views)
         keep = self.associator.track_ids
-        self._filters = {k: f for k, f in self._filters.items() if k in keep}
-        self._offsets = {k: v for k, v in self._offsets.items() if k in keep}
-        self.leftright.forget(keep)
-        self.bones.forget(keep)
+        for part in (self.kalman, self._offsets, self.leftright, self.bones):
+            part.forget(keep)
         if not groups:
-            return FusedFrame(frame, t, [])
+            return None
         joints, states, _ = dense(views, groups)
-        S, G = joints.shape[:2]
-        up = rig_up([v.T_world_from_sensor for v in views])
-        sensor_ids = [v.sensor_id for v in views]
-        back = np.zeros((S, G), bool)
-        if o.leftright:
-            sensor_pos = np.stack([v.T_world_from_sensor[:3, 3] for v in views])
-            for g, grp in enumerate(groups):
-                joints[:, g], states[:, g], back[:, g] = self.leftright.correct(
-                    grp.id, t, sensor_ids, sensor_pos, joints[:, g], states[:, g], up)
-        present = np.isfinite(joints).all(-1)
-        predicted = np.stack([self._filter(grp.id).predict(t) for grp in groups])  # (G, 25, 3)
-        evidence, agree = self._weights(groups, views, joints, states, present, back, predicted, up)
-        weights = evidence * agree
-        if o.outliers:
-            weights = reject_outliers(joints, weights, predicted if o.filter else
-                                      np.full_like(predicted, np.nan), o.outlier_gate_m)
-        total = weights.sum(0)
-        evidence = np.where(weights > 0, evidence, 0.0).sum(0)  # (G, 25) strength of the measurement
-        n_tracked = ((weights > 0) & (states == TrackingState.Tracked)).sum(0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            measured = np.einsum("sgj,sgjk->gjk", weights, np.where(present[..., None], joints, 0.0)) \
-                / total[..., None]
-        measured[total <= 0] = np.nan
-        state = np.where(n_tracked > 0, TrackingState.Tracked,
-                         np.where(total > 0, TrackingState.Inferred, TrackingState.NotTracked))
-        bodies = []
-        for g, grp in enumerate(groups):
-            out = measured[g]
-            if o.filter:
-                var = np.where(total[g] > 0, o.measurement_sigma_m**2 / np.maximum(evidence[g], 1e-9),
-                               np.nan)
-                out = self._hold_unseen(grp.id, self._filter(grp.id).update(t, measured[g], var),
-                                        total[g] <= 0)
-            st = np.where(np.isfinite(out).all(-1),
-                          np.maximum(state[g], TrackingState.Inferred), TrackingState.NotTracked)
-            if o.bodymodel:
-                trusted = (st == TrackingState.Tracked) & (n_tracked[g] >= TRUSTED_SOURCES)
-                self.bones.observe(grp.id, out, trusted)
-                mobility = np.select([n_tracked[g] >= 2, n_tracked[g] == 1], MOBILITY[:2], MOBILITY[2])
-                out = self.bones.enforce(grp.id, out, mobility)
-            confidence = np.where(st > 0, np.where(total[g] > 0, 1.0 - np.exp(-evidence[g]), 0.1), 0.0)
-            sources = tuple(sorted({views[s].sensor_id for s, _ in grp.members}))
-            bodies.append(FusedBody(grp.id, out, st.astype(np.uint8), confidence, sources))
-        return FusedFrame(frame, t, bodies)
+        T_world = np.stack([v.T_world_from_sensor for v in views])
+        return Tick(t, groups, views, [g.id for g in groups], joints, states,
+                    np.zeros(joints.shape[:2], bool), T_world, rig_up(list(T_world)))
 
-    def _hold_unseen(self, person: int, joints: np.ndarray, unseen: np.ndarray) -> np.ndarray:
-        """joints (25, 3) with each unseen (25,) joint placed at its parent plus its last offset.
+    def _correct_leftright(self, tick: Tick) -> None:
+        """Swap the labels of the back views (in place on tick.joints, states, back)."""
+        tick.joints, tick.states, tick.back = self.leftright.correct_many(
+            tick.ids, tick.t, [v.sensor_id for v in tick.views], tick.sensor_pos, tick.joints,
+            tick.states, tick.up)
 
-        A noisy hand's velocity estimate, coasted alone, can carry it a metre off in ten frames;
-        held on its parent it keeps the bone length and follows the body."""
-        offsets = self._offsets.setdefault(person, np.full((N_JOINTS, 3), np.nan))
-        out = joints.copy()
-        if unseen[1:].any():
-            for parent, child in BONES:  # parents come before their children
-                # only while the filter still coasts the joint (max_coast_s), so holding ends too
-                if (unseen[child] and np.isfinite(out[child]).all() and np.isfinite(offsets[child]).all()
-                        and np.isfinite(out[parent]).all()):
-                    out[child] = out[parent] + offsets[child]
-        seen = ~unseen & np.isfinite(out).all(-1)
-        seen[0] = False  # the root has no parent
-        offsets[seen] = out[seen] - out[PARENT[seen]]
-        return out
+    def _predict(self, tick: Tick) -> np.ndarray:
+        """(G, 25, 3) the filter's prediction at tick.t, NaN where none."""
+        return self.kalman.predict(tick.ids, tick.t)
 
-    def _filter(self, person: int) -> JointKalman:
-        if person not in self._filters:
-            self._filters[person] = JointKalman(N_JOINTS, self.options.kalman)
-        return self._filters[person]
-
-    def _weights(self, groups, views, joints, states, present, back, predicted, up):
+    def _weights(self, tick: Tick) -> tuple[np.ndarray, np.ndarray]:
         """(S, G, 25) observation weights, the product of the enabled parts but the prediction's,
         and (S, G, 25) the agreement with the prediction (ones when that part is off)."""
         o = self.options
+        joints, states, present = tick.joints, tick.states, tick.present
         if o.weight_state:
             w = np.select([states == TrackingState.Tracked, states == TrackingState.Inferred],
                           [1.0, o.inferred_weight], 0.0)
         else:
             w = (states > 0).astype(np.float64)
         w = np.where(present, w, 0.0)
-        T_world = np.stack([v.T_world_from_sensor for v in views])
-        sensor_pos = T_world[:, :3, 3]
+        sensor_pos = tick.sensor_pos
         if o.weight_distance:
             dist = np.linalg.norm(joints - sensor_pos[:, None, None, :], axis=-1)
             w = w / (1.0 + (np.nan_to_num(dist) / o.distance_ref_m) ** 2) ** 2
         if o.weight_angle or o.leftright:
-            centre = np.stack([g.centre for g in groups])  # (G, 3)
-            to_sensor = planar(sensor_pos[:, None, :] - centre[None], up)
+            centre = np.stack([g.centre for g in tick.groups])  # (G, 3)
+            to_sensor = planar(sensor_pos[:, None, :] - centre[None], tick.up)
             to_sensor /= np.linalg.norm(to_sensor, axis=-1, keepdims=True)
-            facing = np.stack([self._facing(g, joints[:, k], up) for k, g in enumerate(groups)], 1)
-            cos = np.abs(np.nan_to_num(np.einsum("sgk,sgk->sg", to_sensor, facing), nan=1.0))
-            factor = np.where(back, o.back_weight, 1.0)
+            cos = np.abs(np.nan_to_num(np.einsum("sgk,sgk->sg", to_sensor, self._facing(tick)), nan=1.0))
+            factor = np.where(tick.back, o.back_weight, 1.0)
             if o.weight_angle:
                 factor = factor * (o.angle_floor + (1.0 - o.angle_floor) * cos)
             w = w * factor[..., None]
         if o.weight_border:
-            T_sensor_from_world = invert(T_world)
-            w = w * border_weight(joints, T_sensor_from_world,
-                                  [self._intrinsics(v.name) for v in views], o.border_px)
+            w = w * border_weight(joints, self._T_sensor_from_world(tick),
+                                  [self._intrinsics(v.name) for v in tick.views], o.border_px)
         agree = np.ones_like(w)
         if o.weight_prediction and o.filter:
-            err = np.linalg.norm(joints - predicted[None], axis=-1)
+            err = np.linalg.norm(joints - tick.predicted[None], axis=-1)
             agree = np.where(np.isfinite(err),
                              np.exp(-0.5 * (err / o.prediction_sigma_m) ** 2) + PREDICTION_FLOOR, 1.0)
         return np.where(present, w, 0.0), agree
 
-    def _facing(self, group, joints: np.ndarray, up: np.ndarray) -> np.ndarray:
-        """(S, 3) facing of one person as each sensor should weigh it: the tracked facing if known,
-        else each sensor's own torso normal."""
-        known = self.leftright.facing(group.id) if self.options.leftright else None
-        if known is not None:
-            return np.broadcast_to(known, (len(joints), 3))
-        return planar(facing_direction(joints), up)
+    def _T_sensor_from_world(self, tick: Tick) -> np.ndarray:
+        """(S, 4, 4) inverses of the views' poses, kept while the poses do not change."""
+        cached = self._border_cache
+        same = cached is not None and cached[0].shape == tick.T_world.shape \
+            and np.array_equal(cached[0], tick.T_world)
+        if not same:
+            cached = self._border_cache = (tick.T_world.copy(), invert(tick.T_world))
+        return cached[1]
+
+    def _facing(self, tick: Tick) -> np.ndarray:
+        """(S, G, 3) facing of each person as each sensor should weigh it: the tracked facing if
+        known, else each sensor's own torso normal."""
+        own = planar(facing_direction(tick.joints), tick.up)
+        if not self.options.leftright:
+            return own
+        known = self.leftright.facings(tick.ids)  # (G, 3)
+        return np.where(np.isfinite(known).all(-1)[None, :, None], known[None], own)
+
+    def _reject(self, tick: Tick, weights: np.ndarray) -> np.ndarray:
+        """The weights (S, G, 25) with each joint's outlying observation dropped."""
+        predicted = tick.predicted if self.options.filter else np.full_like(tick.predicted, np.nan)
+        return reject_outliers(tick.joints, weights, predicted, self.options.outlier_gate_m)
+
+    def _measure(self, tick: Tick, weights: np.ndarray, evidence: np.ndarray) -> Measurement:
+        """The weighted mean of the observations and what it rests on."""
+        total = weights.sum(0)
+        strength = np.where(weights > 0, evidence, 0.0).sum(0)  # (G, 25) strength of the measurement
+        n_tracked = ((weights > 0) & (tick.states == TrackingState.Tracked)).sum(0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            joints = np.einsum("sgj,sgjk->gjk", weights,
+                               np.where(tick.present[..., None], tick.joints, 0.0)) / total[..., None]
+        joints[total <= 0] = np.nan
+        state = np.where(n_tracked > 0, TrackingState.Tracked,
+                         np.where(total > 0, TrackingState.Inferred, TrackingState.NotTracked))
+        return Measurement(joints, total, strength, n_tracked, state)
+
+    def _filter(self, tick: Tick, m: Measurement) -> np.ndarray:
+        """(G, 25, 3) the Kalman filter's estimate after the measurement, with variance
+        measurement_sigma_m^2 / evidence."""
+        sigma2 = self.options.measurement_sigma_m**2
+        var = np.where(m.total > 0, sigma2 / np.maximum(m.evidence, MIN_EVIDENCE), np.nan)
+        return self.kalman.update(tick.ids, tick.t, m.joints, var)
+
+    def _hold_unseen(self, tick: Tick, joints: np.ndarray, unseen: np.ndarray) -> np.ndarray:
+        """joints (G, 25, 3) with each unseen (G, 25) joint placed at its parent plus its last offset.
+
+        A noisy hand's velocity estimate, coasted alone, can carry it a metre off in ten frames;
+        held on its parent it keeps the bone length and follows the body. Only while the filter
+        still coasts the joint (max_coast_s), so holding ends too."""
+        rows = self._offsets.rows(tick.ids)
+        offsets = self._offsets.offset[rows]  # (G, 25, 3)
+        out = joints.copy()
+        finite_offset = np.isfinite(offsets).all(-1)
+        for parent, child in _BONE_LEVELS:  # parents are placed before their children
+            hold = (unseen[:, child] & np.isfinite(out[:, child]).all(-1) & finite_offset[:, child]
+                    & np.isfinite(out[:, parent]).all(-1))
+            out[:, child] = np.where(hold[..., None], out[:, parent] + offsets[:, child], out[:, child])
+        seen = ~unseen & np.isfinite(out).all(-1)
+        seen[:, 0] = False  # the root has no parent
+        self._offsets.offset[rows] = np.where(seen[..., None], out - out[:, PARENT], offsets)
+        return out
+
+    def _body_model(self, tick: Tick, joints: np.ndarray, state: np.ndarray,
+                    n_tracked: np.ndarray) -> np.ndarray:
+        """Learn bone lengths from the joints trusted (Tracked by TRUSTED_SOURCES sensors), then
+        restore them softly, moving the least-seen joints most."""
+        trusted = (state == TrackingState.Tracked) & (n_tracked >= TRUSTED_SOURCES)
+        self.bones.observe_many(tick.ids, joints, trusted)
+        mobility = np.select([n_tracked >= 2, n_tracked == 1], MOBILITY[:2], MOBILITY[2])
+        return self.bones.enforce_many(tick.ids, joints, mobility)
+
+    def _bodies(self, tick: Tick, joints: np.ndarray, state: np.ndarray, m: Measurement) -> list[FusedBody]:
+        measured = np.where(m.total > 0, 1.0 - np.exp(-m.evidence), PREDICTED_CONFIDENCE)
+        confidence = np.where(state > 0, measured, 0.0)
+        state = state.astype(np.uint8)
+        return [FusedBody(grp.id, joints[g], state[g], confidence[g],
+                          tuple(sorted({tick.views[s].sensor_id for s, _ in grp.members})))
+                for g, grp in enumerate(tick.groups)]
+
+
+def _bone_levels() -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """BONES grouped by the child's depth in the tree: (parents, children) per level, root first."""
+    depth = np.zeros(N_JOINTS, np.int64)
+    for parent, child in BONES:  # parents come before their children
+        depth[child] = depth[parent] + 1
+    bones = np.asarray(BONES)
+    return tuple((bones[depth[bones[:, 1]] == d, 0], bones[depth[bones[:, 1]] == d, 1])
+                 for d in range(1, depth.max() + 1))
+
+
+_BONE_LEVELS: Final = _bone_levels()

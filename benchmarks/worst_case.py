@@ -1,0 +1,173 @@
+"""Worst-case accuracy of robust fusion: many seeds per layout, the worst seed reported.
+
+Run: .venv/bin/python benchmarks/worst_case.py [--seeds 0-9] [--duration 40] [--layouts front-back,ring,arc]
+     [--details]
+
+For each layout (front-back: 2 sensors, 1 person, calib+walk+turn; ring: 4 sensors, 3 people,
+walk+pass+turn; arc: 3 sensors, 2 people, walk+turn+arms) and each seed, a take is simulated and
+fused (fusion only: the TRUE rig and nearest-time pairing, as benchmarks/fusion.py does) and
+compared with the truth through kcapture.evaluation.metrics (what `kcapture eval` prints):
+- fused Tracked rate against the sensors' union: a joint of a person counts in the union when at
+  least one sensor tracks it (the simulator's true_states, indexed by true joint, so a back view's
+  swapped labels are already corrected), at each fused frame (each other sensor's nearest frame);
+- MPJPE against the best single sensor's (each sensor mapped to world with the true rig);
+- left/right swaps, % of judged person-frames.
+Targets on the worst seed of each layout: swaps < 0.5 %, rate >= union - 0.3 points,
+MPJPE <= 0.3 x best single sensor. --details prints where the swaps happen (time, motion, person).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from fusion import run_fuser_frames, single_sensor, ticks  # noqa: E402
+
+from kcapture.evaluation.metrics import (  # noqa: E402
+    evaluate,
+    fused_arrays,
+    interpolate_truth,
+    match_bodies,
+    person_tracks,
+    swapped_frames,
+)
+from kcapture.fusion.robust import RobustFuser  # noqa: E402
+from kcapture.simulator import SimConfig, build_rig, simulate_take  # noqa: E402
+from kcapture.skeleton import TrackingState  # noqa: E402
+
+LAYOUTS = {"front-back": (2, 1, ("calib", "walk", "turn")),
+           "ring": (4, 3, ("walk", "pass", "turn")),
+           "arc": (3, 2, ("walk", "turn", "arms"))}
+SWAP_MAX = 0.005  # fraction of judged frames
+RATE_GAP_MAX = 0.003  # 0.3 points below the union
+MPJPE_RATIO_MAX = 0.3  # x the best single sensor
+
+
+@dataclass(frozen=True)
+class SeedResult:
+    layout: str
+    seed: int
+    union: float
+    rate: float
+    best_single_m: float
+    mpjpe_m: float
+    swap_rate: float
+    swaps: int
+    id_switches: int
+    ms_per_frame: float
+
+    @property
+    def gap(self) -> float:
+        return self.union - self.rate
+
+    @property
+    def ratio(self) -> float:
+        return self.mpjpe_m / self.best_single_m
+
+    @property
+    def ok(self) -> bool:
+        return self.swap_rate < SWAP_MAX and self.gap <= RATE_GAP_MAX and self.ratio <= MPJPE_RATIO_MAX
+
+
+def union_rate(take, sim_rig, t: np.ndarray) -> float:
+    """Share of the present people's joint-frames at fused times t (F,) (the main sensor's capture
+    times) that at least one sensor tracks, each sensor at its frame nearest in capture time."""
+    _, present = interpolate_truth(take.t, take.joints, take.present, t)
+    union = np.zeros(present.shape + (take.joints.shape[2],), bool)
+    for name in sim_rig.names:
+        cap = take.capture_world_t[name]
+        idx = np.clip(np.searchsorted(cap, t), 1, len(cap) - 1)
+        idx = np.where(np.abs(cap[idx - 1] - t) <= np.abs(cap[idx] - t), idx - 1, idx)
+        union |= take.true_states[name][idx] == TrackingState.Tracked
+    return float(union[present].mean())
+
+
+def swap_moments(take, frames) -> list[tuple[float, int, str, int]]:
+    """(t, person, motion, run length in frames) of each run of consecutive swapped fused frames."""
+    t, ids, joints, states = fused_arrays(frames)
+    truth, present = interpolate_truth(take.t, take.joints, take.present, t)
+    pj, ps = person_tracks(match_bodies(ids, joints, truth, present), joints, states)
+    pj = np.where((ps > 0)[..., None], pj, np.nan)
+    choreo = take.choreography
+    out = []
+    for p in range(truth.shape[1]):
+        swapped, _ = swapped_frames(pj[:, p], truth[:, p])
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], swapped.astype(int), [0]])))
+        for a, b in zip(edges[::2], edges[1::2]):
+            k = int(np.clip((t[a] - choreo.start) / choreo.duration * len(choreo.motions), 0,
+                            len(choreo.motions) - 1))
+            out.append((float(t[a]), p, choreo.motions[k], int(b - a)))
+    return out
+
+
+def run_seed(layout: str, seed: int, duration: float, details: bool) -> SeedResult:
+    n_sensors, n_people, motions = LAYOUTS[layout]
+    config = SimConfig(layout, n_sensors, n_people, motions, duration, seed)
+    sim_rig = build_rig(config)
+    take = simulate_take(config, sim_rig)
+    tick_list = ticks(take, sim_rig)
+    best = min(single_sensor(take, sim_rig, name).mpjpe.overall for name in sim_rig.names)
+    intrinsics = {s.name: s.intrinsics for s in sim_rig.sensors}
+    frames, per_frame = run_fuser_frames(RobustFuser(sim_rig.to_rig(), intrinsics=intrinsics), tick_list)
+    t, ids, joints, states = fused_arrays(frames)
+    r = evaluate("robust", t, ids, joints, states, take.t, take.joints, take.present)
+    res = SeedResult(layout, seed, union_rate(take, sim_rig, t), r.tracking.rate, best, r.mpjpe.overall,
+                     r.swap_rate, r.swaps, r.id_switches, 1000 * per_frame)
+    print(f"{layout:<10} seed {seed:3d}  union {100 * res.union:6.2f}  rate {100 * res.rate:6.2f} "
+          f"(gap {100 * res.gap:5.2f})  MPJPE {1000 * res.mpjpe_m:5.1f} / best single "
+          f"{1000 * res.best_single_m:5.1f} = {res.ratio:5.3f}  swaps {100 * res.swap_rate:5.2f} % "
+          f"({res.swaps})  ids {res.id_switches}  {res.ms_per_frame:5.2f} ms/fr  "
+          f"{'ok' if res.ok else 'FAIL'}", flush=True)
+    if details and res.swaps:
+        for t0, p, motion, n in swap_moments(take, frames):
+            print(f"    swapped from t = {t0:6.2f} s, person {p}, {motion}, {n} frames", flush=True)
+    return res
+
+
+def parse_seeds(text: str) -> list[int]:
+    seeds: list[int] = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        seeds.extend(range(int(a), int(b) + 1) if b else [int(a)])
+    return seeds
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0-9", help="seeds, e.g. 0-9 or 0,3,10-19 (default 0-9)")
+    parser.add_argument("--duration", type=float, default=40.0, help="take length, s (default 40)")
+    parser.add_argument("--layouts", default=",".join(LAYOUTS))
+    parser.add_argument("--details", action="store_true", help="print where the swaps happen")
+    args = parser.parse_args()
+    seeds = parse_seeds(args.seeds)
+    layouts = [x.strip() for x in args.layouts.split(",") if x.strip()]
+    unknown = [x for x in layouts if x not in LAYOUTS]
+    if unknown:
+        parser.error(f"--layouts: unknown {', '.join(unknown)} (known: {', '.join(LAYOUTS)})")
+    start = time.perf_counter()
+    results = {layout: [run_seed(layout, s, args.duration, args.details) for s in seeds]
+               for layout in layouts}
+    print(f"\nworst seed per layout, {len(seeds)} seeds ({args.seeds}), {args.duration:.0f} s takes; "
+          f"targets: swaps < {100 * SWAP_MAX:.1f} %, rate >= union - {100 * RATE_GAP_MAX:.1f} points, "
+          f"MPJPE <= {MPJPE_RATIO_MAX} x best single sensor")
+    print(f"{'layout':<10} {'worst swaps % (seed)':>21} {'worst gap pts (seed)':>21} "
+          f"{'worst MPJPE ratio (seed)':>25} {'seeds ok':>9}")
+    for layout, rs in results.items():
+        sw = max(rs, key=lambda r: r.swap_rate)
+        gp = max(rs, key=lambda r: r.gap)
+        mp = max(rs, key=lambda r: r.ratio)
+        print(f"{layout:<10} {100 * sw.swap_rate:14.2f} ({sw.seed:3d}) {100 * gp.gap:14.2f} ({gp.seed:3d}) "
+              f"{mp.ratio:18.3f} ({mp.seed:3d}) {sum(r.ok for r in rs):5d}/{len(rs)}")
+    print(f"({time.perf_counter() - start:.0f} s)", file=sys.stderr)
+    return 0 if all(r.ok for rs in results.values() for r in rs) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
