@@ -21,6 +21,8 @@ COMMAND_MODULES = (
     "kcapture.commands.validate",
     "kcapture.commands.simulate",
     "kcapture.commands.make_board",
+    "kcapture.commands.agent",
+    "kcapture.commands.capture",
     "kcapture.commands.calibrate_intrinsics",
     "kcapture.commands.calibrate_extrinsics",
     "kcapture.commands.calibrate_sync",

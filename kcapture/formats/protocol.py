@@ -142,3 +142,64 @@ def seq_delta(newer: int, older: int) -> int:
     """Signed distance newer - older of two u32 sequence numbers, across the wrap."""
     d = (newer - older) % SEQ_MODULUS
     return d - SEQ_MODULUS if d >= SEQ_MODULUS // 2 else d
+
+
+def seq_from_timestamp(timestamp_us: int, fps: float) -> int:
+    """`seq` from the sensor's frame clock: the frame number `round(timestamp * fps)`, mod 2^32.
+
+    A sender that derives seq this way keeps it meaningful across its own restarts (the frame clock
+    goes on) and across dropped frames (seq skips with them), unlike a count of datagrams sent.
+    """
+    return int(round(int(timestamp_us) * float(fps) * 1e-6)) % SEQ_MODULUS
+
+
+# Datagram authentication, a backward-compatible v1 extension (docs/formats.md section 7):
+# bit 0 of the first reserved byte (offset 21) says a 16-byte tag follows the bodies, the
+# HMAC-SHA256 of every byte before it under the key `datagram_key(token)`, truncated to 16 bytes.
+AUTH_FLAG: Final = 0x01
+AUTH_FLAG_OFFSET: Final = 21
+AUTH_TAG_SIZE: Final = 16
+_DATAGRAM_KEY_LABEL: Final = b"kcapture datagram key v1"
+
+
+def datagram_key(token: bytes) -> bytes:
+    """The datagram authentication key of a studio token (never the token itself on the wire)."""
+    import hmac
+
+    return hmac.new(bytes(token), _DATAGRAM_KEY_LABEL, "sha256").digest()
+
+
+def _tag(key: bytes, signed: bytes) -> bytes:
+    import hmac
+
+    return hmac.new(key, signed, "sha256").digest()[:AUTH_TAG_SIZE]
+
+
+def sign_datagram(data: bytes, key: bytes) -> bytes:
+    """`data` (an untagged v1 datagram) with the auth flag set and the tag appended."""
+    if len(data) < HEADER_SIZE or data[AUTH_FLAG_OFFSET] & AUTH_FLAG:
+        raise ValueError("sign_datagram: expects one untagged datagram")
+    out = bytearray(data)
+    out[AUTH_FLAG_OFFSET] |= AUTH_FLAG
+    return bytes(out) + _tag(key, bytes(out))
+
+
+def split_tag(data: bytes) -> tuple[bytes, bytes | None]:
+    """(datagram without its tag, tag) of a tagged datagram; (data, None) when it carries none.
+
+    The returned datagram has the auth flag cleared, so `decode` reads it as plain v1.
+    """
+    if len(data) < HEADER_SIZE + AUTH_TAG_SIZE or not data[AUTH_FLAG_OFFSET] & AUTH_FLAG:
+        return data, None
+    body = bytearray(data[:-AUTH_TAG_SIZE])
+    body[AUTH_FLAG_OFFSET] &= ~AUTH_FLAG & 0xFF
+    return bytes(body), bytes(data[-AUTH_TAG_SIZE:])
+
+
+def verify_tag(data: bytes, key: bytes) -> bool:
+    """True when `data` carries a tag and the tag is right for `key` (constant-time compare)."""
+    import hmac
+
+    if len(data) < HEADER_SIZE + AUTH_TAG_SIZE or not data[AUTH_FLAG_OFFSET] & AUTH_FLAG:
+        return False
+    return hmac.compare_digest(_tag(key, bytes(data[:-AUTH_TAG_SIZE])), bytes(data[-AUTH_TAG_SIZE:]))

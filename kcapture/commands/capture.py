@@ -1,0 +1,86 @@
+"""`kcapture capture`: on the server, drive every agent of studio.yaml through one capture step and
+write the session folder (formats.md section 6)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+STEPS = ("intrinsics", "extrinsics", "calib-motion", "take", "status")
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "capture",
+        help="drive the studio's agents: intrinsics, extrinsics, calib-motion, take",
+        description="Connect to every agent listed in studio.yaml and capture one step "
+        "into the session folder (written atomically): intrinsics board "
+        "views, the extrinsics views and depth frames, the calibration "
+        "motion or a take. `status` prints each agent's hello.",
+    )
+    p.add_argument("step", choices=STEPS)
+    p.add_argument("--studio", required=True, metavar="studio.yaml")
+    p.add_argument("--session", metavar="DIR", help="session folder to write (all steps but status)")
+    p.add_argument("--views", type=int, default=20, help="intrinsics: views to keep per sensor (default 20)")
+    p.add_argument(
+        "--every", type=float, default=1.0, metavar="S", help="intrinsics: seconds between views (default 1)"
+    )
+    p.add_argument("--depth-frames", type=int, default=3, help="extrinsics: depth frames (default 3)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="calib-motion and take: seconds to record (default 30 and 20)",
+    )
+    p.add_argument("--name", default="take", help="take: the take's name (default take)")
+    p.add_argument("--people", type=int, default=1, help="simulated agents: people in the take (default 1)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from kcapture.studio.capture import CaptureOptions, run_capture
+    from kcapture.studio.config import read_studio
+
+    studio = read_studio(args.studio)
+    if args.step == "status":
+        return _status(studio)
+    if not args.session:
+        raise ValueError("--session DIR is needed")
+    duration = args.duration or (30.0 if args.step == "calib-motion" else 20.0)
+    options = CaptureOptions(
+        views=args.views,
+        every_s=args.every,
+        n_depth=args.depth_frames,
+        duration_s=duration,
+        name=args.name,
+        people=args.people,
+    )
+    report = run_capture(args.step, studio, args.session, options)
+    print(
+        f"kcapture capture {args.step}: {args.session} written in {report.seconds:.1f} s "
+        f"({len(report.summary)} sensors)",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _status(studio) -> int:
+    from kcapture.studio.client import StudioClients
+    from kcapture.studio.control import read_token
+
+    with StudioClients(studio, read_token(studio.token_file)) as clients:
+        hellos = clients.connect()
+        statuses = clients.each(lambda c: c.request("status").result)
+    for name, h in hellos.items():
+        f = h.get("factory_intrinsics") or {}
+        K = (f.get("camera_matrix") or {}).get("data") or [0] * 9
+        refused = (
+            ", ".join(f"{k} {v}" for k, v in sorted(statuses[name].get("refused", {}).items())) or "none"
+        )
+        print(
+            f"{name}: sensor id {h['sensor_id']}, {h['device']} {h['serial']} on {h['hostname']}, "
+            f"{h['image_size'][0]}x{h['image_size'][1]}, factory fx {K[0]:.1f} cx {K[2]:.1f} cy {K[5]:.1f}, "
+            f"refused {refused}"
+        )
+    return 0

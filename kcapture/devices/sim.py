@@ -1,0 +1,263 @@
+"""`sim`: one sensor of the simulated studio (kcapture.simulator), live on the wall clock.
+
+World time is the Unix wall clock (seconds): several `sim` devices built with the same (seed,
+layout, sensors) and their own index, in several processes or on several machines with synchronised
+clocks, are one consistent studio: the same room, the same people, each sensor with its own pose,
+intrinsics and clock (offset, drift, frame phase) exactly as `kcapture simulate` draws them.
+
+What is in front of the sensor follows the cues (`Device.cue`):
+- people: outside a cued calibration motion or take, they loop through walk, turn and arms in
+  IDLE_S segments aligned on the world clock; a cued `calib_motion` or `take` plays that
+  choreography from its start (every device given the same cue computes the same people);
+- the intrinsics board: after an `intrinsics` cue, a board is carried in front of each sensor,
+  holding one pose of a scripted sequence (`sample_intrinsic_views`) every HOLD_S seconds;
+- otherwise the room with the world board on the floor (`world_board_pose`), people not seen by
+  the depth camera (the simulator's depth has no people: the static scene of formats.md section 6).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from typing import Final
+
+import numpy as np
+
+from kcapture.devices.base import FPS, Cue, Device, DeviceInfo, Images
+from kcapture.formats.board import Board
+from kcapture.formats.camera import Intrinsics
+from kcapture.formats.protocol import Frame, seq_from_timestamp
+from kcapture.simulator import SimConfig, build_rig, clocks, simulate_take
+from kcapture.transforms import T_cv_from_sensor, invert
+
+log = logging.getLogger(__name__)
+
+IDLE_S: Final = 20.0  # length of one idle loop of the people
+IDLE_MOTIONS: Final = ("walk", "turn", "arms")
+HOLD_S: Final = 0.4  # the carried intrinsics board holds each pose this long
+N_SCRIPTED_VIEWS: Final = 48  # poses of the carried board before the script repeats
+MAX_SEGMENTS: Final = 4  # simulated stretches of people kept in memory
+CUE_CLEAR_S: Final = 10.0  # the room is empty this long before and after a cued recording
+# How far a unit's factory calibration is from its true intrinsics (the SDK gives fx fy cx cy k1 k2 k3).
+_FACTORY_SPREAD: Final = dict(f=1.0, c=1.5, k=0.004)
+
+
+def factory_from_truth(truth: Intrinsics, rng: np.random.Generator) -> Intrinsics:
+    """A plausible factory calibration of a unit whose true intrinsics are `truth`: a pixel or so
+    off, radial distortion only (no tangential terms, as the Kinect SDK reports it)."""
+    s = _FACTORY_SPREAD
+    k1, k2, _, _, k3 = truth.dist[:5]
+    return Intrinsics(
+        truth.image_size,
+        truth.fx + rng.normal(0, s["f"]),
+        truth.fy + rng.normal(0, s["f"]),
+        truth.cx + rng.normal(0, s["c"]),
+        truth.cy + rng.normal(0, s["c"]),
+        (k1 + rng.normal(0, s["k"]), k2 + rng.normal(0, s["k"]), 0.0, 0.0, k3 + rng.normal(0, s["k"])),
+        truth.camera_name.replace("_ir", "") + "_factory",
+    )
+
+
+class SimDevice(Device):
+    """Sensor `index` of the simulated rig (seed, layout, n_sensors), sending as `sensor_id`."""
+
+    def __init__(
+        self,
+        *,
+        seed: int = 0,
+        layout: str = "ring",
+        n_sensors: int = 3,
+        index: int = 0,
+        sensor_id: int | None = None,
+        people: int = 1,
+        fps: float = FPS,
+        clock: Callable[[], float] = time.time,
+        sleep: Callable[[float], None] = time.sleep,
+    ):
+        if not 0 <= index < n_sensors:
+            raise ValueError(f"sim-index: expected 0 to {n_sensors - 1}, got {index}")
+        self.config = SimConfig(layout=layout, n_sensors=n_sensors, n_people=people, seed=seed, fps=fps)
+        self.sim_rig = build_rig(self.config)
+        self.index = index
+        self.sensor = self.sim_rig.sensors[index]
+        self.sensor_id = index if sensor_id is None else int(sensor_id)
+        self.clock, self.sleep = clock, sleep
+        factory = factory_from_truth(self.sensor.intrinsics, np.random.default_rng([seed, 9, index]))
+        s = self.sensor
+        truth = {
+            "sim": {
+                "seed": seed,
+                "layout": layout,
+                "sensors": n_sensors,
+                "index": index,
+                "people": people,
+                "fps": fps,
+            },
+            "intrinsics": s.intrinsics.to_dict(),
+            "T_room_from_sensor": s.T_room_from_sensor.tolist(),
+            "T_world_from_sensor": self.sim_rig.T_world_from_sensor(s.name).tolist(),
+            "clock_offset_s": s.clock_offset_s,
+            "clock_drift_ppm": s.clock_drift_ppm,
+            "frame_phase_s": s.frame_phase_s,
+        }
+        self.info = DeviceInfo(
+            "sim", f"sim-{seed}-{layout}-{n_sensors}-{index}", factory, fps=fps, truth=truth
+        )
+        self._next_k: int | None = None
+        self._segments: list[tuple[float, float, dict[int, Frame]]] = []  # (start, end, k -> frame)
+        self._cued: list[tuple[float, float, dict[int, Frame]]] = []
+        self._scene = "room"
+        self._board: Board | None = None
+        self._views: list | None = None
+        self._room = None
+
+    # --- the sensor clock -------------------------------------------------------------------------
+    def _frame_k(self, t_world: float) -> int:
+        """The first frame number captured at or after world time `t_world`."""
+        s = self.sensor
+        return math.ceil(
+            (float(clocks.sensor_time(t_world, s.clock_offset_s, s.clock_drift_ppm)) - s.frame_phase_s)
+            * self.config.fps
+            - 1e-9
+        )
+
+    def _stamp_us(self, k: int) -> int:
+        return int(round((self.sensor.frame_phase_s + k / self.config.fps) * 1e6))
+
+    def _capture_t(self, k: int) -> float:
+        s = self.sensor
+        return float(clocks.world_time(self._stamp_us(k) * 1e-6, s.clock_offset_s, s.clock_drift_ppm))
+
+    # --- people -----------------------------------------------------------------------------------
+    def _simulate(self, motions, start: float, duration: float) -> dict[int, Frame]:
+        take = simulate_take(self.config, self.sim_rig, motions=motions, duration=duration, start=start)
+        fps = self.config.fps
+        return {
+            int(f.seq): replace(f, sensor_id=self.sensor_id, seq=seq_from_timestamp(f.timestamp_us, fps))
+            for f in take.frames[self.sensor.name]
+        }
+
+    def _body_frame(self, k: int) -> Frame:
+        t = self._capture_t(k)
+        for start, end, frames in reversed(self._cued):
+            if start <= t < end:
+                return frames.get(k) or self._empty(k)
+            if start - CUE_CLEAR_S <= t < end + CUE_CLEAR_S:  # people get ready: the room is empty
+                return self._empty(k)
+        for start, end, frames in self._segments:
+            if start <= t < end:
+                return frames.get(k) or self._empty(k)
+        start = math.floor(t / IDLE_S) * IDLE_S
+        frames = self._simulate(IDLE_MOTIONS, start, IDLE_S)
+        self._segments = [*self._segments[-(MAX_SEGMENTS - 1) :], (start, start + IDLE_S, frames)]
+        return frames.get(k) or self._empty(k)
+
+    def _empty(self, k: int) -> Frame:
+        stamp = self._stamp_us(k)
+        return Frame(self.sensor_id, seq_from_timestamp(stamp, self.config.fps), stamp)
+
+    def read_bodies(self, timeout_s: float = 1.0) -> tuple[Frame, float] | None:
+        now = self.clock()
+        k = self._next_k
+        if k is None or self._capture_t(k) < now - 1.0:  # first read, or fell behind: drop frames
+            k = self._frame_k(now)
+        wait = self._capture_t(k) - now
+        if wait > timeout_s:
+            self.sleep(timeout_s)
+            return None
+        if wait > 0:
+            self.sleep(wait)
+        frame = self._body_frame(k)
+        self._next_k = k + 1
+        return frame, self.clock()
+
+    def cue(self, cue: Cue) -> str:
+        if cue.scene in ("calib_motion", "take"):
+            motions = cue.motions or (("calib",) if cue.scene == "calib_motion" else ("walk", "turn"))
+            config = self.config
+            if cue.people != config.n_people:
+                self.config = replace(config, n_people=cue.people)
+            try:
+                frames = self._simulate(motions, cue.start_s, cue.duration_s)
+            finally:
+                self.config = config
+            self._cued = [
+                *self._cued[-(MAX_SEGMENTS - 1) :],
+                (cue.start_s, cue.start_s + cue.duration_s, frames),
+            ]
+        elif cue.scene == "intrinsics":
+            self._scene, self._board, self._views = "intrinsics", cue.board, None
+        else:
+            self._scene = "room"
+            if cue.board is not None and cue.board != self._board:
+                self._board, self._room = cue.board, None
+        return super().cue(cue)
+
+    # --- images -----------------------------------------------------------------------------------
+    def _rng(self, salt: int) -> np.random.Generator:
+        return np.random.default_rng([self.config.seed, salt, self.index, int(self.clock() * 1000)])
+
+    def grab(self, n_depth: int = 0, ir: bool = True) -> Images:
+        if self._scene == "intrinsics":
+            return self._grab_board_view(n_depth)
+        return self._grab_room(n_depth, ir)
+
+    def _grab_board_view(self, n_depth: int) -> Images:
+        from kcapture.simulator.boards import render_board_image, sample_intrinsic_views
+        from kcapture.simulator.session_writer import SESSION_BOARD
+
+        board = self._board or SESSION_BOARD
+        intr = self.sensor.intrinsics
+        if self._views is None:
+            self._views = sample_intrinsic_views(
+                board, intr, N_SCRIPTED_VIEWS, np.random.default_rng([self.config.seed, 7, self.index])
+            )
+        now = self.clock()
+        T = self._views[int(now // HOLD_S) % len(self._views)]
+        image = render_board_image(board, intr, T, self._rng(10))
+        depth = tuple(np.zeros(image.shape, np.uint16) for _ in range(n_depth))
+        return Images(image, depth, self._stamp_us(self._frame_k(now)), {"T_cv_from_board": T})
+
+    def _room_scene(self):
+        from kcapture.simulator.scene import WORLD_BOARD, make_room, raycasting_scene, world_board_pose
+
+        if self._room is None:
+            board = self._board or WORLD_BOARD
+            poses = [s.T_room_from_sensor for s in self.sim_rig.sensors]
+            if len(poses) == 1:  # centre the board on the capture area, as the session writer does
+                poses.append(np.diag([-1.0, 1.0, -1.0, 1.0]) @ poses[0])
+            T_room_from_board = world_board_pose(poses, board)
+            mesh = make_room(
+                np.random.default_rng([self.config.seed, 6]),
+                board,
+                T_room_from_board,
+                sensors_T_room_from_sensor=poses,
+            )
+            self._room = (board, T_room_from_board, raycasting_scene(mesh))
+        return self._room
+
+    def _grab_room(self, n_depth: int, ir: bool) -> Images:
+        from kcapture.simulator.boards import render_board_image
+        from kcapture.simulator.scene import board_in_view, ir_background, render_depth
+
+        board, T_room_from_board, scene = self._room_scene()
+        s = self.sensor
+        rng = self._rng(11)
+        stamp = self._stamp_us(self._frame_k(self.clock()))
+        depth = tuple(render_depth(scene, s.intrinsics, s.T_room_from_sensor, rng) for _ in range(n_depth))
+        image, pose = None, None
+        if ir:
+            T_cv_from_board = T_cv_from_sensor @ invert(s.T_room_from_sensor) @ T_room_from_board
+            pose = T_cv_from_board if board_in_view(board, s.intrinsics, T_cv_from_board) else None
+            background = ir_background(scene, s.intrinsics, s.T_room_from_sensor, rng)
+            image = render_board_image(board, s.intrinsics, T_cv_from_board, rng, background=background)
+        return Images(image, depth, stamp, {"T_cv_from_board": pose})
+
+    def floor_plane(self) -> np.ndarray:
+        """The room's floor (y = 0) in this sensor's frame: (n, d) with n . p + d = 0, d the height."""
+        T = self.sensor.T_room_from_sensor
+        up = np.array([0.0, 1.0, 0.0])
+        return np.append(T[:3, :3].T @ up, up @ T[:3, 3])

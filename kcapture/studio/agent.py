@@ -1,0 +1,317 @@
+"""`kcapture agent`: the sensor PC's side of the studio. One TCP control connection at a time from
+the server (kcapture/studio/control.py), commands run on the device (kcapture/studio/jobs.py), body
+datagrams streamed over UDP, tagged with the studio key.
+
+Threads: the accept loop; one connection thread that reads messages (a message at least every
+LOST_AFTER_S, the server pings, or the connection counts as lost: streaming and any running job
+stop); one job thread per command; the body pump that reads the device while someone (the stream,
+a recording) listens.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Final
+
+from kcapture.devices import Device
+from kcapture.formats.protocol import datagram_key, encode, sign_datagram
+from kcapture.studio import control
+from kcapture.studio.jobs import Jobs, hello
+
+log = logging.getLogger(__name__)
+
+DEFAULT_PORT: Final = 9751
+LOST_AFTER_S: Final = 1.0  # no message from the server for this long: the connection is lost
+HANDSHAKE_S: Final = 5.0
+QUICK: Final = ("hello", "status", "stream_stop", "ping")  # answered even while a job runs
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    name: str
+    sensor_id: int
+    token: bytes
+    allow: tuple[str, ...] = ()  # server IP addresses allowed to connect; empty = any
+
+
+class BodyPump:
+    """Reads the device's body frames in a thread while at least one listener is subscribed."""
+
+    def __init__(self, device: Device):
+        self.device = device
+        self._listeners: dict[int, Callable] = {}
+        self._lock = threading.Lock()
+        self._thread: threading.Thread | None = None
+        self._next = 0
+        self.error: str | None = None
+
+    def subscribe(self, listener: Callable) -> Callable[[], None]:
+        with self._lock:
+            self._next += 1
+            key = self._next
+            self._listeners[key] = listener
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="body-pump", daemon=True)
+                self._thread.start()
+
+        def unsubscribe():
+            with self._lock:
+                self._listeners.pop(key, None)
+
+        return unsubscribe
+
+    def _run(self) -> None:
+        while True:
+            with self._lock:
+                if not self._listeners:
+                    self._thread = None
+                    return
+                listeners = list(self._listeners.values())
+            try:
+                got = self.device.read_bodies(0.5)
+            except Exception as e:  # a device that fails: reported by status, logged once
+                self.error = f"{type(e).__name__}: {e}"
+                log.error("device stopped delivering body frames: %s", self.error)
+                with self._lock:
+                    self._listeners.clear()
+                continue
+            if got is not None:
+                for listener in listeners:
+                    listener(*got)
+
+
+class Streamer:
+    """Body frames to a UDP address, tagged when a key is given; `source_port` is its socket's."""
+
+    def __init__(self, pump: BodyPump, address: tuple[str, int], key: bytes | None):
+        self.address, self.key = address, key
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("0.0.0.0", 0))
+        self.source_port = self.sock.getsockname()[1]
+        self.sent = 0
+        self._unsubscribe = pump.subscribe(self._send)
+
+    def _send(self, frame, _wall_s) -> None:
+        data = encode(frame)
+        if self.key is not None:
+            data = sign_datagram(data, self.key)
+        try:
+            self.sock.sendto(data, self.address)
+            self.sent += 1
+        except OSError:  # ICMP unreachable from an earlier datagram, or no route yet
+            pass
+
+    def stop(self) -> None:
+        self._unsubscribe()
+        self.sock.close()
+
+
+class Agent:
+    """The agent: options, device, counters (refused connections and messages by reason)."""
+
+    def __init__(self, device: Device, options: AgentOptions):
+        self.device, self.options = device, options
+        self.jobs = Jobs(device)
+        self.pump = BodyPump(device)
+        self.refused: Counter = Counter()
+        self.commands: Counter = Counter()
+        self.streamer: Streamer | None = None
+        self.connected: str | None = None
+        self._conn_lock = threading.Lock()
+
+    # --- sockets ----------------------------------------------------------------------------------
+    def serve(self, sock: socket.socket, stop: threading.Event) -> None:
+        """Accept connections on the listening `sock` until `stop` is set."""
+        sock.settimeout(0.2)
+        while not stop.is_set():
+            try:
+                conn, addr = sock.accept()
+            except TimeoutError:
+                continue
+            threading.Thread(
+                target=self._connection, args=(conn, addr), name=f"conn-{addr[0]}", daemon=True
+            ).start()
+
+    def _refuse(self, conn: socket.socket, reason: str, detail: str = "") -> None:
+        self.refused[reason] += 1
+        log.warning(
+            "%s: refused a control %s%s",
+            self.options.name,
+            reason.replace("_", " "),
+            f" ({detail})" if detail else "",
+        )
+        try:
+            control.send_plain(conn, {"type": "refused", "reason": reason})
+        except OSError:
+            pass
+
+    def _connection(self, conn: socket.socket, addr) -> None:
+        with conn:
+            if self.options.allow and addr[0] not in self.options.allow:
+                self._refuse(conn, "address", addr[0])
+                return
+            if not self._conn_lock.acquire(blocking=False):
+                self._refuse(conn, "busy", f"already controlled from {self.connected}")
+                return
+            try:
+                self.connected = f"{addr[0]}:{addr[1]}"
+                self._session(conn)
+            finally:
+                self.connected = None
+                self._conn_lock.release()
+
+    def _session(self, conn: socket.socket) -> None:
+        channel = control.Channel(conn, self.options.token, side="agent", max_blob=control.MAX_BLOB_TO_AGENT)
+        nonce = control.new_nonce()
+        conn.settimeout(HANDSHAKE_S)
+        try:
+            control.send_plain(
+                conn, {"type": "challenge", "protocol": 1, "nonce": nonce.hex(), "name": self.options.name}
+            )
+            head, body, blob = control.recv_frame(conn, control.MAX_BLOB_TO_AGENT)
+            first = control.parse(head, body, blob)
+            server_nonce = bytes.fromhex(str(first.body.get("nonce", "")))
+            if first.type != "hello" or len(server_nonce) != control.NONCE_SIZE:
+                raise control.ControlError("bad_frame", "expected a hello with a 16-byte nonce")
+            channel.nonces = nonce + server_nonce
+            control.verify(
+                first,
+                head,
+                body,
+                token=channel.token,
+                direction=channel.in_dir,
+                nonces=channel.nonces,
+                expected_counter=1,
+            )
+            channel.received = 1
+        except (control.ControlError, ValueError) as e:
+            self._refuse(conn, getattr(e, "reason", "bad_frame"), str(e))
+            return
+        except OSError:
+            return
+        log.info("%s: server %s connected", self.options.name, self.connected)
+        lock = threading.Lock()
+
+        def reply(re: int, result: dict | None = None, files=(), error: str | None = None):
+            message = {"type": "result", "re": re, "ok": error is None}
+            if error is not None:
+                message["error"] = error
+            else:
+                message["result"] = result or {}
+                message["files"] = [{"name": n, "size": len(b)} for n, b in files]
+            with lock:
+                channel.send(message, b"".join(b for _, b in files))
+
+        lost = threading.Event()
+        job: threading.Thread | None = None
+        try:
+            reply(1, hello(self.options.name, self.options.sensor_id, self.device))
+            conn.settimeout(LOST_AFTER_S)
+            while True:
+                try:
+                    message = channel.receive()
+                except control.ControlError as e:
+                    if e.reason != "closed":
+                        self._refuse(conn, e.reason, str(e))
+                    return
+                kind = message.type
+                if kind == "ping":
+                    continue
+                self.commands[kind] += 1
+                if kind in QUICK:
+                    self._quick(kind, message, reply)
+                elif job is not None and job.is_alive():
+                    reply(message.counter, error=f"busy: a {self._job_kind} is running")
+                else:
+                    self._job_kind = kind
+                    job = threading.Thread(
+                        target=self._run_job,
+                        args=(kind, message, reply, lost),
+                        name=f"job-{kind}",
+                        daemon=True,
+                    )
+                    job.start()
+        except (TimeoutError, OSError) as e:
+            log.warning(
+                "%s: server connection lost (%s): streaming stopped", self.options.name, type(e).__name__
+            )
+        finally:
+            lost.set()
+            self._stop_stream()
+            if job is not None:
+                job.join(timeout=5.0)
+
+    # --- commands ---------------------------------------------------------------------------------
+    def _quick(self, kind: str, message, reply) -> None:
+        if kind == "hello":
+            reply(message.counter, hello(self.options.name, self.options.sensor_id, self.device))
+        elif kind == "status":
+            reply(message.counter, self.status())
+        elif kind == "stream_stop":
+            sent = self._stop_stream()
+            reply(message.counter, {"sent": sent})
+
+    def status(self) -> dict:
+        return {
+            "refused": dict(self.refused),
+            "commands": dict(self.commands),
+            "streaming": self.streamer is not None,
+            "sent": 0 if self.streamer is None else self.streamer.sent,
+            "device_error": self.pump.error,
+        }
+
+    def _stop_stream(self) -> int:
+        streamer, self.streamer = self.streamer, None
+        if streamer is None:
+            return 0
+        streamer.stop()
+        log.info("%s: stopped streaming after %d datagrams", self.options.name, streamer.sent)
+        return streamer.sent
+
+    def _run_job(self, kind: str, message, reply, lost: threading.Event) -> None:
+        args = message.body.get("args") or {}
+        try:
+            if not isinstance(args, dict):
+                raise ValueError("args: expected a mapping")
+            if kind == "stream_start":
+                result, files = self._start_stream(args), []
+            elif kind == "record":
+                result, files = self.jobs.record(args, self.pump.subscribe, lost.is_set)
+            elif kind in ("cue", "grab_view", "grab_extrinsics"):
+                result, files = getattr(self.jobs, kind)(args)
+            else:
+                raise ValueError(f"unknown command {kind[:40]!r}")
+        except Exception as e:  # every command is answered: a one-line error
+            log.warning("%s: %s failed: %s", self.options.name, kind, e)
+            text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            try:
+                reply(message.counter, error=f"{kind}: {text}")
+            except OSError:
+                pass
+            return
+        try:
+            reply(message.counter, result, files)
+        except OSError:
+            pass
+
+    def _start_stream(self, args: dict) -> dict:
+        host, port = str(args.get("host", "")), int(args.get("port", 0))
+        socket.inet_aton(host)  # an IP address, not a name: raises OSError otherwise
+        if not 1 <= port <= 65535:
+            raise ValueError(f"port: expected 1-65535, got {port}")
+        self._stop_stream()
+        key = datagram_key(self.options.token) if args.get("tag", True) else None
+        self.streamer = Streamer(self.pump, (host, port), key)
+        log.info(
+            "%s: streaming body datagrams to %s:%d%s",
+            self.options.name,
+            host,
+            port,
+            " (tagged)" if key else "",
+        )
+        return {"source_port": self.streamer.source_port, "tagged": key is not None}

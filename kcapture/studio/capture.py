@@ -1,0 +1,276 @@
+"""`kcapture capture`'s library half: drive every agent of a studio through one capture step and
+write the session folder (formats.md section 6) atomically (kcapture/studio/staging.py).
+
+Steps: `intrinsics` (IR board views per sensor, every `every` s, until `views` are kept),
+`extrinsics` (the world board's IR view and `n_depth` depth frames), `calib-motion` and `take`
+(every agent records its body frames over the same wall-clock window). Each step also writes
+session.yaml, board.yaml, world_board.yaml, `<sensor>/factory_intrinsics.yaml` (from the device),
+`<sensor>/device.yaml` (the agent's hello: kind, serial, host) and, when every agent is simulated,
+truth/. Progress per sensor is logged; an agent lost mid-step raises AgentLost naming it and the
+session is left as it was.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Final
+
+import numpy as np
+
+from kcapture.errors import KcaptureError
+from kcapture.formats.board import write_board
+from kcapture.formats.camera import Intrinsics, write_intrinsics
+from kcapture.formats.fileio import write_yaml
+from kcapture.formats.session import Session, SessionSensor, write_session
+from kcapture.studio.client import REPLY_S, StudioClients
+from kcapture.studio.config import Studio
+from kcapture.studio.control import read_token
+from kcapture.studio.staging import TAKE_NAME, Stage, check_agent_file
+from kcapture.studio.truth import SimStudio, merge_board_poses
+
+log = logging.getLogger(__name__)
+
+STEPS: Final = ("intrinsics", "extrinsics", "calib-motion", "take")
+COVERAGE_GRID: Final = (8, 6)  # cells across and down the image for the coverage figure
+LEAD_S: Final = 2.0  # a recording starts this long after the command, the same moment on every agent
+TAKE_MOTIONS: Final = ("walk", "turn")  # what simulated people do in a take
+
+
+@dataclass(frozen=True)
+class CaptureOptions:
+    views: int = 20
+    every_s: float = 1.0
+    max_attempts: int | None = None  # per sensor, default 3 x views + 10
+    n_depth: int = 3
+    duration_s: float = 15.0
+    name: str = "take"
+    people: int = 1
+    motions: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if self.views < 1 or not self.every_s >= 0 or not 1 <= self.n_depth <= 30:
+            raise ValueError(f"capture: bad views {self.views}, every {self.every_s} or depth {self.n_depth}")
+        if not self.duration_s > 0:
+            raise ValueError(f"--duration: expected a positive number of seconds, got {self.duration_s}")
+        if not TAKE_NAME.match(self.name) or self.name in ("calib_motion", "intrinsics", "extrinsics"):
+            raise ValueError(f"--name: {self.name[:40]!r} is not a plain take name")
+
+
+@dataclass
+class CaptureReport:
+    """What a step did per sensor: seconds taken, bytes received from / sent to each agent."""
+
+    step: str
+    seconds: float = 0.0
+    bytes_in: dict[str, int] = field(default_factory=dict)
+    bytes_out: dict[str, int] = field(default_factory=dict)
+    summary: dict[str, str] = field(default_factory=dict)
+
+
+def coverage(corners: list[np.ndarray], image_size: tuple[int, int], grid=COVERAGE_GRID) -> float:
+    """Fraction of the image's grid cells (grid = (columns, rows)) holding at least one corner of
+    the kept views; corners: list of (N, 2) pixel arrays."""
+    w, h = image_size
+    seen = np.zeros(grid[::-1], dtype=bool)
+    for c in corners:
+        c = np.asarray(c, dtype=np.float64).reshape(-1, 2)
+        if not len(c):
+            continue
+        col = np.clip((c[:, 0] / w * grid[0]).astype(int), 0, grid[0] - 1)
+        row = np.clip((c[:, 1] / h * grid[1]).astype(int), 0, grid[1] - 1)
+        seen[row, col] = True
+    return float(seen.mean())
+
+
+def run_capture(step: str, studio: Studio, session_dir: str | Path, options: CaptureOptions) -> CaptureReport:
+    """Run one capture step on every agent of `studio` into `session_dir`."""
+    if step not in STEPS:
+        raise ValueError(f"capture: expected one of {', '.join(STEPS)}, got {step!r}")
+    token = read_token(studio.token_file)
+    report = CaptureReport(step)
+    start = time.monotonic()
+    with StudioClients(studio, token) as clients:
+        hellos = clients.connect()
+        for name, h in hellos.items():
+            log.info(
+                "%s: %s device %s on %s, sensor id %d",
+                name,
+                h.get("device"),
+                h.get("serial"),
+                h.get("hostname"),
+                h.get("sensor_id"),
+            )
+        sim = SimStudio.from_hellos(hellos, studio.main)
+        stage = Stage(session_dir)
+        try:
+            _write_common(stage, studio, hellos, sim)
+            {"intrinsics": _intrinsics, "extrinsics": _extrinsics, "calib-motion": _record, "take": _record}[
+                step
+            ](step, clients, stage, options, report, sim)
+            for c in clients.clients:
+                report.bytes_in[c.name], report.bytes_out[c.name] = c.bytes_moved
+            stage.commit()
+        except BaseException:
+            stage.discard()
+            raise
+    report.seconds = time.monotonic() - start
+    for name in report.bytes_in:
+        log.info(
+            "%s: %s; %.1f kB from the agent, %.1f kB to it",
+            name,
+            report.summary.get(name, "done"),
+            report.bytes_in[name] / 1e3,
+            report.bytes_out[name] / 1e3,
+        )
+    return report
+
+
+def _write_common(stage: Stage, studio: Studio, hellos: dict, sim: SimStudio | None) -> None:
+    sensors = tuple(SessionSensor(a.name, a.sensor_id) for a in studio.agents)
+    write_session(Session(stage.root, studio.main, "board.yaml", sensors, 30.0, "world_board.yaml"))
+    write_board(stage.path("board.yaml"), studio.board)
+    write_board(stage.path("world_board.yaml"), studio.world_board)
+    for name, h in hellos.items():
+        if h.get("factory_intrinsics"):
+            factory = Intrinsics.from_dict(h["factory_intrinsics"], f"agent {name} factory intrinsics:")
+            write_intrinsics(stage.path(f"{name}/factory_intrinsics.yaml"), factory)
+        write_yaml(
+            stage.path(f"{name}/device.yaml"),
+            {k: h.get(k) for k in ("name", "sensor_id", "device", "serial", "hostname", "image_size")},
+        )
+    if sim is not None:
+        sim.write_static(stage.root / "truth")
+
+
+def _cue_all(clients: StudioClients, args: dict) -> None:
+    instructions = clients.each(lambda c: c.request("cue", args).result.get("instruction", ""))
+    for text in sorted(set(instructions.values())):
+        log.info("capture: %s", text)
+
+
+def _intrinsics(step, clients: StudioClients, stage: Stage, options: CaptureOptions, report, sim) -> None:
+    board = clients.studio.board.to_dict()
+    _cue_all(clients, {"scene": "intrinsics", "board": board})
+    max_attempts = options.max_attempts or 3 * options.views + 10
+    kept = {c.name: [] for c in clients.clients}
+    attempts = {c.name: 0 for c in clients.clients}
+    poses = {c.name: {} for c in clients.clients}
+    size = {c.name: tuple(c.hello.get("image_size") or (512, 424)) for c in clients.clients}
+
+    def grab(client):
+        reply = client.request("grab_view", {"board": board})
+        return reply.result, reply.files
+
+    while True:
+        todo = [c for c in clients.clients if len(kept[c.name]) < options.views]
+        if not todo:
+            break
+        for c in todo:
+            if attempts[c.name] >= max_attempts:
+                raise KcaptureError(
+                    f"{c.name}: only {len(kept[c.name])} of {options.views} views with the "
+                    f"board after {max_attempts} attempts"
+                )
+        t0 = time.monotonic()
+        results = clients.each(grab, todo)
+        for c in todo:
+            result, files = results[c.name]
+            attempts[c.name] += 1
+            if not result.get("kept"):
+                log.info("%s: view %d: no board (%s)", c.name, attempts[c.name], result.get("reason", "?"))
+                continue
+            ((name, data),) = files
+            check_agent_file("intrinsics", name, c.name)
+            stage.write(f"{c.name}/intrinsics/{name}", data)
+            kept[c.name].append(np.asarray(result.get("corners") or [], dtype=np.float64))
+            poses[c.name][name] = result.get("truth")
+            log.info(
+                "%s: view %d/%d kept (%d corners%s), coverage %.0f %%",
+                c.name,
+                len(kept[c.name]),
+                options.views,
+                len(kept[c.name][-1]),
+                ", MIRRORED image" if result.get("mirrored") else "",
+                100 * coverage(kept[c.name], size[c.name]),
+            )
+        time.sleep(max(0.0, options.every_s - (time.monotonic() - t0)))
+    for c in clients.clients:
+        stage.replace(f"{c.name}/intrinsics")
+        report.summary[c.name] = (
+            f"{len(kept[c.name])} views in {attempts[c.name]} attempts, coverage "
+            f"{100 * coverage(kept[c.name], size[c.name]):.0f} %"
+        )
+        if sim is not None:
+            merge_board_poses(stage.session, stage.root / "truth", c.name, "intrinsics/", poses[c.name])
+    _cue_all(clients, {"scene": "room"})
+
+
+def _extrinsics(step, clients: StudioClients, stage: Stage, options: CaptureOptions, report, sim) -> None:
+    board = clients.studio.world_board.to_dict()
+    _cue_all(clients, {"scene": "extrinsics", "board": board})
+    results = clients.each(
+        lambda c: c.request(
+            "grab_extrinsics",
+            {"board": board, "n_depth": options.n_depth},
+            timeout_s=REPLY_S + 10 * options.n_depth,
+        )
+    )
+    for c in clients.clients:
+        reply = results[c.name]
+        names = [check_agent_file("extrinsics", n, c.name) for n, _ in reply.files]
+        if "ir.png" not in names or "depth.png" not in names:
+            raise KcaptureError(f"agent {c.name} returned no ir.png or depth.png")
+        stage.replace(f"{c.name}/extrinsics")
+        for name, data in reply.files:
+            stage.write(f"{c.name}/extrinsics/{name}", data)
+        n = int(reply.result.get("corners", 0))
+        if not n:
+            log.warning(
+                "%s: the world board is not found in ir.png (%s): give it a coarse pose or move it",
+                c.name,
+                reply.result.get("reason", "?"),
+            )
+        report.summary[c.name] = f"world board {n} corners, {len(names) - 1} depth frames"
+        if sim is not None and reply.result.get("truth"):
+            merge_board_poses(
+                stage.session, stage.root / "truth", c.name, "extrinsics/", reply.result["truth"]
+            )
+
+
+def _record(step, clients: StudioClients, stage: Stage, options: CaptureOptions, report, sim) -> None:
+    label = "calib_motion" if step == "calib-motion" else options.name
+    scene = "calib_motion" if step == "calib-motion" else "take"
+    motions = options.motions or (("calib",) if scene == "calib_motion" else TAKE_MOTIONS)
+    start = time.time() + LEAD_S
+    args = {
+        "scene": scene,
+        "start_s": start,
+        "duration_s": options.duration_s,
+        "motions": list(motions),
+        "people": options.people,
+    }
+    log.info("capture: %s of %.1f s starts in %.0f s on every agent", label, options.duration_s, LEAD_S)
+    results = clients.each(
+        lambda c: c.request("record", args, timeout_s=LEAD_S + options.duration_s + REPLY_S)
+    )
+    for c in clients.clients:
+        reply = results[c.name]
+        ((name, data),) = reply.files
+        check_agent_file("recording", name, c.name)
+        stage.write(f"{c.name}/{label}.kcrec", data)
+        frames = int(reply.result.get("frames", 0))
+        report.summary[c.name] = (
+            f"{label}: {frames} frames ({frames / options.duration_s:.1f} fps), "
+            f"{int(reply.result.get('bodies', 0))} bodies"
+        )
+        if not frames:
+            raise KcaptureError(f"{c.name}: recorded no body frame in {options.duration_s:g} s")
+    if sim is not None:
+        truth = stage.root / "truth"
+        joints = {"take": "joints.npz", "calib_motion": "calib_joints.npz"}.get(label, f"{label}_joints.npz")
+        sim.write_joints(truth / joints, motions, start, options.duration_s, options.people)
+        if label == "take" or not (stage.session / "truth" / "rig.yaml").is_file():
+            sim.write_rig(truth, start)

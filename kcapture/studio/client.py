@@ -1,0 +1,215 @@
+"""The server's side of the control channel: one `AgentClient` per agent of studio.yaml, and
+`connect_studio` that reaches them all and checks who they are.
+
+While connected, a pinger thread sends `ping` every PING_S so that an agent notices a lost server
+within its LOST_AFTER_S. A lost agent (connection closed, reset, or silent past a command's timeout)
+raises `AgentLost` naming it.
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Final
+
+from kcapture.errors import KcaptureError
+from kcapture.studio import control
+from kcapture.studio.config import AgentEntry, Studio
+
+log = logging.getLogger(__name__)
+
+PING_S: Final = 0.2
+CONNECT_S: Final = 5.0
+REPLY_S: Final = 30.0  # a command's reply, beyond the time the command itself takes
+
+
+class AgentLost(KcaptureError):
+    """An agent did not answer (connection refused, closed, reset or timed out)."""
+
+
+class AgentFailed(KcaptureError):
+    """An agent answered a command with an error."""
+
+
+@dataclass(frozen=True)
+class Reply:
+    result: dict
+    files: list[tuple[str, bytes]]
+
+
+class AgentClient:
+    """A connection to one agent: `request` sends a command and waits for its result."""
+
+    def __init__(self, entry: AgentEntry, token: bytes):
+        self.entry, self.token = entry, token
+        self.sock: socket.socket | None = None
+        self.channel: control.Channel | None = None
+        self.hello: dict = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+
+    @property
+    def name(self) -> str:
+        return self.entry.name
+
+    @property
+    def bytes_moved(self) -> tuple[int, int]:
+        """(bytes received from the agent, bytes sent to it) on the current connection."""
+        return (0, 0) if self.channel is None else (self.channel.bytes_in, self.channel.bytes_out)
+
+    def _lost(self, what: str) -> AgentLost:
+        host, port = self.entry.address
+        return AgentLost(f"agent {self.name} ({host}:{port}) {what}")
+
+    def connect(self, timeout_s: float = CONNECT_S) -> dict:
+        """Connect, authenticate both ways; returns the agent's hello."""
+        try:
+            sock = socket.create_connection(self.entry.address, timeout=timeout_s)
+        except OSError as e:
+            raise self._lost(f"is not reachable ({e.strerror or type(e).__name__})") from e
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.sock = sock
+        channel = control.Channel(sock, self.token, side="server", max_blob=control.MAX_BLOB_TO_SERVER)
+        try:
+            head, body, blob = control.recv_frame(sock, 0)
+            challenge = control.parse(head, body, blob)
+            if challenge.type == "refused":
+                raise control.ControlError(
+                    "refused", f"refused the connection: {str(challenge.body.get('reason'))[:60]}"
+                )
+            agent_nonce = bytes.fromhex(str(challenge.body.get("nonce", "")))
+            if challenge.type != "challenge" or len(agent_nonce) != control.NONCE_SIZE:
+                raise control.ControlError("bad_frame", "did not send a challenge")
+            server_nonce = control.new_nonce()
+            channel.nonces = agent_nonce + server_nonce
+            channel.sent = 1
+            sock.sendall(
+                control.pack(
+                    {"type": "hello", "nonce": server_nonce.hex(), "server": socket.gethostname()},
+                    counter=1,
+                    token=self.token,
+                    direction=channel.out_dir,
+                    nonces=channel.nonces,
+                )
+            )
+            self.channel = channel
+            reply = self._wait_reply(1, timeout_s)
+        except control.ControlError as e:
+            self.close()
+            hint = " (wrong studio token?)" if e.reason in ("bad_tag", "refused") else ""
+            raise self._lost(f"{e}{hint}") from e
+        except (OSError, ValueError) as e:
+            self.close()
+            raise self._lost(f"failed the handshake ({type(e).__name__}: {e})") from e
+        self.hello = reply.result
+        if self.hello.get("name") != self.name or self.hello.get("sensor_id") != self.entry.sensor_id:
+            self.close()
+            raise KcaptureError(
+                f"agent at {self.entry.address[0]}:{self.entry.address[1]} is "
+                f"{self.hello.get('name')!r} with sensor id {self.hello.get('sensor_id')}, "
+                f"studio.yaml expects {self.name!r} with sensor id {self.entry.sensor_id}"
+            )
+        threading.Thread(target=self._ping, name=f"ping-{self.name}", daemon=True).start()
+        return self.hello
+
+    def _ping(self) -> None:
+        while not self._stop.wait(PING_S):
+            try:
+                self._send({"type": "ping"})
+            except OSError:
+                return
+
+    def _send(self, message: dict) -> int:
+        with self._lock:
+            if self.channel is None:
+                raise OSError("not connected")
+            self.channel.send(message)
+            return self.channel.sent
+
+    def _wait_reply(self, counter: int, timeout_s: float) -> Reply:
+        self.sock.settimeout(timeout_s)
+        while True:
+            message = self.channel.receive()
+            if message.type == "result" and message.body.get("re") == counter:
+                break
+        if not message.body.get("ok"):
+            raise AgentFailed(f"agent {self.name}: {str(message.body.get('error', '?'))[:200]}")
+        files, pos = [], 0
+        for item in message.body.get("files") or []:
+            size = int(item["size"])
+            files.append((str(item["name"]), message.blob[pos : pos + size]))
+            pos += size
+        if pos != len(message.blob):
+            raise control.ControlError("bad_frame", "file sizes do not add up to the attachment")
+        return Reply(message.body.get("result") or {}, files)
+
+    def request(self, command: str, args: dict | None = None, timeout_s: float = REPLY_S) -> Reply:
+        """Send `command` and wait up to `timeout_s` for its result (AgentLost, AgentFailed)."""
+        try:
+            counter = self._send({"type": command, "args": args or {}})
+            return self._wait_reply(counter, timeout_s)
+        except TimeoutError as e:
+            raise self._lost(f"did not answer {command} within {timeout_s:g} s") from e
+        except control.ControlError as e:
+            raise self._lost(f"was lost during {command} ({e})") from e
+        except OSError as e:
+            raise self._lost(f"was lost during {command} ({e.strerror or type(e).__name__})") from e
+
+    def close(self) -> None:
+        self._stop.set()
+        if self.sock is not None:
+            try:
+                self.sock.close()
+            except OSError:
+                pass
+        self.sock, self.channel = None, None
+
+
+class StudioClients:
+    """Every agent of a studio, connected; `each` runs a function on all of them in parallel."""
+
+    def __init__(self, studio: Studio, token: bytes):
+        self.studio = studio
+        self.clients = [AgentClient(a, token) for a in studio.agents]
+        self._pool = ThreadPoolExecutor(max_workers=max(1, len(self.clients)))
+
+    def connect(self) -> dict[str, dict]:
+        hellos = self.each(lambda c: c.connect())
+        serials = {}
+        for c in self.clients:
+            serial = str(c.hello.get("serial"))
+            if serial in serials:
+                raise KcaptureError(
+                    f"agents {serials[serial]} and {c.name} report the same device serial {serial[:40]}"
+                )
+            serials[serial] = c.name
+        return hellos
+
+    def each(self, fn, clients=None) -> dict:
+        """{agent name: fn(client)} over `clients` (default all), in parallel; the first failure is
+        raised (the others still finish)."""
+        clients = self.clients if clients is None else clients
+        futures = {c.name: self._pool.submit(fn, c) for c in clients}
+        results, error = {}, None
+        for name, future in futures.items():
+            try:
+                results[name] = future.result()
+            except Exception as e:
+                error = error or e
+        if error is not None:
+            raise error
+        return results
+
+    def close(self) -> None:
+        for c in self.clients:
+            c.close()
+        self._pool.shutdown(wait=False)
+
+    def __enter__(self) -> StudioClients:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

@@ -1,0 +1,223 @@
+"""The studio's control channel (docs/formats.md section 8): TCP between `kcapture capture` (the
+server) and each `kcapture agent`, every message authenticated with the studio token.
+
+A message is one frame, all integers little-endian:
+
+    magic  4 bytes  b"KCC1"
+    counter u64     per direction: 0 for the agent's challenge, then 1, 2, 3 ... (+1 per message)
+    json_len u32    length of the JSON object (UTF-8)
+    blob_len u32    length of the binary attachment (file contents), 0 for none
+    tag    32 bytes HMAC-SHA256(token, b"kcapture control v1" | direction | agent nonce |
+                    server nonce | the 20 header bytes above | json | blob); zeros when unauthenticated
+    json, then blob
+
+direction is b"S>A" (server to agent) or b"A>S". On connect the agent sends an unauthenticated
+`challenge` with a fresh 16-byte nonce; the server answers `hello` carrying its own nonce, tagged
+over both, and the agent's reply to it is tagged too: each side proves it holds the token over the
+other's fresh nonce, the token itself never crosses the wire. A frame whose tag is wrong, or whose
+counter is not the next one (a replay, a reordering, an injection) is refused: the agent counts it,
+answers an unauthenticated `refused` and closes the connection.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import os
+import socket
+import struct
+from dataclasses import dataclass
+from typing import Final
+
+from kcapture.errors import KcaptureError
+
+MAGIC: Final = b"KCC1"
+HEADER = struct.Struct("<4sQII")
+TAG_SIZE: Final = 32
+FRAME_HEAD: Final = HEADER.size + TAG_SIZE  # 52
+NONCE_SIZE: Final = 16
+LABEL: Final = b"kcapture control v1"
+TO_AGENT: Final = b"S>A"
+TO_SERVER: Final = b"A>S"
+MAX_JSON: Final = 1 << 20
+MAX_BLOB_TO_AGENT: Final = 0  # the server never sends files (nor paths) to an agent
+MAX_BLOB_TO_SERVER: Final = 256 << 20
+MIN_TOKEN_CHARS: Final = 16
+_ZERO_TAG: Final = bytes(TAG_SIZE)
+
+
+class ControlError(KcaptureError):
+    """A control message refused: `reason` is bad_frame, bad_tag, replay, too_large or closed."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def read_token(path: str | os.PathLike) -> bytes:
+    """The studio token from a file (its text, surrounding whitespace stripped). Raises KcaptureError
+    for a missing, unreadable or too short token."""
+    try:
+        text = open(path, encoding="utf-8").read().strip()
+    except (OSError, UnicodeDecodeError) as e:
+        raise KcaptureError(f"{path}: cannot read the studio token ({getattr(e, 'strerror', e)})") from e
+    if len(text) < MIN_TOKEN_CHARS:
+        raise KcaptureError(
+            f"{path}: the studio token must be at least {MIN_TOKEN_CHARS} characters "
+            f"(e.g. 64 hex digits), got {len(text)}"
+        )
+    return text.encode("utf-8")
+
+
+def new_nonce() -> bytes:
+    return os.urandom(NONCE_SIZE)
+
+
+def _tag(token: bytes, direction: bytes, nonces: bytes, header: bytes, body: bytes, blob: bytes) -> bytes:
+    mac = hmac.new(token, LABEL + direction + nonces, "sha256")
+    mac.update(header)
+    mac.update(body)
+    mac.update(blob)
+    return mac.digest()
+
+
+def pack(
+    message: dict,
+    blob: bytes = b"",
+    *,
+    counter: int = 0,
+    token: bytes | None = None,
+    direction: bytes = TO_AGENT,
+    nonces: bytes = b"",
+) -> bytes:
+    """One frame: `message` as JSON, `blob` attached; tagged when `token` is given."""
+    body = json.dumps(message, separators=(",", ":"), allow_nan=False).encode("utf-8")
+    header = HEADER.pack(MAGIC, counter, len(body), len(blob))
+    tag = _ZERO_TAG if token is None else _tag(token, direction, nonces, header, body, blob)
+    return header + tag + body + blob
+
+
+@dataclass(frozen=True)
+class Message:
+    counter: int
+    body: dict
+    blob: bytes
+    tag: bytes
+
+    @property
+    def type(self) -> str:
+        return str(self.body.get("type", ""))
+
+
+def unpack_head(head: bytes, max_blob: int) -> tuple[int, int, int, bytes]:
+    """(counter, json_len, blob_len, tag) of a frame's first FRAME_HEAD bytes; ControlError if bad."""
+    magic, counter, json_len, blob_len = HEADER.unpack_from(head)
+    if magic != MAGIC:
+        raise ControlError("bad_frame", f"not a kcapture control frame (magic {magic[:4]!r})")
+    if json_len > MAX_JSON or blob_len > max_blob:
+        raise ControlError("too_large", f"frame of {json_len} + {blob_len} bytes is over the limit")
+    return counter, json_len, blob_len, head[HEADER.size : FRAME_HEAD]
+
+
+def parse(head: bytes, body: bytes, blob: bytes) -> Message:
+    counter, _, _, tag = unpack_head(head, len(blob))
+    try:
+        data = json.loads(body.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ControlError("bad_frame", f"control message is not JSON ({e})") from e
+    if not isinstance(data, dict):
+        raise ControlError("bad_frame", "control message is not a JSON object")
+    return Message(counter, data, blob, tag)
+
+
+def verify(
+    message: Message,
+    head: bytes,
+    body: bytes,
+    *,
+    token: bytes,
+    direction: bytes,
+    nonces: bytes,
+    expected_counter: int,
+) -> None:
+    """Raise ControlError bad_tag or replay unless `message` is authentic and the next one."""
+    want = _tag(token, direction, nonces, head[: HEADER.size], body, message.blob)
+    if not hmac.compare_digest(want, message.tag):
+        raise ControlError("bad_tag", "control message failed authentication (wrong studio token?)")
+    if message.counter != expected_counter:
+        raise ControlError(
+            "replay",
+            f"control message counter {message.counter}, expected "
+            f"{expected_counter} (replayed or out of order)",
+        )
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes:
+    chunks, got = [], 0
+    while got < n:
+        chunk = sock.recv(min(n - got, 1 << 20))
+        if not chunk:
+            raise ControlError("closed", "connection closed")
+        chunks.append(chunk)
+        got += len(chunk)
+    return b"".join(chunks)
+
+
+def recv_frame(sock: socket.socket, max_blob: int) -> tuple[bytes, bytes, bytes]:
+    """(head, json bytes, blob) of the next frame on `sock` (socket timeouts propagate)."""
+    head = _recv_exact(sock, FRAME_HEAD)
+    _, json_len, blob_len, _ = unpack_head(head, max_blob)
+    body = _recv_exact(sock, json_len)
+    return head, body, _recv_exact(sock, blob_len) if blob_len else b""
+
+
+class Channel:
+    """One side of an authenticated connection: its counters, the nonces, the direction it sends.
+
+    `send` tags and numbers each message; `receive` reads, verifies and returns the next one.
+    """
+
+    def __init__(self, sock: socket.socket, token: bytes, *, side: str, max_blob: int):
+        if side not in ("server", "agent"):
+            raise ValueError(f"side: expected server or agent, got {side!r}")
+        self.sock, self.token, self.max_blob = sock, token, max_blob
+        self.out_dir = TO_AGENT if side == "server" else TO_SERVER
+        self.in_dir = TO_SERVER if side == "server" else TO_AGENT
+        self.nonces = b""  # agent nonce + server nonce, set by the handshake
+        self.sent = 0
+        self.received = 0
+        self.bytes_out = 0
+        self.bytes_in = 0
+
+    def send(self, message: dict, blob: bytes = b"") -> None:
+        self.sent += 1
+        frame = pack(
+            message, blob, counter=self.sent, token=self.token, direction=self.out_dir, nonces=self.nonces
+        )
+        self.bytes_out += len(frame)
+        self.sock.sendall(frame)
+
+    def receive(self) -> Message:
+        head, body, blob = recv_frame(self.sock, self.max_blob)
+        self.bytes_in += len(head) + len(body) + len(blob)
+        message = parse(head, body, blob)
+        if message.type == "refused" and message.tag == _ZERO_TAG:
+            raise ControlError(
+                "refused", f"the agent refused the connection: {str(message.body.get('reason', '?'))[:80]}"
+            )
+        verify(
+            message,
+            head,
+            body,
+            token=self.token,
+            direction=self.in_dir,
+            nonces=self.nonces,
+            expected_counter=self.received + 1,
+        )
+        self.received += 1
+        return message
+
+
+def send_plain(sock: socket.socket, message: dict) -> None:
+    """An unauthenticated frame (the challenge, a refusal): carries no secret, proves nothing."""
+    sock.sendall(pack(message))

@@ -1,0 +1,171 @@
+"""What an agent does for each command, on its device, without sockets: each job returns a JSON-able
+result and the files it produced as (name, bytes), names chosen here (never by the server).
+
+Files: intrinsics views `ir_NNNN.png` (16-bit IR, un-mirrored), extrinsics `ir.png`, `depth.png`,
+`depth_NNN.png` (uint16 mm), a recording `recording.kcrec` (formats.md section 7, arrival_us =
+the agent's wall clock in microseconds when the frame was read from the device).
+"""
+
+from __future__ import annotations
+
+import logging
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Final
+
+import numpy as np
+
+from kcapture.devices import Cue, Device
+from kcapture.formats.board import Board
+from kcapture.formats.protocol import encode
+from kcapture.formats.recording import encode_records
+
+log = logging.getLogger(__name__)
+
+MAX_RECORD_S: Final = 3600.0
+MAX_DEPTH_FRAMES: Final = 30
+RECORDING_FILE: Final = "recording.kcrec"
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    import cv2
+
+    ok, data = cv2.imencode(".png", image)
+    if not ok:
+        raise OSError("PNG encoding failed")
+    return data.tobytes()
+
+
+def depth_names(n: int) -> list[str]:
+    """`depth.png`, then `depth_001.png` ... (formats.md section 6)."""
+    return ["depth.png"] + [f"depth_{i:03d}.png" for i in range(1, n)]
+
+
+def board_from(args: dict, key: str = "board") -> Board:
+    if not isinstance(args.get(key), dict):
+        raise ValueError(f"{key}: expected a board mapping")
+    return Board.from_dict(args[key], f"{key}:")
+
+
+def _matrix(T) -> list | None:
+    return None if T is None else np.asarray(T, dtype=float).tolist()
+
+
+def detect(image: np.ndarray, board: Board):
+    """(Detection or None, reason) of `board` in an IR image."""
+    from kcapture.calibration.detection import BoardNotFound, detect_board, normalize_contrast
+
+    try:
+        return detect_board(normalize_contrast(image), board), ""
+    except BoardNotFound as e:
+        return None, e.reason
+
+
+@dataclass
+class Jobs:
+    """The agent's device jobs. `views` counts the kept intrinsics views since the last cue."""
+
+    device: Device
+    views: int = 0
+    truth: dict = field(default_factory=dict)
+
+    def cue(self, args: dict) -> tuple[dict, list]:
+        board = board_from(args) if args.get("board") else None
+        cue = Cue(
+            str(args.get("scene")),
+            float(args.get("start_s", 0.0)),
+            float(args.get("duration_s", 0.0)),
+            board,
+            tuple(str(m) for m in args.get("motions", ())),
+            int(args.get("people", 1)),
+        )
+        if cue.scene == "intrinsics":
+            self.views = 0
+        return {"instruction": self.device.cue(cue)}, []
+
+    def grab_view(self, args: dict) -> tuple[dict, list]:
+        """One intrinsics view: kept (and returned) when the board is found."""
+        board = board_from(args)
+        images = self.device.grab(0, ir=True)
+        det, reason = detect(images.ir, board)
+        result = {"kept": det is not None, "reason": reason, "corners": [], "mirrored": False}
+        if det is None:
+            return result, []
+        name = f"ir_{self.views:04d}.png"
+        self.views += 1
+        result.update(
+            file=name,
+            corners=np.round(det.image_points, 2).tolist(),
+            mirrored=bool(det.mirrored),
+            truth=_matrix(images.truth.get("T_cv_from_board")) if images.truth else None,
+        )
+        return result, [(name, png_bytes(images.ir))]
+
+    def grab_extrinsics(self, args: dict) -> tuple[dict, list]:
+        """The world board's IR view and `n_depth` depth frames of the static scene."""
+        board = board_from(args)
+        n_depth = int(args.get("n_depth", 3))
+        if not 1 <= n_depth <= MAX_DEPTH_FRAMES:
+            raise ValueError(f"n_depth: expected 1 to {MAX_DEPTH_FRAMES}, got {n_depth}")
+        images = self.device.grab(n_depth, ir=True)
+        det, reason = detect(images.ir, board)
+        files = [("ir.png", png_bytes(images.ir))]
+        files += [(name, png_bytes(d)) for name, d in zip(depth_names(n_depth), images.depth)]
+        pose = _matrix(images.truth.get("T_cv_from_board")) if images.truth else None
+        result = {
+            "corners": 0 if det is None else det.n_corners,
+            "reason": reason,
+            "truth": {name: pose for name, _ in files} if images.truth else None,
+        }
+        return result, files
+
+    def record(self, args: dict, frames: Callable, cancelled: Callable[[], bool]) -> tuple[dict, list]:
+        """Body frames read in [start_s, start_s + duration_s) of the wall clock, as a recording.
+
+        `frames(on_frame)` subscribes `on_frame(frame, wall_s)` to the device's body frames and
+        returns the unsubscribe function.
+        """
+        start, duration = float(args["start_s"]), float(args["duration_s"])
+        if not 0 < duration <= MAX_RECORD_S:
+            raise ValueError(f"duration_s: expected 0 to {MAX_RECORD_S:g} s, got {duration}")
+        self.cue({**args, "scene": args.get("scene", "take")})
+        end = start + duration
+        records: list[tuple[int, bytes]] = []
+        bodies = [0]
+
+        def on_frame(frame, wall_s):
+            if start <= wall_s < end:
+                records.append((int(round(wall_s * 1e6)), encode(frame)))
+                bodies[0] += frame.body_count
+
+        unsubscribe = frames(on_frame)
+        try:
+            while time.time() < end + 0.1:
+                if cancelled():
+                    raise ConnectionError("the server connection was lost")
+                time.sleep(0.05)
+        finally:
+            unsubscribe()
+        return (
+            {"frames": len(records), "bodies": bodies[0], "file": RECORDING_FILE},
+            [(RECORDING_FILE, encode_records(records))],
+        )
+
+
+def hello(name: str, sensor_id: int, device: Device) -> dict:
+    """The agent's hello: who it is and what its device is (the simulator's truth for `sim`)."""
+    info = device.info
+    return {
+        "name": name,
+        "sensor_id": sensor_id,
+        "device": info.kind,
+        "serial": info.serial,
+        "hostname": socket.gethostname(),
+        "image_size": list(info.image_size),
+        "fps": info.fps,
+        "body_tracking": info.body_tracking,
+        "factory_intrinsics": None if info.factory_intrinsics is None else info.factory_intrinsics.to_dict(),
+        "truth": info.truth,
+    }
