@@ -137,9 +137,9 @@ def _rest_frame(p0: np.ndarray, s0: np.ndarray) -> np.ndarray:
 
 
 def _kabsch(rest: np.ndarray, observed: np.ndarray) -> np.ndarray:
-    """Rotations (F, 3, 3) minimising sum_c |R rest_c - observed_c|^2; rest (C, 3), observed (F, C, 3);
-    NaN where an observed child is NaN."""
-    H = np.einsum("ci,fcj->fij", rest, observed)
+    """Rotations (F, 3, 3) minimising sum_c |R rest_c - observed_c|^2; rest (C, 3) or per frame
+    (F, C, 3), observed (F, C, 3); NaN where an observed child is NaN."""
+    H = np.einsum("ci,fcj->fij" if rest.ndim == 2 else "fci,fcj->fij", rest, observed)
     out = np.full_like(H, np.nan)  # NaN where a child is missing (live rotations)
     ok = np.isfinite(H).all(axis=(1, 2))
     U, _, Vt = np.linalg.svd(H[ok])
@@ -176,7 +176,8 @@ def build_skeleton(joints: np.ndarray) -> BvhSkeleton:
 
 def solve_rotations(skeleton: BvhSkeleton, joints: np.ndarray) -> np.ndarray:
     """Global rotations (F, 25, 3, 3) (world from rest) of every joint for positions (F, 25, 3)
-    without NaN. Leaves take their parent's rotation."""
+    without NaN. Leaves take their parent's rotation. The skeleton's offsets may be per frame
+    (F, 25, 3): several bodies solved in one call."""
     F = len(joints)
     rotations = np.zeros((F, N_JOINTS, 3, 3))
     for j in tree_order():
@@ -187,7 +188,7 @@ def solve_rotations(skeleton: BvhSkeleton, joints: np.ndarray) -> np.ndarray:
             continue
         main, twist, p0, s0 = _FRAMES[j]
         if len(CHILDREN[j]) > 1:
-            rest = skeleton.offsets[list(CHILDREN[j])]
+            rest = skeleton.offsets[..., list(CHILDREN[j]), :]
             observed = joints[:, list(CHILDREN[j])] - joints[:, j][:, None]
             rotations[:, j] = _kabsch(rest, observed)
         else:

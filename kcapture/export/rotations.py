@@ -8,7 +8,7 @@ rotations with the body's rest skeleton gives back the fused joints, as the BVH 
 The rest skeleton (bone offsets) of a body id is the median of its first `rest_frames` fused frames
 in which all 25 joints are present, then fixed; before the first such frame it comes from the frame
 itself. A joint's rotation is unknown (NaN) in a frame where the joint or one of its children is
-missing (a leaf: where the joint is missing).
+missing (a leaf: where the joint is missing). All bodies of a tick are solved in one batched call.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from kcapture.export.bvh import CHILDREN, BvhSkeleton, build_skeleton, local_from_global, solve_rotations
-from kcapture.formats.fused import FusedBody, FusedFrame
+from kcapture.formats.fused import FusedFrame
 
 REST_FRAMES: Final = 30  # one second of complete frames fixes a body's rest skeleton
 
@@ -71,17 +71,24 @@ class WithRotations:
 
     def step(self, frame: int, t: float, views) -> FusedFrame:
         fused = self.fuser.step(frame, t, views)
-        return FusedFrame(fused.frame, fused.t, [self._with_rotations(b) for b in fused.bodies])
+        if not fused.bodies:
+            return fused
+        joints = np.stack([np.where((np.asarray(b.state) > 0)[:, None], b.joints, np.nan)
+                           for b in fused.bodies])
+        offsets = np.stack([self._rest_offsets(int(b.id), J) for b, J in zip(fused.bodies, joints)])
+        rotations = local_quaternions(BvhSkeleton(offsets, np.zeros_like(offsets)), joints)  # one solve
+        return FusedFrame(fused.frame, fused.t,
+                          [replace(b, rotations=q) for b, q in zip(fused.bodies, rotations)])
 
-    def _with_rotations(self, body: FusedBody) -> FusedBody:
-        joints = np.where((np.asarray(body.state) > 0)[:, None], body.joints, np.nan)
-        seen = self._complete.setdefault(int(body.id), [])
+    def _rest_offsets(self, body_id: int, joints: np.ndarray) -> np.ndarray:
+        """The rest offsets (25, 3) for this body's frame `joints` (25, 3), NaN where missing."""
+        seen = self._complete.setdefault(body_id, [])
         if len(seen) < self.rest_frames and np.isfinite(joints).all():
             seen.append(joints)
-            self._skeletons[int(body.id)] = build_skeleton(np.stack(seen))
-        skeleton = self._skeletons.get(int(body.id))
+            self._skeletons[body_id] = build_skeleton(np.stack(seen))
+        skeleton = self._skeletons.get(body_id)
         if skeleton is None:  # no complete frame yet: this frame's own shape
             with warnings.catch_warnings():  # medians of the missing joints' bones are NaN
                 warnings.simplefilter("ignore", RuntimeWarning)
                 skeleton = build_skeleton(joints[None])
-        return replace(body, rotations=local_quaternions(skeleton, joints[None])[0])
+        return skeleton.offsets
