@@ -199,6 +199,12 @@ def live_outputs(frames: list[FusedFrame], tmp: Path) -> None:
         rrd.close()
     except ImportError:
         print("(rerun-sdk not installed: no rerun figure)")
+    crowd = [FusedFrame(fr.frame, fr.t, [FusedBody(k + 1, fr.bodies[0].joints + [k, 0, 0], fr.bodies[0].state,
+                                                   fr.bodies[0].confidence) for k in range(6)])
+             for fr in frames]
+    stage6 = WithRotations(Replay())
+    stage6.fuser.it = iter(crowd)
+    costs["rotations stage, 6 people"] = per_frame(lambda fr: stage6.step(fr.frame, fr.t, []), crowd)
     print(f"\nlive outputs per fused frame ({len(frames)} frames of one body); "
           f"baseline JSON line {1e6 * base:.0f} us")
     for name, dt in costs.items():
