@@ -20,10 +20,14 @@ stamps keep exact world-time intervals and lie within the network latency of cap
 from __future__ import annotations
 
 import logging
+import os
+import tempfile
+from pathlib import Path
 from typing import Final
 
 import numpy as np
 
+from kcapture.formats.fileio import atomic_write_text
 from kcapture.formats.fused import FusedFrame
 from kcapture.skeleton import BONES, JOINT_NAMES, MAX_BODIES, N_JOINTS
 
@@ -32,6 +36,7 @@ log = logging.getLogger(__name__)
 STREAM_TYPE: Final = "MoCap"
 PER_SLOT: Final = 1 + N_JOINTS * 4  # id, then x, y, z, state per joint
 N_CHANNELS: Final = 1 + MAX_BODIES * PER_SLOT
+LIBLSL_LOG_LEVEL: Final = -1  # liblsl's loguru levels: 0 info, -1 warning, -2 error
 LINGER_S: Final = 0.5  # at close, time for liblsl's sender thread to deliver what was pushed
 
 
@@ -83,8 +88,21 @@ def frame_sample(frame: FusedFrame, slots: dict[int, int]) -> np.ndarray:
     return sample
 
 
+def _quiet_liblsl() -> None:
+    """liblsl logs INFO lines to stderr; keep its warnings and errors only, unless the user points
+    LSLAPICFG at a config of their own. Must run before liblsl reads its configuration."""
+    if "LSLAPICFG" in os.environ:
+        return
+    path = Path(tempfile.gettempdir()) / f"kcapture-lsl-api-{os.getuid()}.cfg"
+    text = f"[log]\nlevel = {LIBLSL_LOG_LEVEL}\n"
+    if not path.is_file() or path.read_text() != text:
+        atomic_write_text(path, text)
+    os.environ["LSLAPICFG"] = str(path)
+
+
 def stream_info(name: str, fps: float, source_id: str, world: str):
     """The pylsl StreamInfo with the mocap metadata."""
+    _quiet_liblsl()
     import pylsl
 
     info = pylsl.StreamInfo(name, STREAM_TYPE, N_CHANNELS, fps, pylsl.cf_float32, source_id)
@@ -123,12 +141,13 @@ class LslSink:
 
     def __init__(self, name: str, fps: float = 30.0, world: str = "world", latency_s: float = 0.0,
                  wait_for_consumer_s: float = 0.0, clock=None):
-        import pylsl
-
         if not name:
             raise ValueError("LSL stream name must not be empty")
+        info = stream_info(name, fps, f"kcapture-{name}", world)
+        import pylsl
+
         self.name = name
-        self.outlet = pylsl.StreamOutlet(stream_info(name, fps, f"kcapture-{name}", world))
+        self.outlet = pylsl.StreamOutlet(info)
         self.clock = clock or pylsl.local_clock
         self.latency_s = latency_s
         self.wait_for_consumer_s = wait_for_consumer_s
