@@ -23,7 +23,21 @@ def register(sub) -> None:
     p.add_argument("--out", type=Path, default=Path("calibration/rig.yaml"), help="rig file to write")
     p.add_argument("--voxel", type=float, default=None,
                    help="coarsest ICP voxel size in metres (scales v, v/2, v/4; default 0.08)")
+    add_skeleton_args(p)
     p.set_defaults(func=run)
+
+
+def add_skeleton_args(p) -> None:
+    """The skeleton path's flags (no board; docs/calibration.md)."""
+    p.add_argument("--from-skeletons", action="store_true",
+                   help="no board: poses and clock offsets from the skeletons of a calibration motion")
+    p.add_argument("--check", action="store_true",
+                   help="cross-check --rig against the skeletons (per pair disagreement, suggested "
+                        "correction) and warn when a sensor seems to have moved")
+    p.add_argument("--take", default="calib_motion", help="recording the skeletons come from (default "
+                                                           "calib_motion)")
+    p.add_argument("--rig", type=Path, help="existing rig.yaml: the one --check checks; with "
+                                            "--from-skeletons its world, offsets and addresses are kept")
 
 
 def _log(text: str) -> None:
@@ -36,6 +50,8 @@ def run(args: argparse.Namespace) -> int:
     from kcapture.formats.session import read_session
     from kcapture.transforms import transform_difference
 
+    if args.from_skeletons or args.check:
+        return run_skeletons(args)
     session = read_session(args.session)
     out = calibrate_session(session, args.intrinsics, icp=args.icp, world=args.world, voxel_m=args.voxel,
                             rig_path=args.out, log=_log)
@@ -52,5 +68,50 @@ def run(args: argparse.Namespace) -> int:
         print(f"{n:8} {mk.n_corners if mk else '-':>7} "
               f"{f'{mk.reprojection_px:.2f}' if mk else '-':>9}  {pos0:24} {pos1:24} {deg:8.3f} "
               f"{m * 1000:8.1f}  {out.rig.sensors[n].source}{start}")
+    _log(f"wrote {args.out}")
+    return 0
+
+
+def run_skeletons(args: argparse.Namespace) -> int:
+    """`--from-skeletons` (write a rig from the skeletons) and `--check` (cross-check --rig)."""
+    from kcapture.calibration.skeleton_session import calibrate_session_from_skeletons, check_session
+    from kcapture.errors import UsageError
+    from kcapture.formats.rig import read_rig, write_rig
+    from kcapture.formats.session import read_session
+
+    if args.from_skeletons and args.check:
+        raise UsageError("--from-skeletons and --check do not go together (check the rig it wrote after)")
+    if args.world != "main":
+        raise UsageError(f"--world {args.world}: the skeleton path's world is the main sensor (or --rig's)")
+    session = read_session(args.session)
+    rig = read_rig(args.rig) if args.rig else None
+    if args.check:
+        if rig is None:
+            raise UsageError("--check needs --rig R, the rig to check")
+        result = check_session(session, rig, args.take)
+        print(f"{'pair':10} {'frames':>6} {'median mm':>9} {'p90 mm':>7}  {'suggested deg':>13} "
+              f"{'mm':>6} {'clock ms':>8}")
+        for c in result.pairs:
+            print(f"{c.a + '-' + c.b:10} {c.frames:6d} {c.median_m * 1000:9.0f} {c.p90_m * 1000:7.0f}  "
+                  f"{c.correction_deg:13.2f} {c.correction_m * 1000:6.0f} {c.offset_s * 1000:+8.1f}"
+                  f"{'  moved?' if c.moved else ''}")
+        for n in result.moved:
+            _log(f"warning: {n} seems to have moved since {args.rig} was calibrated (recalibrate it)")
+        if not result.moved and any(c.moved for c in result.pairs):
+            _log("warning: the skeletons disagree with the rig (see the pairs marked moved?)")
+        if not any(c.moved for c in result.pairs):
+            _log(f"rig {args.rig} agrees with the skeletons of {args.take}")
+        return 0
+    out = calibrate_session_from_skeletons(session, args.take, rig, icp=args.icp,
+                                           intrinsics_dir=args.intrinsics, voxel_m=args.voxel,
+                                           rig_path=args.out, log_line=_log)
+    write_rig(args.out, out.rig)
+    print(f"{'sensor':8} {'frames':>6} {'resid mm':>8} {'offset s':>9}  {'position (m)':24} source")
+    for n in session.sensor_names:
+        s = out.rig.sensors[n]
+        pos = " ".join(f"{v:7.3f}" for v in s.T_world_from_sensor[:3, 3])
+        icp = s.icp and f" (ICP moved {s.icp['correction_deg']:.2f} deg, {s.icp['correction_mm']:.0f} mm)"
+        print(f"{n:8} {s.skeleton['frames']:6d} {s.skeleton['residual_mm']:8.1f} {s.time_offset:+9.4f}  "
+              f"{pos:24} {s.source}{icp or ''}")
     _log(f"wrote {args.out}")
     return 0

@@ -2,24 +2,31 @@
 
 from __future__ import annotations
 
+import ipaddress
 import os
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Final
 
 import numpy as np
 
-from kcapture.errors import FormatError
+from kcapture.errors import FormatError, quote
 from kcapture.formats.camera import Intrinsics, read_intrinsics
 from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 from kcapture.skeleton import N_JOINTS
 from kcapture.transforms import check_transform
 
 FUSED_SENSOR_ID: Final = 65535  # reserved in the UDP header for fused output
-SOURCES: Final = ("marker", "icp", "truth", "coarse")
+SOURCES: Final = ("marker", "icp", "truth", "coarse", "skeleton")
 _SENSOR_KEYS = {"sensor_id", "intrinsics", "T_world_from_sensor", "time_offset", "source", "icp",
-                "address", "reprojection_px"}
+                "address", "reprojection_px", "skeleton"}
 _ICP_KEYS = {"fitness", "inlier_rmse", "correction_deg", "correction_mm"}
+# Physical ranges of the numbers in rig.yaml (NaN and infinities are refused by Keys.number).
+MAX_TIME_OFFSET_S: Final = 1e7  # about 116 days between two sensor PCs' clocks
+MAX_TRANSLATION_M: Final = 1000.0  # a sensor more than a kilometre from the world origin is an error
+MAX_DMAX_M: Final = 10.0  # a joint moving 10 m in one frame (300 m/s at 30 fps) is no calibration
+_SKELETON_KEYS = {"residual_mm", "frames"}  # the skeleton path's fit (calibrate-extrinsics --from-skeletons)
 
 
 @dataclass(frozen=True)
@@ -35,6 +42,7 @@ class SensorCalib:
     icp: dict | None = None
     address: tuple[str, ...] = ()  # allowed source IP addresses; empty = any
     reprojection_px: float | None = None
+    skeleton: dict | None = None  # residual_mm, frames: the skeleton fit of this sensor
 
     def to_dict(self) -> dict:
         d: dict = {"sensor_id": int(self.sensor_id)}
@@ -47,6 +55,9 @@ class SensorCalib:
             d["icp"] = {k: float(v) for k, v in self.icp.items()}
         if self.reprojection_px is not None:
             d["reprojection_px"] = float(self.reprojection_px)
+        if self.skeleton is not None:
+            d["skeleton"] = {"residual_mm": float(self.skeleton["residual_mm"]),
+                             "frames": int(self.skeleton["frames"])}
         if self.address:
             d["address"] = list(self.address)
         return d
@@ -102,6 +113,8 @@ class Rig:
         k = Keys(data, where, allowed={"world", "sensors", "fusion"})
         world = k.string("world")
         sensors_k = k.sub("sensors")
+        for name in sensors_k.data:
+            check_sensor_name(name, sensors_k.path(str(name)[:40]))
         sensors = {str(name): _sensor_from(str(name), sensors_k.sub(str(name), _SENSOR_KEYS))
                    for name in sensors_k.data}
         _check_rig(world, sensors, where)
@@ -113,8 +126,12 @@ class Rig:
                 for name in dk.data:
                     arr = dk.require(name)
                     if (not isinstance(arr, list) or len(arr) != N_JOINTS
-                            or not all(isinstance(v, (int, float)) for v in arr)):
+                            or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                       and abs(v) <= MAX_DMAX_M for v in arr)):
                         raise dk.error(name, f"expected {N_JOINTS} numbers")
+                    if not all(0 <= v <= MAX_DMAX_M for v in arr):  # NaN fails too
+                        raise dk.error(name, f"expected {N_JOINTS} numbers from 0 to {MAX_DMAX_M:g} "
+                                             "metres per frame")
                     dmax[str(name)] = np.array(arr, dtype=np.float64)
         return cls(world, sensors, dmax)
 
@@ -141,18 +158,21 @@ def _sensor_from(name: str, s: Keys) -> SensorCalib:
     T = s.require("T_world_from_sensor")
     key = s.path("T_world_from_sensor")
     if not isinstance(T, list) or not all(isinstance(r, list) for r in T):
-        raise FormatError(f"{key}: expected a 4x4 matrix, got {T!r}")
+        raise FormatError(f"{key}: expected a 4x4 matrix, got {quote(T)}")
     rows, cols = len(T), {len(r) for r in T}
     if rows != 4 or cols != {4}:
         raise FormatError(f"{key}: expected a 4x4 matrix, got {rows}x{'/'.join(map(str, sorted(cols)))}")
     try:
         arr = np.array(T, dtype=np.float64)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, OverflowError) as e:
         raise FormatError(f"{key}: expected numbers") from e
     try:
         check_transform(arr, key, tol=1e-4)
     except ValueError as e:
         raise FormatError(str(e)) from e
+    if np.abs(arr[:3, 3]).max() > MAX_TRANSLATION_M:
+        raise FormatError(f"{key}: translation {quote(arr[:3, 3].tolist())} is more than "
+                          f"{MAX_TRANSLATION_M:g} m from the world origin")
     # Re-orthonormalise what YAML rounding left, so downstream math sees an exact rotation.
     U, _, Vt = np.linalg.svd(arr[:3, :3])
     arr[:3, :3] = U @ Vt
@@ -160,20 +180,52 @@ def _sensor_from(name: str, s: Keys) -> SensorCalib:
     if s.has("icp"):
         ik = s.sub("icp", allowed=_ICP_KEYS)
         icp = {key_: ik.number(key_) for key_ in _ICP_KEYS if ik.has(key_)}
+    skeleton = None
+    if s.has("skeleton"):
+        sk = s.sub("skeleton", allowed=_SKELETON_KEYS)
+        skeleton = {"residual_mm": sk.number("residual_mm"), "frames": sk.integer("frames", minimum=0)}
     address = s.get("address") or []
     if isinstance(address, str):
         address = [address]
     if not isinstance(address, list) or not all(isinstance(a, str) for a in address):
-        raise s.error("address", f"expected an IP address or a list of them, got {address!r}")
+        raise s.error("address", f"expected an IP address or a list of them, got {quote(address)}")
+    address = [_ip_address(a, s) for a in address]
     intr = s.get("intrinsics")
     if intr is not None and not isinstance(intr, str):
-        raise s.error("intrinsics", f"expected a file name, got {intr!r}")
+        raise s.error("intrinsics", f"expected a file name, got {quote(intr)}")
     return SensorCalib(
         name=name, sensor_id=sensor_id, T_world_from_sensor=arr, intrinsics=intr,
-        time_offset=s.number("time_offset", default=0.0),
+        time_offset=s.number("time_offset", default=0.0, low=-MAX_TIME_OFFSET_S,
+                             high=MAX_TIME_OFFSET_S, unit=" s"),
         source=s.string("source", default="marker", choices=SOURCES), icp=icp,
         address=tuple(address),
-        reprojection_px=s.number("reprojection_px") if s.has("reprojection_px") else None)
+        reprojection_px=s.number("reprojection_px") if s.has("reprojection_px") else None,
+        skeleton=skeleton)
+
+
+def _ip_address(text: str, s: Keys) -> str:
+    """`text` as the collector compares it with a datagram's source: a literal IP address, in its
+    canonical form. A host name is refused (it would have to be resolved, and every datagram of
+    the sensor would be dropped when the name does not match the source's literal address)."""
+    try:
+        return str(ipaddress.ip_address(text.strip()))
+    except ValueError:
+        raise s.error("address", f"expected an IP address such as 192.168.1.20, got {quote(text)}"
+                      " (host names are not resolved)") from None
+
+
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+MAX_NAME_LENGTH: Final = 64
+
+
+def check_sensor_name(name: object, where: str) -> str:
+    """A sensor name is a plain name (letters, digits, `_`, `-`, `.`; not starting with `.`): it
+    names folders of a session and files beside rig.yaml, so a separator, an absolute path or
+    `..` would read or write outside them. FormatError naming `where` otherwise."""
+    if (not isinstance(name, str) or len(name) > MAX_NAME_LENGTH or not _NAME.fullmatch(name)):
+        raise FormatError(f"{where}: sensor name {quote(name, 40)} is not a plain name (letters, "
+                          "digits, _ - . and no path separators)")
+    return name
 
 
 def read_rig(path: str | os.PathLike) -> Rig:

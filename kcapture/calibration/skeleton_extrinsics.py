@@ -1,0 +1,711 @@
+"""Extrinsics from skeletons: every sensor's pose from the joints the sensors track at the same time.
+
+No board: the calibration motion (paper sec. 6.1) seen by every sensor is the calibration object.
+For a pair of sensors (a, b):
+
+1. Time pairing. Each frame of a is paired with b's skeleton at the same world instant, linearly
+   interpolated between b's two neighbouring frames (of one body, at most a frame and a half apart,
+   b's later frame relabelled to match the earlier where the tracker's left/right labels flipped).
+   The clock offset is searched with a rigid fit per candidate offset (the fit absorbs the rig, the
+   remaining disagreement measures the offset, as eq. 3 does with a known rig), first on a grid of one
+   frame over the window, then continuously around the best, and alternated with the full fit below.
+2. Label-free start. A sensor behind the person reports left and right swapped (design.md), so the
+   first estimate uses only points that a swap leaves in place: the midline joints and the midpoints
+   of the left/right pairs. RANSAC over frames (a few frames per hypothesis, MSAC score over all
+   frames) gives the start, robust to a frame of the wrong body or a tracker glitch.
+3. Full fit. Tracked joints only, each frame in the better of its two labellings (plain or mirrored,
+   so a back view is handled per frame), each joint weighted by the inverse of its noise (a prior
+   that puts the torso over the end joints, then re-estimated from the residuals, the maximum
+   likelihood weighting), joints beyond 4 sigma and frames with most joints out dropped, then a
+   weighted rigid fit (`transforms.rigid_fit`) on the inliers, iterated.
+4. Three or more sensors: every pair that sees the person together is fitted, the clock offsets are
+   solved jointly from the pairs' offsets (least squares, the main sensor fixed), and the poses are
+   optimised jointly over all pairs' inlier joints (scipy least squares on 6 parameters per sensor,
+   soft-L1 loss), so the rig is globally consistent.
+
+`check_rig` is the cross-check of any rig: per pair, the disagreement of the Tracked joints under the
+rig and the correction the skeletons suggest.
+
+Frames: each sensor's Kinect camera space (metres); `T_a_from_b` maps sensor b's points to sensor a.
+Time: seconds; world time = sensor time + time_offset; a pair's `rel_offset` = offset_b - offset_a.
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+from dataclasses import dataclass, field, replace
+from typing import Final
+
+import numpy as np
+from scipy.optimize import least_squares, minimize_scalar
+from scipy.spatial.transform import Rotation
+
+from kcapture.calibration.sync import Track, estimate_offset, prior_from_arrivals
+from kcapture.errors import CalibrationError
+from kcapture.skeleton import END_JOINTS, MIDLINE, MIRROR_INDEX, MIRROR_PAIRS, N_JOINTS, Joint, TrackingState
+from kcapture.transforms import apply, check_transform, invert, rigid_fit, transform_difference
+
+log = logging.getLogger(__name__)
+
+MIN_SHARED: Final = 5  # Tracked joints both views must have for a frame pair to count
+NOISE_FLOOR_M: Final = 0.004  # per-axis joint noise is never taken below this when weighting
+# Per-axis noise prior (m) of the difference of one joint between two views, before the residuals
+# estimate it: the tracker is steadiest on the torso, worst on hands and feet.
+PRIOR_SIGMA_M: Final = np.full(N_JOINTS, 0.03)
+PRIOR_SIGMA_M[[Joint.SpineBase, Joint.SpineMid, Joint.SpineShoulder, Joint.Neck, Joint.ShoulderLeft,
+               Joint.ShoulderRight, Joint.HipLeft, Joint.HipRight]] = 0.015
+PRIOR_SIGMA_M[Joint.Head] = 0.02
+PRIOR_SIGMA_M[list(END_JOINTS)] = 0.05
+OUTLIER_CHI2: Final = 16.0  # d^2 / sigma^2 beyond this (chi-square, 3 dof, p ~ 0.001): an outlier joint
+CHI2_3_MEDIAN: Final = 2.366  # median of a chi-square with 3 degrees of freedom
+MIN_SIGMA_SAMPLES: Final = 20  # joint residuals needed to replace a joint's prior noise by its own
+GRID_FRAME_STEP: Final = 3  # the offset search scores every third frame of a (neighbours are alike)
+CHECK_WINDOW_S: Final = 0.25  # the cross-check's offset search around the rig's own offsets
+EQ3_WINDOW_S: Final = 0.2  # eq. 3's window around the rigid-fit search's offset (a few frames off at most)
+_LEFT: Final = np.array([left for left, _ in MIRROR_PAIRS])
+_RIGHT: Final = np.array([right for _, right in MIRROR_PAIRS])
+_LATERAL: Final = np.concatenate([_LEFT, _RIGHT])
+_MIDLINE: Final = np.array(MIDLINE)
+
+
+@dataclass(frozen=True)
+class SkeletonOptions:
+    """Settings of the skeleton path (keyword-only tuning, named defaults).
+
+    fps: nominal frame rate; f_max_s: half-width (s) of the clock-offset search around the prior;
+    ransac_iterations, ransac_frames: hypotheses and frames per hypothesis of the label-free start;
+    inlier_m: a frame whose label-free points disagree (median) by more is an outlier of a hypothesis;
+    refine_rounds: rounds of the full fit; alternations: offset/rig alternations; mirror: pick each
+    frame's labelling (off only to show what it buys); min_frames: inlier frame pairs a pair needs;
+    max_gap_frames: the widest gap (frames) interpolated over; max_correspondences: joint pairs per
+    sensor pair in the joint optimisation (an even subsample beyond); moved_deg, moved_m: a suggested
+    correction beyond either means a sensor moved (cross-check); seed: RANSAC's generator.
+    """
+
+    fps: float = 30.0
+    f_max_s: float = 1.0
+    ransac_iterations: int = 100
+    ransac_frames: int = 4
+    inlier_m: float = 0.10
+    refine_rounds: int = 8
+    alternations: int = 2
+    mirror: bool = True
+    min_frames: int = 20
+    max_gap_frames: float = 1.5
+    max_correspondences: int = 3000
+    moved_deg: float = 2.0
+    moved_m: float = 0.05
+    seed: int = 0
+
+    def __post_init__(self):
+        if not (self.fps > 0 and self.f_max_s > 0):
+            raise ValueError(f"fps and f_max_s must be positive, got {self.fps} and {self.f_max_s}")
+        if self.ransac_frames < 2 or self.ransac_iterations < 1 or self.min_frames < 3:
+            raise ValueError("ransac_frames >= 2, ransac_iterations >= 1 and min_frames >= 3 are needed")
+
+
+DEFAULT_OPTIONS: Final = SkeletonOptions()
+
+
+@dataclass(frozen=True, eq=False)
+class View:
+    """One person's skeleton per frame of one sensor (frames with exactly one body that has
+    MIN_SHARED Tracked joints; the calibration motion has one person).
+
+    t (N,) sensor-clock seconds; joints (N, 25, 3) sensor metres as labelled; tracked (N, 25) bool;
+    ids (N,) tracking ids; flip_next (N,) bool: frame i+1's labels are swapped against frame i's;
+    arrival (N,) receive times (s, NaN if unknown).
+    """
+
+    t: np.ndarray
+    joints: np.ndarray
+    tracked: np.ndarray
+    ids: np.ndarray
+    flip_next: np.ndarray
+    arrival: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def every(self, step: int) -> View:
+        """Every step-th frame (flip_next then refers to the original neighbours, used only by b)."""
+        return View(*(x[::step] for x in (self.t, self.joints, self.tracked, self.ids, self.flip_next,
+                                          self.arrival)))
+
+
+def view_from_track(track: Track) -> View:
+    """The single-person View of a sync.Track (frames with several people's bodies are left out)."""
+    tracked = track.states == TrackingState.Tracked  # (N, B, 25)
+    counts = tracked.sum(-1)
+    enough = counts >= MIN_SHARED
+    keep = enough.sum(1) == 1
+    body = np.argmax(enough, axis=1)[keep]
+    rows = np.flatnonzero(keep)
+    joints = track.joints[rows, body]
+    tr = tracked[rows, body] & np.isfinite(joints).all(-1)
+    ids = track.ids[rows, body]
+    return View(track.t[rows], joints, tr, ids, _label_flips(joints, tr), track.arrival[rows])
+
+
+def _lateral_distance(j0, m0, j1, m1) -> np.ndarray:
+    both = (m0 & m1)[:, _LATERAL]
+    d = np.linalg.norm(j1[:, _LATERAL] - j0[:, _LATERAL], axis=-1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(both, d, 0.0).sum(1) / both.sum(1)
+
+
+def _label_flips(joints: np.ndarray, tracked: np.ndarray) -> np.ndarray:
+    """(N,) bool: frame i+1 matches frame i better with its left/right labels swapped."""
+    if len(joints) < 2:
+        return np.zeros(len(joints), bool)
+    j0, m0, j1, m1 = joints[:-1], tracked[:-1], joints[1:], tracked[1:]
+    plain = _lateral_distance(j0, m0, j1, m1)
+    swap = _lateral_distance(j0, m0, j1[:, MIRROR_INDEX], m1[:, MIRROR_INDEX])
+    return np.append(np.nan_to_num(swap, nan=np.inf) < np.nan_to_num(plain, nan=np.inf), False)
+
+
+@dataclass(frozen=True, eq=False)
+class Pairing:
+    """Frames of view a with view b's skeleton at the same world instants.
+
+    ia (M,) a's frame indices; ib (M,) the earlier of b's two neighbouring frames; ja, jb (M, 25, 3)
+    each in its own sensor frame; ma, mb (M, 25) Tracked (b: in both neighbours)."""
+
+    ia: np.ndarray
+    ib: np.ndarray
+    ja: np.ndarray
+    ma: np.ndarray
+    jb: np.ndarray
+    mb: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.ia)
+
+
+def pair_views(a: View, b: View, rel_offset: float, fps: float = 30.0,
+               max_gap_frames: float = 1.5) -> Pairing:
+    """Pair each frame of a with b interpolated at the same world time; rel_offset = offset_b -
+    offset_a (s), so b's clock reads t_a - rel_offset then. Frames without two neighbours of one body
+    within max_gap_frames, or with fewer than MIN_SHARED Tracked joints in either view, are left out."""
+    if len(b) < 2 or len(a) < 1:
+        return Pairing(*(np.zeros((0,) + s, d) for s, d in (((), int), ((), int), ((N_JOINTS, 3), float),
+                                                             ((N_JOINTS,), bool), ((N_JOINTS, 3), float),
+                                                             ((N_JOINTS,), bool))))
+    target = a.t - rel_offset
+    i = np.searchsorted(b.t, target, side="right") - 1
+    ok = (i >= 0) & (i < len(b) - 1)
+    i = np.clip(i, 0, len(b) - 2)
+    t0, t1 = b.t[i], b.t[i + 1]
+    ok &= (t1 - t0 <= max_gap_frames / fps) & (b.ids[i] == b.ids[i + 1])
+    alpha = np.clip((target - t0) / (t1 - t0), 0.0, 1.0)[:, None, None]
+    flip = b.flip_next[i]
+    j1 = np.where(flip[:, None, None], b.joints[i + 1][:, MIRROR_INDEX], b.joints[i + 1])
+    m1 = np.where(flip[:, None], b.tracked[i + 1][:, MIRROR_INDEX], b.tracked[i + 1])
+    jb = (1.0 - alpha) * b.joints[i] + alpha * j1
+    mb = b.tracked[i] & m1
+    ok &= (a.tracked.sum(1) >= MIN_SHARED) & (mb.sum(1) >= MIN_SHARED)
+    rows = np.flatnonzero(ok)
+    return Pairing(rows, i[rows], a.joints[rows], a.tracked[rows], jb[rows], mb[rows])
+
+
+def invariant_points(joints: np.ndarray, tracked: np.ndarray):
+    """Points a left/right swap leaves in place: the 5 midline joints and the 10 midpoints of the
+    left/right pairs. joints (M, 25, 3), tracked (M, 25) -> points (M, 15, 3), ok (M, 15), and the
+    per-axis noise prior of each point (15,) m."""
+    mid = 0.5 * (joints[:, _LEFT] + joints[:, _RIGHT])
+    points = np.concatenate([joints[:, _MIDLINE], mid], axis=1)
+    ok = np.concatenate([tracked[:, _MIDLINE], tracked[:, _LEFT] & tracked[:, _RIGHT]], axis=1)
+    sigma = np.concatenate([PRIOR_SIGMA_M[_MIDLINE],
+                            0.5 * np.hypot(PRIOR_SIGMA_M[_LEFT], PRIOR_SIGMA_M[_RIGHT])])
+    return points, ok, sigma
+
+
+def _msac_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray, T: np.ndarray, threshold_m: float,
+              rounds: int = 3) -> tuple[np.ndarray, float]:
+    """Refit T_dst_from_src on the points within threshold of the current T, `rounds` times; returns
+    (T, MSAC cost = mean of min(d^2, threshold^2) over all points)."""
+    for _ in range(rounds):
+        d2 = np.sum((dst - apply(T, src)) ** 2, axis=-1)
+        keep = d2 < threshold_m ** 2
+        try:
+            T = rigid_fit(src[keep], dst[keep], w[keep])
+        except ValueError:
+            break
+    d2 = np.sum((dst - apply(T, src)) ** 2, axis=-1)
+    return T, float(np.mean(np.minimum(d2, threshold_m ** 2)))
+
+
+def _invariant_pairs(p: Pairing):
+    pa, oka, sigma = invariant_points(p.ja, p.ma)
+    pb, okb, _ = invariant_points(p.jb, p.mb)
+    ok = oka & okb
+    return pa, pb, ok, np.broadcast_to(1.0 / sigma ** 2, ok.shape)
+
+
+def ransac_start(p: Pairing, options: SkeletonOptions, rng: np.random.Generator) -> np.ndarray:
+    """T_a_from_b from label-free points: RANSAC over frames (hypotheses from a few frames, MSAC score
+    over all points), then a refit on the inliers.
+    Raises CalibrationError when too few frames have three label-free points in both views."""
+    pa, pb, ok, w = _invariant_pairs(p)
+    usable = np.flatnonzero(ok.sum(1) >= 3)
+    if len(usable) < max(options.ransac_frames, options.min_frames):
+        raise CalibrationError(f"{len(usable)} frame pairs with 3 label-free Tracked points in both views "
+                               f"(need {max(options.ransac_frames, options.min_frames)})")
+    th2 = options.inlier_m ** 2
+    qa, qb = pa[ok], pb[ok]
+    best, best_score = None, np.inf
+    for _ in range(options.ransac_iterations):
+        f = rng.choice(usable, options.ransac_frames, replace=False)
+        try:
+            T = rigid_fit(pb[f][ok[f]], pa[f][ok[f]], w[f][ok[f]])
+        except ValueError:
+            continue
+        score = float(np.sum(np.minimum(np.sum((qa - apply(T, qb)) ** 2, axis=-1), th2)))
+        if score < best_score:
+            best, best_score = T, score
+    if best is None:
+        raise CalibrationError("every RANSAC sample of label-free points was degenerate")
+    return _msac_fit(pb[ok], pa[ok], w[ok], best, options.inlier_m)[0]
+
+
+@dataclass(frozen=True, eq=False)
+class _Labelled:
+    """Residuals of a pairing under T_a_from_b, each frame in its better labelling: d2 (M, 25) m^2
+    (NaN where the joint is not Tracked in both), swapped (M,) bool, jb (M, 25, 3) b relabelled,
+    use (M, 25) the inlier joints of the inlier frames."""
+
+    d2: np.ndarray
+    swapped: np.ndarray
+    jb: np.ndarray
+    use: np.ndarray
+
+
+def _labelled(p: Pairing, T_a_from_b: np.ndarray, sigma2: np.ndarray, mirror: bool) -> _Labelled:
+    w = 1.0 / sigma2
+    qb = apply(T_a_from_b, p.jb)
+    best = None
+    for swap in ((False, True) if mirror else (False,)):
+        q, mb = (qb[:, MIRROR_INDEX], p.mb[:, MIRROR_INDEX]) if swap else (qb, p.mb)
+        common = p.ma & mb
+        d2 = np.where(common, np.sum((p.ja - q) ** 2, axis=-1), np.nan)
+        chi = np.where(common, np.minimum(np.nan_to_num(d2) * w, OUTLIER_CHI2), 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cost = chi.sum(1) / common.sum(1)
+        cost = np.where(common.sum(1) >= MIN_SHARED, cost, np.inf)
+        if best is None:
+            best = [cost, d2, np.zeros(len(p), bool)]
+        else:
+            better = cost < best[0]
+            best = [np.where(better, cost, best[0]), np.where(better[:, None], d2, best[1]), better]
+    _, d2, swapped = best
+    jb = np.where(swapped[:, None, None], p.jb[:, MIRROR_INDEX], p.jb)
+    with np.errstate(invalid="ignore"):
+        good = d2 <= OUTLIER_CHI2 * sigma2
+    common = np.isfinite(d2)
+    frame_ok = (good.sum(1) >= MIN_SHARED) & (good.sum(1) >= 0.5 * common.sum(1))
+    return _Labelled(d2, swapped, jb, good & frame_ok[:, None])
+
+
+def _noise(lab: _Labelled, prior2: np.ndarray) -> np.ndarray:
+    """Per-axis noise^2 (25,) of each joint's two-view difference from the residuals of the inlier
+    frames (median of d^2 over CHI2_3_MEDIAN, robust), the prior where few."""
+    frames = lab.use.any(1)
+    d2 = lab.d2[frames]
+    seen = np.isfinite(d2).sum(0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a joint never seen: NaN, the prior stays
+        med = np.nanmedian(d2, axis=0) / CHI2_3_MEDIAN
+    return np.where(seen >= MIN_SIGMA_SAMPLES, np.maximum(np.nan_to_num(med, nan=1.0), NOISE_FLOOR_M ** 2),
+                    prior2)
+
+
+def refine_pair(p: Pairing, T_a_from_b: np.ndarray, options: SkeletonOptions,
+                sigma2: np.ndarray | None = None, rounds: int | None = None):
+    """The full fit from a start: per-frame labelling, Tracked inlier joints weighted by the inverse of
+    their noise, weighted rigid fit, iterated. Returns (T_a_from_b, sigma2 (25,), _Labelled)."""
+    prior2 = PRIOR_SIGMA_M ** 2
+    sigma2 = prior2 if sigma2 is None else sigma2
+    T = T_a_from_b
+    for _ in range(options.refine_rounds if rounds is None else rounds):
+        lab = _labelled(p, T, sigma2, options.mirror)
+        if lab.use.sum() < 3 * MIN_SHARED:
+            break
+        cols = np.nonzero(lab.use)[1]
+        T_new = rigid_fit(lab.jb[lab.use], p.ja[lab.use], 1.0 / sigma2[cols])
+        sigma2 = _noise(_labelled(p, T_new, sigma2, options.mirror), prior2)
+        deg, m = transform_difference(T, T_new)
+        T = T_new
+        if deg < 1e-4 and m < 1e-6:
+            break
+    return T, sigma2, _labelled(p, T, sigma2, options.mirror)
+
+
+@dataclass(frozen=True, eq=False)
+class PairFit:
+    """One pair's skeleton fit: T_a_from_b (4, 4); rel_offset (s) = offset_b - offset_a; frames: inlier
+    frame pairs; paired: frame pairs examined; swapped: inlier frames matched with b's labels mirrored;
+    rms_m, median_m, p90_m: inlier joints' distances under the fit; sigma_m (25,) per-axis noise of each
+    joint's difference (the weights were 1 / sigma^2)."""
+
+    a: str
+    b: str
+    T_a_from_b: np.ndarray
+    rel_offset: float
+    frames: int
+    paired: int
+    swapped: int
+    rms_m: float
+    median_m: float
+    p90_m: float
+    sigma_m: np.ndarray
+    pairing: Pairing = field(repr=False)
+    labelled: _Labelled = field(repr=False)
+
+
+def _pair_fit(a: str, b: str, p: Pairing, T: np.ndarray, rel: float, sigma2: np.ndarray,
+              lab: _Labelled) -> PairFit:
+    d = np.sqrt(lab.d2[lab.use])
+    frames = lab.use.any(1)
+    stats = (float(np.sqrt(np.mean(d ** 2))), float(np.median(d)), float(np.percentile(d, 90))) \
+        if len(d) else (np.nan, np.nan, np.nan)
+    return PairFit(a, b, T, rel, int(frames.sum()), len(p), int((lab.swapped & frames).sum()), *stats,
+                   np.sqrt(sigma2), p, lab)
+
+
+def _search_offset(a: View, b: View, prior: float, T: np.ndarray, options: SkeletonOptions) -> float:
+    """The rel_offset minimising the label-free disagreement after a rigid fit per candidate: a grid of
+    one frame over prior +- f_max_s, then a bounded scalar search within a frame of the best."""
+    period = 1.0 / options.fps
+    step = GRID_FRAME_STEP
+    a_sub = a.every(step)
+
+    def cost(rel: float) -> float:
+        p = pair_views(a_sub, b, rel, options.fps, options.max_gap_frames)
+        if len(p) < options.min_frames // step:
+            return np.inf
+        pa, pb, ok, w = _invariant_pairs(p)
+        if ok.sum() < 3 * options.min_frames // step:
+            return np.inf
+        return _msac_fit(pb[ok], pa[ok], w[ok], T, options.inlier_m, rounds=2)[1]
+
+    k = int(round(options.f_max_s * options.fps))
+    grid = prior + np.arange(-k, k + 1) * period
+    costs = np.array([cost(r) for r in grid])
+    if not np.isfinite(costs).any():
+        raise CalibrationError(f"no clock offset within +-{options.f_max_s:g} s of {prior:+.3f} s pairs "
+                               f"{options.min_frames} frames ({len(a)} and {len(b)} frames)")
+    best = grid[int(np.argmin(costs))]
+    res = minimize_scalar(cost, bounds=(best - period, best + period), method="bounded",
+                          options={"xatol": 2e-4})
+    return float(res.x) if res.fun <= costs.min() else float(best)
+
+
+def fit_pair(a: Track, b: Track, names: tuple[str, str] = ("a", "b"), prior: float = 0.0,
+             T_start: np.ndarray | None = None, options: SkeletonOptions = DEFAULT_OPTIONS,
+             search: bool = True) -> PairFit:
+    """T_a_from_b and the clock offset of b against a from their skeletons alone.
+
+    a, b: sync.Tracks in their own frames and clocks; prior: the rel_offset (s) the search is centred
+    on; T_start: a start for T_a_from_b (default: the label-free RANSAC start); search: also estimate
+    the offset (else keep `prior`). The offset alternates with the rig: a rigid fit per candidate
+    offset first, then eq. 3 (`sync.estimate_offset`) under the rig, the rig refitted at its answer.
+    Raises CalibrationError (with counts) when the views share too few frames.
+    """
+    rng = np.random.default_rng(options.seed)
+    va, vb = view_from_track(a), view_from_track(b)
+    p = pair_views(va, vb, prior, options.fps, options.max_gap_frames)
+    where = f"{names[0]}-{names[1]}"
+    if len(p) < options.min_frames and not search:
+        raise CalibrationError(f"{where}: {len(p)} frame pairs with {MIN_SHARED} Tracked joints in both "
+                               f"views at the offset {prior:+.3f} s (need {options.min_frames}; "
+                               f"{len(va)} and {len(vb)} frames)")
+    T = None if T_start is None else check_transform(T_start, "T_start", 1e-4)
+    rel = prior
+    if search:
+        if T is None and len(p) >= options.min_frames:
+            T = ransac_start(p, options, rng)
+        rel = _search_offset(va, vb, prior, np.eye(4) if T is None else T, options)
+        p = pair_views(va, vb, rel, options.fps, options.max_gap_frames)
+    if T is None or (search and T_start is None):
+        try:
+            T = ransac_start(p, options, rng)
+        except CalibrationError as e:
+            raise CalibrationError(f"{where}: {e}") from e
+    T, sigma2, lab = refine_pair(p, T, options)
+    for _ in range(options.alternations if search else 0):
+        try:
+            rel = estimate_offset(a, b, np.eye(4), T, prior=rel, f_max_s=EQ3_WINDOW_S,
+                                  fps=options.fps).time_offset
+        except CalibrationError as e:  # keep the rigid-fit search's offset
+            log.info("%s: eq. 3 under the skeleton rig failed (%s), offset kept", where, e)
+            break
+        p = pair_views(va, vb, rel, options.fps, options.max_gap_frames)
+        T, sigma2, lab = refine_pair(p, T, options, sigma2)
+    fit = _pair_fit(names[0], names[1], p, T, rel, sigma2, lab)
+    if fit.frames < options.min_frames:
+        raise CalibrationError(f"{where}: only {fit.frames} of {len(p)} frame pairs agree under the best "
+                               f"fit (need {options.min_frames})")
+    return fit
+
+
+# --- several sensors: joint offsets and poses over all pairs --------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class SensorFit:
+    """One sensor's result: T_world_from_sensor (4, 4), time_offset (s), residual_mm (RMS of its inlier
+    joints' disagreement with the other sensors under the final rig), frames (its frames used)."""
+
+    name: str
+    T_world_from_sensor: np.ndarray
+    time_offset: float
+    residual_mm: float
+    frames: int
+
+
+@dataclass(frozen=True, eq=False)
+class SkeletonCalibration:
+    """The rig from skeletons: sensors by name, the pairs fitted ((a, b) -> PairFit), the main sensor."""
+
+    main: str
+    sensors: dict[str, SensorFit]
+    pairs: dict[tuple[str, str], PairFit]
+
+
+def _joint_offsets(names: list[str], main: str, main_offset: float, pairs: dict) -> dict[str, float]:
+    """Clock offsets from the pairs' rel_offsets by weighted least squares, the main sensor fixed."""
+    others = [n for n in names if n != main]
+    if not others:
+        return {main: main_offset}
+    col = {n: i for i, n in enumerate(others)}
+    rows, rhs, w = [], [], []
+    for (a, b), f in pairs.items():
+        row = np.zeros(len(others))
+        value = f.rel_offset
+        for n, sign in ((b, 1.0), (a, -1.0)):
+            if n == main:
+                value -= sign * main_offset
+            else:
+                row[col[n]] += sign
+        rows.append(row)
+        rhs.append(value)
+        w.append(np.sqrt(f.frames))
+    A, y, w = np.array(rows), np.array(rhs), np.array(w)
+    x = np.linalg.lstsq(A * w[:, None], y * w, rcond=None)[0]
+    return {main: main_offset, **{n: float(x[col[n]]) for n in others}}
+
+
+def _spanning_poses(names: list[str], main: str, T_world_from_main: np.ndarray, pairs: dict) -> dict:
+    """Start poses by composing pair fits outward from the main sensor, most-frames pairs first."""
+    T = {main: T_world_from_main}
+    edges = sorted(pairs.items(), key=lambda kv: -kv[1].frames)
+    grown = True
+    while grown and len(T) < len(names):
+        grown = False
+        for (a, b), f in edges:
+            if a in T and b not in T:
+                T[b] = T[a] @ f.T_a_from_b
+            elif b in T and a not in T:
+                T[a] = T[b] @ invert(f.T_a_from_b)
+            else:
+                continue
+            grown = True
+            break
+    missing = [n for n in names if n not in T]
+    if missing:
+        raise CalibrationError(f"{', '.join(missing)}: never see the person together with the sensors "
+                               f"linked to {main} (pairs fitted: "
+                               f"{', '.join(f'{a}-{b}' for a, b in pairs) or 'none'})")
+    return T
+
+
+def _correspondences(fit: PairFit, limit: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(pa (K, 3) in a, pb (K, 3) in b, w (K,)) of a pair's inlier joints, evenly subsampled to limit."""
+    use = fit.labelled.use
+    cols = np.nonzero(use)[1]
+    pa, pb, w = fit.pairing.ja[use], fit.labelled.jb[use], 1.0 / fit.sigma_m[cols] ** 2
+    if len(pa) > limit:
+        keep = np.linspace(0, len(pa) - 1, limit).astype(int)
+        pa, pb, w = pa[keep], pb[keep], w[keep]
+    return pa, pb, w
+
+
+def optimise_rig(T_start: dict[str, np.ndarray], main: str, pairs: dict, options: SkeletonOptions) -> dict:
+    """Joint least squares of every non-main sensor's pose over all pairs' inlier joints (weighted by
+    their noise; 6 parameters per sensor, a correction applied on the world side). Returns name ->
+    T_world_from_sensor."""
+    others = [n for n in T_start if n != main]
+    data = [(a, b, *_correspondences(f, options.max_correspondences)) for (a, b), f in pairs.items()]
+    data = [(a, b, apply(T_start[a], pa), apply(T_start[b], pb), np.sqrt(w)) for a, b, pa, pb, w in data]
+
+    def poses(x: np.ndarray) -> dict:
+        out = {}
+        for i, n in enumerate(others):
+            out[n] = (Rotation.from_rotvec(x[6 * i:6 * i + 3]).as_matrix(), x[6 * i + 3:6 * i + 6])
+        return out
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        corr = poses(x)
+        out = []
+        for a, b, qa, qb, sw in data:
+            if a in corr:
+                qa = qa @ corr[a][0].T + corr[a][1]
+            if b in corr:
+                qb = qb @ corr[b][0].T + corr[b][1]
+            out.append(((qa - qb) * sw[:, None]).ravel())
+        return np.concatenate(out)
+
+    # residuals in units of each joint's noise, over the pairs' inliers (4 sigma): plain least squares
+    sol = least_squares(residuals, np.zeros(6 * len(others)), method="lm", x_scale="jac")
+    corr = poses(sol.x)
+    out = {main: T_start[main]}
+    for n in others:
+        D = np.eye(4)
+        D[:3, :3], D[:3, 3] = corr[n]
+        out[n] = D @ T_start[n]
+    return out
+
+
+def calibrate_from_tracks(tracks: dict[str, Track], main: str, *, T_world_from_main: np.ndarray | None = None,
+                          main_offset: float = 0.0, priors: dict[str, float] | None = None,
+                          options: SkeletonOptions = DEFAULT_OPTIONS) -> SkeletonCalibration:
+    """Every sensor's T_world_from_sensor and time_offset from the calibration motion's skeletons.
+
+    tracks: name -> sync.Track in the sensor's own frame and clock; main: the world sensor (its pose
+    T_world_from_main, identity by default, and offset main_offset are kept); priors: name -> a time
+    offset the search is centred on (default: from the arrival times, else main_offset).
+    Raises CalibrationError naming the pair or sensor that fails.
+    """
+    if main not in tracks:
+        raise ValueError(f"main sensor {main!r} has no track (sensors: {', '.join(tracks)})")
+    names = list(tracks)
+    T0 = np.eye(4) if T_world_from_main is None else \
+        check_transform(T_world_from_main, "T_world_from_main", 1e-4)
+    views = {n: view_from_track(tr) for n, tr in tracks.items()}
+    prior = {}
+    for n in names:
+        guess = (priors or {}).get(n, np.nan)
+        if not np.isfinite(guess):
+            guess = main_offset if n == main else prior_from_arrivals(tracks[main], tracks[n], main_offset)
+        prior[n] = guess if np.isfinite(guess) else main_offset
+    pairs: dict[tuple[str, str], PairFit] = {}
+    failures = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            try:
+                pairs[(a, b)] = fit_pair(tracks[a], tracks[b], (a, b), prior[b] - prior[a], options=options)
+            except CalibrationError as e:
+                failures.append(str(e))
+                log.info("skeleton pair %s-%s left out: %s", a, b, e)
+                continue
+            f = pairs[(a, b)]
+            log.debug("skeleton pair %s-%s: %d of %d frame pairs (%d mirrored), rms %.1f mm, offset %+.4f s",
+                     a, b, f.frames, f.paired, f.swapped, f.rms_m * 1000, f.rel_offset)
+    try:
+        T = _spanning_poses(names, main, T0, pairs)
+    except CalibrationError as e:
+        raise CalibrationError(f"{e}; {'; '.join(failures)}" if failures else str(e)) from e
+    offsets = _joint_offsets(names, main, main_offset, pairs)
+    if len(names) > 2:
+        # re-pair every pair at the jointly solved offsets, refit from the composed poses, optimise jointly
+        for (a, b), f in list(pairs.items()):
+            rel = offsets[b] - offsets[a]
+            p = pair_views(views[a], views[b], rel, options.fps, options.max_gap_frames)
+            Tp, sigma2, lab = refine_pair(p, invert(T[a]) @ T[b], options, f.sigma_m ** 2)
+            pairs[(a, b)] = _pair_fit(a, b, p, Tp, rel, sigma2, lab)
+        for _ in range(2):
+            T = optimise_rig(T, main, pairs, options)
+            for (a, b), f in list(pairs.items()):
+                lab = _labelled(f.pairing, invert(T[a]) @ T[b], f.sigma_m ** 2, options.mirror)
+                pairs[(a, b)] = _pair_fit(a, b, f.pairing, f.T_a_from_b, f.rel_offset, f.sigma_m ** 2, lab)
+    return SkeletonCalibration(main, _sensor_fits(names, T, offsets, pairs, options.mirror), pairs)
+
+
+def _sensor_fits(names: list[str], T: dict, offsets: dict, pairs: dict, mirror: bool) -> dict[str, SensorFit]:
+    out = {}
+    for n in names:
+        d2, frames = [], set()
+        for (a, b), f in pairs.items():
+            if n not in (a, b):
+                continue
+            lab = _labelled(f.pairing, invert(T[a]) @ T[b], f.sigma_m ** 2, mirror)
+            use = lab.use
+            d2.append(lab.d2[use])
+            idx = f.pairing.ia if n == a else f.pairing.ib
+            frames.update(idx[use.any(1)].tolist())
+        d2 = np.concatenate(d2) if d2 else np.array([])
+        rms = float(np.sqrt(np.mean(d2)) * 1000) if len(d2) else float("nan")
+        out[n] = SensorFit(n, T[n], offsets[n], rms, len(frames))
+    return out
+
+
+# --- the cross-check of a rig -------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class PairCheck:
+    """One pair under a rig: frames paired; median_m, p90_m: Tracked joints' disagreement under the
+    rig (each frame in its better labelling); correction_deg, correction_m: the skeleton fit against
+    the rig's T_a_from_b; offset_s: the skeletons' clock correction (rel_offset - the rig's); moved."""
+
+    a: str
+    b: str
+    frames: int
+    median_m: float
+    p90_m: float
+    correction_deg: float
+    correction_m: float
+    offset_s: float
+    moved: bool
+
+
+def check_rig(tracks: dict[str, Track], T_world_from_sensor: dict[str, np.ndarray],
+              time_offsets: dict[str, float],
+              options: SkeletonOptions = DEFAULT_OPTIONS) -> list[PairCheck]:
+    """Cross-check a rig against the skeletons: every pair that sees the person together, its joints'
+    disagreement under the rig and the correction a skeleton fit suggests (`moved` when beyond
+    options.moved_deg or moved_m). Pairs with too few shared frames are left out."""
+    names = [n for n in tracks if n in T_world_from_sensor]
+    views = {n: view_from_track(tracks[n]) for n in names}
+    # a rig's offsets come from calibrate-sync or this path: a narrower search, one alternation
+    search = replace(options, f_max_s=min(options.f_max_s, CHECK_WINDOW_S), alternations=1)
+    out = []
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            rel = time_offsets[b] - time_offsets[a]
+            T_rig = invert(T_world_from_sensor[a]) @ T_world_from_sensor[b]
+            p = pair_views(views[a], views[b], rel, options.fps, options.max_gap_frames)
+            if len(p) < options.min_frames:
+                log.info("check %s-%s: %d frame pairs, left out", a, b, len(p))
+                continue
+            lab = _labelled(p, T_rig, PRIOR_SIGMA_M ** 2, options.mirror)
+            d = np.sqrt(lab.d2[np.isfinite(lab.d2)])
+            try:
+                fit = fit_pair(tracks[a], tracks[b], (a, b), rel, options=search)
+            except CalibrationError as e:
+                log.info("check %s-%s: no skeleton fit (%s)", a, b, e)
+                continue
+            deg, m = transform_difference(T_rig, fit.T_a_from_b)
+            out.append(PairCheck(a, b, len(p), float(np.median(d)), float(np.percentile(d, 90)), deg, m,
+                                 fit.rel_offset - rel, deg > options.moved_deg or m > options.moved_m))
+    return out
+
+
+def moved_sensors(checks: list[PairCheck], names: list[str]) -> list[str]:
+    """The sensors that seem to have moved: in every checked pair they belong to the pair is flagged,
+    and (with three or more sensors) not every pair is flagged; with two sensors, both of a flagged pair."""
+    flagged = [c for c in checks if c.moved]
+    if not flagged:
+        return []
+    out = []
+    for n in names:
+        own = [c for c in checks if n in (c.a, c.b)]
+        if own and all(c.moved for c in own):
+            out.append(n)
+    return out
+
+
+__all__ = ["SkeletonOptions", "View", "view_from_track", "Pairing", "pair_views", "invariant_points",
+           "ransac_start", "refine_pair", "PairFit", "fit_pair", "SensorFit", "SkeletonCalibration",
+           "optimise_rig", "calibrate_from_tracks", "PairCheck", "check_rig", "moved_sensors"]

@@ -1,0 +1,201 @@
+"""calibrate-extrinsics --from-skeletons and --check against the simulator's truth, and on real data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kcapture.calibration.skeleton_extrinsics import (
+    SkeletonOptions,
+    calibrate_from_tracks,
+    check_rig,
+    fit_pair,
+    moved_sensors,
+)
+from kcapture.calibration.skeleton_session import session_tracks
+from kcapture.cli import main
+from kcapture.errors import CalibrationError, FormatError
+from kcapture.formats.rig import Rig, read_rig, write_rig
+from kcapture.formats.session import read_session
+from kcapture.simulator import SimConfig
+from kcapture.simulator.session_writer import write_simulated_session
+from kcapture.transforms import make_transform, rotation_from_axis_angle, transform_difference
+
+CALIB_S = 30.0  # the issue's calibration motion
+SKELETON_DEG, SKELETON_M = 1.5, 0.040  # skeletons alone
+ICP_DEG, ICP_M = 0.2, 0.005  # after --icp, the marker path's tolerance
+OFFSET_S = 0.005
+
+
+def simulate(root: Path, layout: str, n: int, seed: int = 0, images: bool = False) -> Path:
+    write_simulated_session(root, SimConfig(layout=layout, n_sensors=n, seed=seed, duration=1.0),
+                            images=images, n_views=1, progress=False, calib_duration=CALIB_S)
+    return root
+
+
+def assert_close_to_truth(rig_of: dict, offsets: dict, truth: Rig, deg_tol: float, m_tol: float):
+    for name, s in truth.sensors.items():
+        deg, m = transform_difference(s.T_world_from_sensor, rig_of[name])
+        assert deg < deg_tol and m < m_tol, (name, deg, m)
+        assert abs(offsets[name] - s.time_offset) < OFFSET_S, (name, offsets[name], s.time_offset)
+
+
+@pytest.fixture(scope="module")
+def front_back(tmp_path_factory) -> Path:
+    return simulate(tmp_path_factory.mktemp("fb") / "session", "front-back", 2, images=True)
+
+
+@pytest.fixture(scope="module")
+def arc(tmp_path_factory) -> tuple[Path, dict, Rig]:
+    root = simulate(tmp_path_factory.mktemp("arc") / "session", "arc", 3)
+    truth = read_rig(root / "truth" / "rig.yaml")
+    return root, session_tracks(read_session(root), truth.names), truth
+
+
+def calibrate(root: Path, out: Path, *extra: str) -> int:
+    return main(["calibrate-extrinsics", "--session", str(root), "--from-skeletons", "--intrinsics",
+                 str(root / "truth"), "--out", str(out), *extra])
+
+
+def test_front_back_from_skeletons_then_icp(front_back, tmp_path, capsys):
+    truth = read_rig(front_back / "truth" / "rig.yaml")
+    out = tmp_path / "rig.yaml"
+    assert calibrate(front_back, out) == 0
+    rig = read_rig(out)
+    assert rig.world == "k0" and {s.source for s in rig.sensors.values()} == {"skeleton"}
+    assert_close_to_truth({n: s.T_world_from_sensor for n, s in rig.sensors.items()},
+                          {n: s.time_offset for n, s in rig.sensors.items()}, truth, SKELETON_DEG, SKELETON_M)
+    k1 = rig.sensors["k1"]
+    assert k1.skeleton["frames"] > 0.9 * CALIB_S * 30 and 10 < k1.skeleton["residual_mm"] < 150
+    printed = capsys.readouterr()
+    assert "skeleton" in printed.out and "mirrored" in printed.err
+    out_icp = tmp_path / "rig_icp.yaml"
+    assert calibrate(front_back, out_icp, "--icp") == 0
+    rig = read_rig(out_icp)
+    assert_close_to_truth({n: s.T_world_from_sensor for n, s in rig.sensors.items()},
+                          {n: s.time_offset for n, s in rig.sensors.items()}, truth, ICP_DEG, ICP_M)
+    assert rig.sensors["k1"].icp is not None and rig.sensors["k1"].skeleton is not None
+    assert "icp k1 -> k0" in capsys.readouterr().err
+
+
+def test_back_view_converges_only_with_left_right_mirroring(front_back):
+    """The back sensor sees the person from behind all through: its labels are mirrored in every frame."""
+    truth = read_rig(front_back / "truth" / "rig.yaml")
+    tracks = session_tracks(read_session(front_back), truth.names)
+    fit = fit_pair(tracks["k0"], tracks["k1"], ("k0", "k1"), truth.sensors["k1"].time_offset)
+    assert fit.swapped > 0.95 * fit.frames
+    deg, m = transform_difference(truth.sensors["k1"].T_world_from_sensor, fit.T_a_from_b)
+    assert deg < SKELETON_DEG and m < SKELETON_M
+    try:
+        ignored = fit_pair(tracks["k0"], tracks["k1"], ("k0", "k1"), truth.sensors["k1"].time_offset,
+                           options=SkeletonOptions(mirror=False))
+    except CalibrationError:
+        return  # no frame pair agrees when the labels are taken as sent
+    deg, m = transform_difference(truth.sensors["k1"].T_world_from_sensor, ignored.T_a_from_b)
+    assert deg > SKELETON_DEG or m > SKELETON_M, (deg, m)
+
+
+def test_arc_of_three_jointly(arc):
+    root, tracks, truth = arc
+    result = calibrate_from_tracks(tracks, "k0")
+    assert len(result.pairs) == 3  # every pair sees the person together
+    assert_close_to_truth({n: s.T_world_from_sensor for n, s in result.sensors.items()},
+                          {n: s.time_offset for n, s in result.sensors.items()}, truth,
+                          SKELETON_DEG, SKELETON_M)
+    assert all(s.frames > 800 and s.residual_mm < 150 for s in result.sensors.values())
+
+
+@pytest.mark.slow
+def test_ring_of_four_jointly(tmp_path):
+    root = simulate(tmp_path / "ring", "ring", 4, seed=1)
+    truth = read_rig(root / "truth" / "rig.yaml")
+    result = calibrate_from_tracks(session_tracks(read_session(root), truth.names), "k0")
+    assert len(result.pairs) == 6
+    # the side sensors see the person side-on: mirrored in some frames, not in others
+    assert any(0 < f.swapped < f.frames for f in result.pairs.values())
+    assert_close_to_truth({n: s.T_world_from_sensor for n, s in result.sensors.items()},
+                          {n: s.time_offset for n, s in result.sensors.items()}, truth,
+                          SKELETON_DEG, SKELETON_M)
+
+
+def moved(T: np.ndarray, deg: float = 5.0, m: float = 0.10) -> np.ndarray:
+    """T_world_from_sensor of a sensor turned by `deg` about a tilted axis through it and shifted by `m`."""
+    return T @ make_transform(rotation_from_axis_angle(np.array([0.3, 1.0, 0.2]), np.radians(deg)),
+                              np.array([m, 0.0, 0.0]))
+
+
+def test_check_flags_a_moved_sensor_and_stays_quiet_on_the_true_rig(arc, tmp_path, capsys):
+    root, tracks, truth = arc
+    poses = {n: s.T_world_from_sensor for n, s in truth.sensors.items()}
+    quiet = check_rig(tracks, poses, {n: s.time_offset for n, s in truth.sensors.items()})
+    assert len(quiet) == 3 and not any(c.moved for c in quiet), quiet
+    assert moved_sensors(quiet, truth.names) == []
+    assert all(c.correction_deg < 1.0 and c.correction_m < 0.02 and abs(c.offset_s) < OFFSET_S for c in quiet)
+    # k2 turned by 5 deg and shifted by 10 cm since calibration: the CLI's table and warning
+    bad = tmp_path / "moved.yaml"
+    write_rig(bad, truth.replace_sensor("k2", T_world_from_sensor=moved(poses["k2"])))
+    assert main(["calibrate-extrinsics", "--session", str(root), "--check", "--rig", str(bad)]) == 0
+    printed = capsys.readouterr()
+    rows = {line.split()[0]: line.split() for line in printed.out.splitlines()[1:]}
+    assert set(rows) == {"k0-k1", "k0-k2", "k1-k2"}
+    for pair in ("k0-k2", "k1-k2"):
+        assert rows[pair][-1] == "moved?" and float(rows[pair][4]) == pytest.approx(5.0, abs=1.0)
+        assert float(rows[pair][5]) > 50  # mm
+    assert rows["k0-k1"][-1] != "moved?"
+    assert "warning: k2 seems to have moved" in printed.err
+
+
+def test_bad_input_one_line(arc, tmp_path, capsys):
+    root = arc[0]
+    assert main(["calibrate-extrinsics", "--session", str(root), "--check"]) == 2
+    assert "--check needs --rig" in capsys.readouterr().err
+    assert main(["calibrate-extrinsics", "--session", str(root), "--from-skeletons", "--take", "nothing",
+                 "--out", str(tmp_path / "rig.yaml")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nothing.kcrec: file not found" in err[0]
+    assert not (tmp_path / "rig.yaml").exists()
+
+
+def test_rig_yaml_skeleton_keys_round_trip(arc, tmp_path):
+    truth = arc[2]
+    rig = truth.replace_sensor("k1", source="skeleton", skeleton={"residual_mm": 41.5, "frames": 880})
+    write_rig(tmp_path / "rig.yaml", rig)
+    back = read_rig(tmp_path / "rig.yaml")
+    assert back.sensors["k1"].skeleton == {"residual_mm": 41.5, "frames": 880}
+    assert back.sensors["k1"].source == "skeleton" and back.sensors["k0"].skeleton is None
+    text = (tmp_path / "rig.yaml").read_text().replace("frames: 880", "frames: 880, residual: 3")
+    (tmp_path / "bad.yaml").write_text(text)
+    with pytest.raises(FormatError, match="skeleton"):
+        read_rig(tmp_path / "bad.yaml")
+
+
+# The real two-Kinect logs, already aligned by KinectMultiTrack's simple calibration: the skeleton fit
+# on the moving scenarios (2 stepping, 3 walking) must bring the views closer, on every scenario and
+# on the standing one it was not fitted on (the thesis: 3.52 / 6.95 cm, stationary, 20 participants).
+REAL_SETS = {"Study_10_Kinect_0": "parallel", "Study_10_Kinect_1": "45 degrees"}
+
+
+@pytest.mark.parametrize("study", sorted(REAL_SETS))
+def test_real_two_kinect_views_closer_after_the_skeleton_fit(shared_data, study):
+    from kcapture.evaluation.kinectmultitrack import read_multitrack, view_distance
+    from kcapture.transforms import apply
+
+    (path,) = (shared_data / "kinect2x_kinectmultitrack").glob(f"{study}_*.csv")
+    log = read_multitrack(path)
+    moving = np.isin(log.scenario, (2, 3))
+    fit_on = type(log)(log.scenario[moving], log.t[moving], log.joints[moving], log.sensor_t[moving],
+                       log.sensors)
+    from kcapture.calibration.sync import prior_from_arrivals
+
+    a, b = fit_on.view_track(0), fit_on.view_track(1)
+    fit = fit_pair(a, b, ("v0", "v1"), prior_from_arrivals(a, b), options=SkeletonOptions(f_max_s=0.5))
+    assert fit.frames > 0.8 * fit.paired
+    for scenario in (1, 2, 3):
+        s = log.select(scenario)
+        after = s.joints.copy()
+        after[:, 1] = apply(fit.T_a_from_b, after[:, 1])
+        before_cm, after_cm = view_distance(s.joints) * 100, view_distance(after) * 100
+        print(f"{REAL_SETS[study]} scenario {scenario}: {before_cm:.2f} -> {after_cm:.2f} cm")
+        assert after_cm < 0.8 * before_cm, (scenario, before_cm, after_cm)
