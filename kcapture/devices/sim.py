@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import replace
@@ -113,6 +114,8 @@ class SimDevice(Device):
         self._board: Board | None = None
         self._views: list | None = None
         self._room = None
+        self._idle_lock = threading.Lock()
+        self._prefetched: set[float] = set()
 
     # --- the sensor clock -------------------------------------------------------------------------
     def _frame_k(self, t_world: float) -> int:
@@ -151,9 +154,26 @@ class SimDevice(Device):
             if start <= t < end:
                 return frames.get(k) or self._empty(k)
         start = math.floor(t / IDLE_S) * IDLE_S
-        frames = self._simulate(IDLE_MOTIONS, start, IDLE_S)
-        self._segments = [*self._segments[-(MAX_SEGMENTS - 1) :], (start, start + IDLE_S, frames)]
+        frames = self._idle(start)
+        if t > start + IDLE_S / 2 and start + IDLE_S not in self._prefetched:
+            self._prefetched.add(start + IDLE_S)  # simulate the next loop ahead, off the frame clock's path
+            threading.Thread(target=self._idle, args=(start + IDLE_S,), daemon=True).start()
         return frames.get(k) or self._empty(k)
+
+    def _idle(self, start: float) -> dict[int, Frame]:
+        """The idle loop of the people from world time `start` (simulated once, kept)."""
+        with self._idle_lock:
+            for s0, _, frames in self._segments:
+                if s0 == start:
+                    return frames
+            frames = self._simulate(IDLE_MOTIONS, start, IDLE_S)
+            self._segments = [*self._segments[-(MAX_SEGMENTS - 1) :], (start, start + IDLE_S, frames)]
+            return frames
+
+    def open(self) -> None:
+        """Simulate the people's current idle loop in the background, so the first frames are on time."""
+        now = self.clock()
+        threading.Thread(target=self._idle, args=(math.floor(now / IDLE_S) * IDLE_S,), daemon=True).start()
 
     def _empty(self, k: int) -> Frame:
         stamp = self._stamp_us(k)

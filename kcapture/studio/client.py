@@ -176,10 +176,12 @@ class StudioClients:
         self.clients = [AgentClient(a, token) for a in studio.agents]
         self._pool = ThreadPoolExecutor(max_workers=max(1, len(self.clients)))
 
-    def connect(self) -> dict[str, dict]:
-        hellos = self.each(lambda c: c.connect())
+    def connect(self, clients=None) -> dict[str, dict]:
+        """Connect `clients` (default all); refuses two agents reporting one device serial."""
+        clients = self.clients if clients is None else clients
+        hellos = self.each(lambda c: c.connect(), clients)
         serials = {}
-        for c in self.clients:
+        for c in clients:
             serial = str(c.hello.get("serial"))
             if serial in serials:
                 raise KcaptureError(
