@@ -7,7 +7,7 @@ import sys
 
 from kcapture.commands.args import add_alignment_args
 from kcapture.commands.outputs import add_output_args, make_outputs
-from kcapture.errors import FormatError
+from kcapture.errors import FormatError, KcaptureError
 
 
 def register(sub) -> None:
@@ -28,11 +28,11 @@ def register(sub) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from kcapture.formats.fused import frame_to_json, write_fused
     from kcapture.formats.rig import read_rig
     from kcapture.formats.session import read_session
     from kcapture.live.alignment import AlignerConfig
     from kcapture.live.offline import fuse_records, merge_records, resolve_fusion
+    from kcapture.live.sinks import JsonlSink
 
     rig = read_rig(args.rig)
     fps = args.fps
@@ -49,19 +49,23 @@ def run(args: argparse.Namespace) -> int:
     config = AlignerConfig(fps=fps, latency_s=args.latency_ms * 1e-3)
     fusion = resolve_fusion(args.fusion)
     outputs = make_outputs(args, rig, fps=fps, latency_s=0.0, replay=True)
+    # Streamed: records are read, fused and written one at a time, so memory does not grow with
+    # the take; the JSON lines go to <out>.part, renamed to <out> only when the fusion completed.
+    out = JsonlSink(args.out)
+    cuts = []
     try:
-        frames, stats = fuse_records(merge_records(recordings), rig, fusion, config, wrap_fuser=outputs.wrap,
-                                     sinks=outputs.sinks)
+        _, stats = fuse_records(merge_records(recordings, salvage=True, cuts=cuts), rig, fusion, config,
+                                wrap_fuser=outputs.wrap, sinks=[out, *outputs.sinks], keep=False)
     except BaseException:
+        out.abort(keep=False)
         for sink in outputs.sinks:
             getattr(sink, "abort", sink.close)()
         raise
-    for sink in outputs.sinks:
+    for sink in [out, *outputs.sinks]:
         sink.close()
-    if args.out == "-":
-        sys.stdout.write("".join(frame_to_json(f) + "\n" for f in frames))
-    else:
-        write_fused(args.out, frames)
-    print(f"kcapture fuse: {len(frames)} fused frames ({fusion}) -> {args.out}\n{stats.report()}",
+    if out.failed is not None:
+        raise KcaptureError(f"{args.out}: {out.failed} (the partial output is left in {args.out}.part)")
+    salvaged = "".join(f"\n  salvaged: {cut}" for cut in cuts)
+    print(f"kcapture fuse: {stats.fused} fused frames ({fusion}) -> {args.out}\n{stats.report()}{salvaged}",
           file=sys.stderr)
     return 0

@@ -7,7 +7,7 @@ import struct
 import zlib
 from pathlib import Path
 
-from kcapture.errors import UsageError
+from kcapture.errors import FormatError, UsageError
 
 MM_PER_INCH = 25.4
 MARGIN_MM = 10.0   # white paper around the pattern
@@ -22,6 +22,36 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, type=Path, help="output PNG")
     p.add_argument("--dpi", type=float, default=300.0, help="dots per inch (default 300)")
     p.set_defaults(func=run)
+
+
+MAX_PIXELS = 400_000_000  # 400 MB of uint8 picture: an A0 sheet at 600 dpi is about 70 Mpx
+
+
+def check_board(board, where: str) -> None:
+    """FormatError when OpenCV cannot draw or detect `board`: a ChArUco board with more markers
+    (half its squares) than its dictionary holds."""
+    if not getattr(board, "has_markers", False):
+        return
+    n_markers = board.squares_x * board.squares_y // 2
+    n_dict = board.cv_dictionary().bytesList.shape[0]
+    if n_markers > n_dict:
+        raise FormatError(f"{where}: a {board.squares_x}x{board.squares_y} ChArUco board needs {n_markers} "
+                          f"markers, {board.dictionary} has {n_dict} (use fewer squares or a larger "
+                          "dictionary such as DICT_5X5_1000)")
+
+
+def check_printable(board, dpi: float, where: str) -> tuple[int, int]:
+    """(width, height) in pixels of the pattern at `dpi`, after `check_board`; FormatError when the
+    picture would be larger than MAX_PIXELS."""
+    check_board(board, where)
+    px_per_mm = dpi / MM_PER_INCH
+    w = int(round(board.size_m[0] * 1000 * px_per_mm))
+    h = int(round(board.size_m[1] * 1000 * px_per_mm))
+    if w * h > MAX_PIXELS:
+        raise FormatError(f"{where}: the pattern is {board.size_m[0]:g} x {board.size_m[1]:g} m, "
+                          f"{w}x{h} px at {dpi:g} dpi (more than {MAX_PIXELS // 1_000_000} Mpx); "
+                          "lower --dpi")
+    return w, h
 
 
 def board_image(board, dpi: float):
@@ -71,6 +101,7 @@ def run(args: argparse.Namespace) -> int:
     if not 50 <= args.dpi <= 2400:
         raise UsageError(f"--dpi: expected 50 to 2400, got {args.dpi}")
     board = read_board(args.board)
+    check_printable(board, args.dpi, str(args.board))
     image = board_image(board, args.dpi)
     atomic_write_bytes(args.out, png_with_dpi(image, args.dpi))
     h, w = image.shape

@@ -32,17 +32,20 @@ def guess_kind(path: Path) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from kcapture.commands.make_board import check_board
     from kcapture.formats.board import read_board
     from kcapture.formats.camera import read_intrinsics
     from kcapture.formats.fused import read_fused
-    from kcapture.formats.recording import decode_recording
+    from kcapture.formats.recording import count_datagrams
     from kcapture.formats.rig import read_rig
     from kcapture.formats.session import read_session
 
     for path in args.files:
         kind = args.kind or guess_kind(path)
         if kind == "board":
-            summary = f"{read_board(path).type} board"
+            board = read_board(path)
+            check_board(board, str(path))
+            summary = f"{board.type} board"
         elif kind == "intrinsics":
             i = read_intrinsics(path)
             summary = f"{i.image_size[0]}x{i.image_size[1]}, fx {i.fx:.2f}, {i.distortion_model}"
@@ -53,9 +56,15 @@ def run(args: argparse.Namespace) -> int:
             summary = f"{sum(1 for _ in read_fused(path))} fused frames"
         elif kind == "session":
             s = read_session(path if path.is_dir() else path.parent)
+            if s.board_path.is_file():
+                check_board(read_board(s.board_path), str(s.board_path))
             summary = f"session with sensors {', '.join(s.sensor_names)}"
         else:
-            counts = decode_recording(path)[2]
+            cuts = []
+            counts = count_datagrams(path, salvage=True, cuts=cuts)
             summary = ", ".join(f"{k} {v}" for k, v in counts.items()) + " datagrams"
+            if cuts:
+                summary += f"; cut short after record {cuts[0].records} ({cuts[0].dropped_bytes} bytes of " \
+                           "a partial record dropped: the recorder was stopped mid-write)"
         print(f"{path}: ok ({kind}: {summary})")
     return 0

@@ -2,25 +2,35 @@
 
 from __future__ import annotations
 
+import glob
+import math
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Final
 
 import yaml
 
-from kcapture.errors import FormatError
+from kcapture.errors import FormatError, quote
+
+MAX_YAML_BYTES: Final = 16 * 1024 * 1024  # far above any rig, board or intrinsics file
+# Nodes a YAML document may stand for once its aliases are expanded: a rig of 100 sensors is a few
+# thousand; a "billion laughs" alias bomb of 1 KB stands for billions.
+MAX_YAML_NODES: Final = 200_000
 
 
 def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], binary: bool = False) -> None:
     """Write a file through a temporary file in the same folder, then rename it into place.
 
-    `write(f)` fills the open temporary file. On any error the target is left untouched.
+    `write(f)` fills the open temporary file. On any error the target is left untouched and the
+    temporary file removed. The temporary file is named visibly, `<name>.<pid>.<random>.tmp`, and
+    one left by a process that no longer runs (killed with -9) is removed by the next write.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    remove_stale_temporaries(path)
+    fd, tmp = tempfile.mkstemp(prefix=f"{path.name}.{os.getpid()}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb" if binary else "w", **({} if binary else {"encoding": "utf-8"})) as f:
             write(f)
@@ -30,6 +40,28 @@ def atomic_write(path: str | os.PathLike, write: Callable[[IO], None], binary: b
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files of `atomic_write(path)` whose writing process is gone; returns them."""
+    path = Path(path)
+    removed = []
+    for tmp in path.parent.glob(f"{glob.escape(path.name)}.*.tmp"):
+        pid = tmp.name[len(path.name) + 1:].split(".", 1)[0]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            tmp.unlink(missing_ok=True)
+            removed.append(tmp)
+    return removed
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -45,17 +77,77 @@ def write_yaml(path: str | os.PathLike, data: Any) -> None:
     atomic_write_text(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
 
 
+class _BoundedLoader(yaml.SafeLoader):
+    """`yaml.SafeLoader` that counts the nodes the document stands for, aliases expanded, and
+    refuses more than MAX_YAML_NODES (an alias bomb), before anything walks the expanded data."""
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._nodes = 0
+        self._sizes: dict[int, int] = {}
+
+    def _size(self, node) -> int:
+        known = self._sizes.get(id(node))
+        if known is not None:
+            return known
+        size = 1
+        if isinstance(node, yaml.SequenceNode):
+            size += sum(self._size(child) for child in node.value)
+        elif isinstance(node, yaml.MappingNode):
+            size += sum(self._size(k) + self._size(v) for k, v in node.value)
+        self._sizes[id(node)] = size
+        return size
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            anchor = self.peek_event().anchor
+            if anchor in self.anchors:
+                self._nodes += self._size(self.anchors[anchor])
+        else:
+            self._nodes += 1
+        if self._nodes > MAX_YAML_NODES:
+            raise _TooLarge(f"more than {MAX_YAML_NODES} values once its aliases are expanded "
+                            "(an alias bomb?)")
+        return super().compose_node(parent, index)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def safe_load_bounded(text: str, where: str) -> Any:
+    """`yaml.safe_load` with alias expansion bounded and deep nesting refused; errors name `where`."""
+    try:
+        loader = _BoundedLoader(text)
+        try:
+            return loader.get_single_data()
+        finally:
+            loader.dispose()
+    except _TooLarge as e:
+        raise FormatError(f"{where}: refused: {e}") from None
+    except RecursionError:
+        raise FormatError(f"{where}: refused: nested too deeply") from None
+    except yaml.YAMLError as e:
+        raise FormatError(f"{where}: not valid YAML ({str(e).splitlines()[0][:200]})") from e
+
+
 def load_yaml_mapping(path: str | os.PathLike) -> dict:
-    """Read a YAML file whose top level must be a mapping; errors name the file."""
+    """Read a YAML file whose top level must be a mapping; errors name the file.
+
+    Alias expansion is bounded (MAX_YAML_NODES) and files over MAX_YAML_BYTES are refused, so a
+    hostile or corrupt file gives a one-line error instead of exhausting memory.
+    """
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{path}: file not found")
+    if path.stat().st_size > MAX_YAML_BYTES:
+        raise FormatError(f"{path}: {path.stat().st_size} bytes, more than a calibration file "
+                          f"can be ({MAX_YAML_BYTES})")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as e:
-        raise FormatError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from e
+        text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
         raise FormatError(f"{path}: not a UTF-8 text file") from e
+    data = safe_load_bounded(text, str(path))
     if not isinstance(data, dict):
         raise FormatError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
     return data
@@ -78,7 +170,9 @@ class Keys:
         if allowed is not None:
             unknown = sorted(set(map(str, data)) - allowed)
             if unknown:
-                raise FormatError(f"{label}: unknown key(s) {', '.join(unknown)}")
+                shown = ", ".join(k[:40] for k in unknown[:5])
+                more = f" and {len(unknown) - 5} more" if len(unknown) > 5 else ""
+                raise FormatError(f"{label}: unknown key(s) {shown}{more}")
 
     def path(self, key: str) -> str:
         return f"{self.where}.{key}" if not self.where.endswith(":") else f"{self.where} {key}"
@@ -97,24 +191,36 @@ class Keys:
             raise FormatError(f"{self.path(key)}: missing")
         return self.data[key]
 
-    def number(self, key: str, default: float | None = None, positive: bool = False) -> float:
+    def number(self, key: str, default: float | None = None, positive: bool = False,
+               low: float | None = None, high: float | None = None, unit: str = "") -> float:
+        """A finite number (NaN and infinities refused), > 0 with `positive`, within [low, high]
+        when given (`unit` is said in the message, e.g. " s")."""
         if default is not None and not self.has(key):
             return float(default)
         value = self.require(key)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise self.error(key, f"expected a number, got {value!r}")
+            raise self.error(key, f"expected a number, got {quote(value)}")
+        if isinstance(value, int) and abs(value) > 1e300:
+            raise self.error(key, f"expected a finite number, got {quote(value)}")
+        if not math.isfinite(value):
+            raise self.error(key, f"expected a finite number, got {value}")
         if positive and not value > 0:
-            raise self.error(key, f"expected a positive number, got {value!r}")
+            raise self.error(key, f"expected a positive number, got {quote(value)}")
+        if low is not None and not low <= value <= high:
+            raise self.error(key, f"expected {low:g} to {high:g}{unit}, got {value:g}")
         return float(value)
 
-    def integer(self, key: str, default: int | None = None, minimum: int | None = None) -> int:
+    def integer(self, key: str, default: int | None = None, minimum: int | None = None,
+                maximum: int | None = None) -> int:
         if default is not None and not self.has(key):
             return int(default)
         value = self.require(key)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(key, f"expected an integer, got {value!r}")
+            raise self.error(key, f"expected an integer, got {quote(value)}")
         if minimum is not None and value < minimum:
-            raise self.error(key, f"expected an integer >= {minimum}, got {value}")
+            raise self.error(key, f"expected an integer >= {minimum}, got {quote(value)}")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"expected an integer <= {maximum}, got {quote(value)}")
         return value
 
     def string(self, key: str, default: str | None = None, choices: tuple[str, ...] = ()) -> str:
@@ -122,9 +228,9 @@ class Keys:
             return default
         value = self.require(key)
         if not isinstance(value, str):
-            raise self.error(key, f"expected a string, got {value!r}")
+            raise self.error(key, f"expected a string, got {quote(value)}")
         if choices and value not in choices:
-            raise self.error(key, f"expected one of {', '.join(choices)}, got {value!r}")
+            raise self.error(key, f"expected one of {', '.join(choices)}, got {quote(value)}")
         return value
 
     def boolean(self, key: str, default: bool) -> bool:
@@ -132,7 +238,7 @@ class Keys:
             return default
         value = self.data[key]
         if not isinstance(value, bool):
-            raise self.error(key, f"expected true or false, got {value!r}")
+            raise self.error(key, f"expected true or false, got {quote(value)}")
         return value
 
     def sub(self, key: str, allowed: set[str] | None = None) -> Keys:

@@ -11,10 +11,11 @@ import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 
-from kcapture.errors import FormatError
+from kcapture.errors import FormatError, quote
 from kcapture.formats.fileio import atomic_write
 from kcapture.skeleton import N_JOINTS
 
@@ -69,41 +70,131 @@ def frame_to_json(frame: FusedFrame) -> str:
                       allow_nan=False, separators=(",", ":"))
 
 
+MAX_LINE_BYTES: Final = 1 << 20  # a frame of 6 bodies is about 10 KB
+MAX_BODIES_PER_FRAME: Final = 64  # far above a studio's 6 people
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not allowed (formats.md: no NaN)")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):
+        raise ValueError(f"{text[:20]} is out of range")
+    return value
+
+
+def _is_number(v) -> bool:
+    """A finite JSON number (floats are finite from the parser; huge integers are refused)."""
+    t = type(v)  # bool is an int subclass, excluded by the exact type test
+    return t is float or (t is int and -2**63 <= v < 2**63)
+
+
+class _Bad(Exception):
+    pass
+
+
+def _list(value, n: int | None, what: str) -> list:
+    if not isinstance(value, list):
+        raise _Bad(f"{what}: expected a list, got {quote(value, 30)}")
+    if n is not None and len(value) != n:
+        raise _Bad(f"{what}: expected {n} items, got {len(value)}")
+    return value
+
+
+def _int(value, low: int, high: int, what: str) -> int:
+    if type(value) is not int or not low <= value <= high:
+        raise _Bad(f"{what}: expected an integer from {low} to {high}, got {quote(value, 30)}")
+    return value
+
+
+def _vectors(value, width: int, what: str) -> np.ndarray:
+    """(25, width) float64 from 25 items, each null (NaN) or `width` finite numbers."""
+    out = np.full((N_JOINTS, width), np.nan)
+    for i, p in enumerate(_list(value, N_JOINTS, what)):
+        if p is None:
+            continue
+        if not isinstance(p, list) or len(p) != width or not all(_is_number(v) for v in p):
+            raise _Bad(f"{what}[{i}]: expected null or {width} numbers, got {quote(p, 30)}")
+        out[i] = p
+    return out
+
+
+def _body(b, j: int) -> FusedBody:
+    what = f"bodies[{j}]"
+    if not isinstance(b, dict):
+        raise _Bad(f"{what}: expected an object, got {quote(b, 30)}")
+    for key in ("id", "joints", "state"):
+        if key not in b:
+            raise _Bad(f"{what}: missing {key}")
+    body_id = _int(b["id"], 0, 2**64 - 1, f"{what}.id")
+    joints = _vectors(b["joints"], 3, f"{what}.joints")
+    state = _list(b["state"], N_JOINTS, f"{what}.state")
+    if not all(type(v) is int and 0 <= v <= 2 for v in state):
+        raise _Bad(f"{what}.state: expected 25 of 0, 1 or 2")
+    conf = b.get("confidence")
+    if conf is None:
+        conf = [1.0] * N_JOINTS
+    if not all(_is_number(v) and 0 <= v <= 1 for v in _list(conf, N_JOINTS, f"{what}.confidence")):
+        raise _Bad(f"{what}.confidence: expected 25 numbers from 0 to 1")
+    sources = tuple(_int(v, 0, 65535, f"{what}.sources") for v in _list(b.get("sources", []), None,
+                                                                          f"{what}.sources")[:256])
+    rotations = None if b.get("rotations") is None else _vectors(b["rotations"], 4, f"{what}.rotations")
+    return FusedBody(body_id, joints, np.array(state, np.uint8), np.array(conf, np.float64), sources,
+                     rotations)
+
+
 def frame_from_json(line: str, where: str = "fused") -> FusedFrame:
-    """Parse one JSON line; errors name `where` (file:line) and what is wrong."""
+    """Parse one JSON line; errors name `where` (file:line) and what is wrong.
+
+    Types and ranges are checked (formats.md section 5): `frame` a non-negative integer, `t` a
+    finite number, at most MAX_BODIES_PER_FRAME bodies of 25 joints (null or 3 finite numbers),
+    states 0-2 and confidences in [0, 1]; NaN, Infinity, 1e400 and deep nesting are refused.
+    """
+    if len(line) > MAX_LINE_BYTES:
+        raise FormatError(f"{where}: line of {len(line)} characters, at most {MAX_LINE_BYTES}")
     try:
-        d = json.loads(line)
+        d = json.loads(line, parse_constant=_refuse_constant, parse_float=_finite_float)
     except json.JSONDecodeError as e:
-        raise FormatError(f"{where}: not valid JSON ({e.msg})") from e
+        raise FormatError(f"{where}: not valid JSON ({e.msg})") from None
+    except ValueError as e:
+        raise FormatError(f"{where}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise FormatError(f"{where}: nested too deeply") from None
     if not isinstance(d, dict) or not {"frame", "t", "bodies"} <= set(d):
         raise FormatError(f"{where}: expected an object with frame, t and bodies")
-    bodies = []
-    for j, b in enumerate(d["bodies"]):
-        try:
-            joints = np.array([[np.nan] * 3 if p is None else p for p in b["joints"]], np.float64)
-            state = np.array(b["state"], np.uint8)
-            conf = np.array(b.get("confidence", [1.0] * N_JOINTS), np.float64)
-            sources = tuple(int(s) for s in b.get("sources", ()))
-            body_id = int(b["id"])
-            rotations = (None if b.get("rotations") is None else
-                         np.array([[np.nan] * 4 if q is None else q for q in b["rotations"]], np.float64))
-        except (KeyError, TypeError, ValueError) as e:
-            raise FormatError(f"{where}: bodies[{j}]: malformed ({e})") from e
-        if joints.shape != (N_JOINTS, 3) or state.shape != (N_JOINTS,) or conf.shape != (N_JOINTS,):
-            raise FormatError(f"{where}: bodies[{j}]: expected 25 joints, states and confidences")
-        if rotations is not None and rotations.shape != (N_JOINTS, 4):
-            raise FormatError(f"{where}: bodies[{j}]: rotations: expected 25 quaternions x, y, z, w")
-        bodies.append(FusedBody(body_id, joints, state, conf, sources, rotations))
-    return FusedFrame(int(d["frame"]), float(d["t"]), bodies)
+    try:
+        frame = _int(d["frame"], 0, 2**63 - 1, "frame")
+        if not _is_number(d["t"]):
+            raise _Bad(f"t: expected a finite number of seconds, got {quote(d['t'], 30)}")
+        raw = _list(d["bodies"], None, "bodies")
+        if len(raw) > MAX_BODIES_PER_FRAME:
+            raise _Bad(f"bodies: {len(raw)} bodies, at most {MAX_BODIES_PER_FRAME}")
+        bodies = [_body(b, j) for j, b in enumerate(raw)]
+    except _Bad as e:
+        raise FormatError(f"{where}: {e}") from None
+    return FusedFrame(frame, float(d["t"]), bodies)
 
 
 def read_fused(path: str | os.PathLike) -> Iterator[FusedFrame]:
-    """Yield the frames of a fused JSON lines file."""
+    """Yield the frames of a fused JSON lines file, one line at a time (memory does not grow with
+    the file); a malformed line is a FormatError naming `file:line`."""
     path = Path(path)
     if not path.is_file():
         raise FormatError(f"{path}: file not found")
-    with open(path, encoding="utf-8") as f:
-        for n, line in enumerate(f, 1):
+    with open(path, encoding="utf-8", errors="strict") as f:
+        n = 0
+        while True:
+            try:
+                line = f.readline(MAX_LINE_BYTES + 1)
+            except UnicodeDecodeError:
+                raise FormatError(f"{path.name}:{n + 1}: not UTF-8 text") from None
+            if not line:
+                return
+            n += 1
+            if len(line) > MAX_LINE_BYTES:
+                raise FormatError(f"{path.name}:{n}: line longer than {MAX_LINE_BYTES} characters")
             if line.strip():
                 yield frame_from_json(line, f"{path.name}:{n}")
 

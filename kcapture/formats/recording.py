@@ -8,15 +8,19 @@ malformed ones included, so `kcapture fuse` of a recording equals the live outpu
 
 from __future__ import annotations
 
+import logging
 import os
 import struct
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Final
 
 from kcapture.errors import FormatError
 from kcapture.formats.fileio import atomic_write
 from kcapture.formats.protocol import Frame, ProtocolError, decode
+
+log = logging.getLogger(__name__)
 
 RECORDING_MAGIC: Final = b"KCREC1\n"
 RECORDING_SUFFIX: Final = ".kcrec"
@@ -43,61 +47,104 @@ def write_recording(path: str | os.PathLike, records: Iterable[tuple[int, bytes]
 class RecordingWriter:
     """Append records to a recording as they arrive (the collector's `--record`).
 
-    Writes go to `<path>.part`, renamed to `path` on close, so a crash leaves no half file named
-    like a finished one.
+    Writes go to `<path>.part`, renamed to `path` by `close`, so a crash leaves no half file named
+    like a finished one; `abort` (a failed run) leaves the `.part` file, which `kcapture fuse` and
+    `validate` read up to its last complete record. The next writer of `path` replaces it.
     """
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._part = self.path.with_name(self.path.name + ".part")
-        self._f = open(self._part, "wb")
+        self.part = self.path.with_name(self.path.name + ".part")
+        self._f = open(self.part, "wb")
         self._f.write(RECORDING_MAGIC)
 
     def write(self, arrival_us: int, data: bytes) -> None:
-        self._f.write(_RECORD.pack(arrival_us, len(data)))
-        self._f.write(data)
+        self._f.write(_RECORD.pack(arrival_us, len(data)) + data)
 
     def close(self) -> None:
         if not self._f.closed:
+            self._f.flush()
+            os.fsync(self._f.fileno())
             self._f.close()
-            os.replace(self._part, self.path)
+            os.replace(self.part, self.path)
+
+    def abort(self) -> None:
+        """Close without the final name: the partial recording stays as `<path>.part`."""
+        if not self._f.closed:
+            self._f.close()
+            log.warning("recording not finished: the partial recording is %s", self.part)
 
     def __enter__(self) -> RecordingWriter:
         return self
 
-    def __exit__(self, *exc) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
 
 
-def read_recording(path: str | os.PathLike) -> Iterator[tuple[int, bytes]]:
-    """Yield (arrival_us, datagram) from a recording; a truncated or foreign file raises FormatError."""
+@dataclass
+class RecordingCut:
+    """Where a recording stops short: after `records` complete records, `dropped_bytes` of a
+    partial one were left (a recorder killed mid-write)."""
+
+    path: Path
+    records: int
+    dropped_bytes: int
+
+    def __str__(self) -> str:
+        return (f"{self.path}: cut short after record {self.records} ({self.dropped_bytes} bytes of a "
+                "partial record dropped); the complete records before it are used")
+
+
+def read_recording(path: str | os.PathLike, salvage: bool = False,
+                   cuts: list[RecordingCut] | None = None) -> Iterator[tuple[int, bytes]]:
+    """Yield (arrival_us, datagram) from a recording, one record at a time (memory does not grow
+    with the file). A foreign file raises FormatError. A truncated last record raises FormatError,
+    or with `salvage` ends the iteration: the cut is logged as a warning and appended to `cuts`."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        f = open(path, "rb")
     except OSError as e:
         raise FormatError(f"{path}: cannot read recording ({e.strerror})") from e
-    if not data.startswith(RECORDING_MAGIC):
-        raise FormatError(f"{path}: not a kcapture recording (no KCREC1 header)")
-    pos = len(RECORDING_MAGIC)
-    index = 0
-    while pos < len(data):
-        if pos + _RECORD.size > len(data):
-            raise FormatError(f"{path}: record {index} is truncated")
-        arrival_us, length = _RECORD.unpack_from(data, pos)
-        pos += _RECORD.size
-        if pos + length > len(data):
-            raise FormatError(f"{path}: record {index} is truncated ({length} bytes announced)")
-        yield arrival_us, data[pos:pos + length]
-        pos += length
-        index += 1
+    with f:
+        if f.read(len(RECORDING_MAGIC)) != RECORDING_MAGIC:
+            raise FormatError(f"{path}: not a kcapture recording (no KCREC1 header)")
+        index = 0
+        while True:
+            head = f.read(_RECORD.size)
+            if not head:
+                return
+            data = b""
+            if len(head) == _RECORD.size:
+                arrival_us, length = _RECORD.unpack(head)
+                data = f.read(length)
+                if len(data) == length:
+                    yield arrival_us, data
+                    index += 1
+                    continue
+                message = f"{path}: record {index} is truncated ({length} bytes announced)"
+            else:
+                message = f"{path}: record {index} is truncated"
+            if not salvage:
+                raise FormatError(message)
+            cut = RecordingCut(path, index, len(head) + len(data))
+            log.warning("%s", cut)
+            if cuts is not None:
+                cuts.append(cut)
+            return
 
 
-def decode_recording(path: str | os.PathLike) -> tuple[list[Frame], list[float], dict[str, int]]:
+def decode_recording(path: str | os.PathLike, salvage: bool = False,
+                     cuts: list[RecordingCut] | None = None
+                     ) -> tuple[list[Frame], list[float], dict[str, int]]:
     """The valid frames of a recording, their arrival times (seconds), and the count of datagrams
-    by outcome: "ok", or the ProtocolError reason of each malformed one (which is skipped)."""
+    by outcome: "ok", or the ProtocolError reason of each malformed one (which is skipped).
+    `salvage` and `cuts` as in `read_recording`."""
     frames, arrivals, counts = [], [], {"ok": 0}
-    for arrival_us, data in read_recording(path):
+    for arrival_us, data in read_recording(path, salvage, cuts):
         try:
             frames.append(decode(data))
         except ProtocolError as e:
@@ -106,3 +153,18 @@ def decode_recording(path: str | os.PathLike) -> tuple[list[Frame], list[float],
         arrivals.append(arrival_us * 1e-6)
         counts["ok"] += 1
     return frames, arrivals, counts
+
+
+def count_datagrams(path: str | os.PathLike, salvage: bool = False,
+                    cuts: list[RecordingCut] | None = None) -> dict[str, int]:
+    """The count of a recording's datagrams by outcome, as `decode_recording` gives it, streamed
+    (no frame is kept)."""
+    counts = {"ok": 0}
+    for _, data in read_recording(path, salvage, cuts):
+        try:
+            decode(data)
+        except ProtocolError as e:
+            counts[e.reason] = counts.get(e.reason, 0) + 1
+            continue
+        counts["ok"] += 1
+    return counts

@@ -21,6 +21,9 @@ import numpy as np
 from kcapture.errors import FormatError
 from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 from kcapture.formats.recording import RECORDING_SUFFIX
+from kcapture.formats.rig import FUSED_SENSOR_ID, check_sensor_name
+
+MIN_FPS, MAX_FPS = 1.0, 240.0  # the sensors' frame rate: a Kinect v2 runs at 30
 
 
 @dataclass(frozen=True)
@@ -104,10 +107,17 @@ def read_session(root: str | os.PathLike) -> Session:
                                                           "coarse_T_world_from_sensor"})
         coarse = None
         if s.has("coarse_T_world_from_sensor"):
-            coarse = np.array(s.get("coarse_T_world_from_sensor"), dtype=np.float64)
+            try:
+                coarse = np.array(s.get("coarse_T_world_from_sensor"), dtype=np.float64)
+            except (TypeError, ValueError, OverflowError):
+                raise s.error("coarse_T_world_from_sensor", "expected a 4x4 matrix of numbers") from None
             if coarse.shape != (4, 4):
                 raise s.error("coarse_T_world_from_sensor", f"expected 4x4, got {coarse.shape}")
-        sensors.append(SessionSensor(s.string("id"), s.integer("sensor_id", minimum=0), coarse))
+            if not np.all(np.isfinite(coarse)):
+                raise s.error("coarse_T_world_from_sensor", "expected finite numbers")
+        name = check_sensor_name(s.string("id"), s.path("id"))
+        sensors.append(SessionSensor(name, s.integer("sensor_id", minimum=0, maximum=FUSED_SENSOR_ID - 1),
+                                     coarse))
     names = [s.id for s in sensors]
     if len(set(names)) != len(names):
         raise k.error("sensors", "duplicate sensor id")
@@ -115,7 +125,7 @@ def read_session(root: str | os.PathLike) -> Session:
     if main not in names:
         raise k.error("main", f"{main!r} names no sensor")
     return Session(root, main, k.string("board", default="board.yaml"), tuple(sensors),
-                   k.number("fps", default=30.0, positive=True),
+                   k.number("fps", default=30.0, low=MIN_FPS, high=MAX_FPS, unit=" frames per second"),
                    k.string("world_board") if k.has("world_board") else None)
 
 

@@ -11,11 +11,11 @@ from __future__ import annotations
 import heapq
 import logging
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 
 from kcapture.errors import FormatError, UsageError, quote
 from kcapture.formats.fused import FusedFrame
-from kcapture.formats.recording import read_recording
+from kcapture.formats.recording import RecordingCut, read_recording
 from kcapture.formats.rig import Rig
 from kcapture.formats.session import Session
 from kcapture.fusion import FUSERS, make_fuser
@@ -38,34 +38,41 @@ def resolve_fusion(name: str | None) -> str:
     return name
 
 
-def merge_records(recordings: Mapping[str, str | os.PathLike]) -> list[tuple[int, bytes]]:
-    """Every (arrival_us, datagram) of the recordings in arrival order (ties keep file order).
+def merge_records(recordings: Mapping[str, str | os.PathLike], salvage: bool = False,
+                  cuts: list[RecordingCut] | None = None) -> Iterator[tuple[int, bytes]]:
+    """Every (arrival_us, datagram) of the recordings in arrival order (ties keep file order),
+    streamed: one record per recording is in memory at a time.
 
     The keys only name the recordings in messages: a recording of `kcapture run --record` holds
-    every sensor, a session's recordings one each.
+    every sensor, a session's recordings one each. With `salvage` a recording cut short by a crash
+    is read up to its last complete record (the cut is logged and appended to `cuts`).
     """
-    streams = [list(read_recording(path)) for path in recordings.values()]
-    return list(heapq.merge(*streams, key=lambda r: r[0]))
+    streams = [read_recording(path, salvage, cuts) for path in recordings.values()]
+    return heapq.merge(*streams, key=lambda r: r[0])
 
 
-def fuse_records(records: list[tuple[int, bytes]], rig: Rig, fusion: str | None = None,
+def fuse_records(records: Iterable[tuple[int, bytes]], rig: Rig, fusion: str | None = None,
                  config: AlignerConfig | None = None, *, wrap_fuser=None,
-                 sinks: Sequence = ()) -> tuple[list[FusedFrame], CollectorStats]:
-    """Fused frames and the collector's stats for (arrival_us, datagram) records. `wrap_fuser`
-    (fuser -> fuser) adds stages around the fusion (rotations, a recorder of the views); `sinks`
-    receive every fused frame too (LSL, rerun)."""
-    sink = ListSink()
+                 sinks: Sequence = (), keep: bool = True) -> tuple[list[FusedFrame], CollectorStats]:
+    """Fused frames and the collector's stats for (arrival_us, datagram) records, consumed as they
+    come (a generator is not materialised). `wrap_fuser` (fuser -> fuser) adds stages around the
+    fusion (rotations, a recorder of the views); `sinks` receive every fused frame too (JSON lines,
+    LSL, rerun). With `keep` False the frames are not kept in memory (the list returned is empty;
+    the count is `stats.fused`), so memory does not grow with the take."""
+    kept = [ListSink()] if keep else []
     fuser = make_fuser(resolve_fusion(fusion), rig)
     if wrap_fuser is not None:
         fuser = wrap_fuser(fuser)
-    collector = Collector(rig, fuser, [sink, *sinks], config or AlignerConfig())
+    collector = Collector(rig, fuser, [*kept, *sinks], config or AlignerConfig())
+    last_us = None
     for arrival_us, data in records:
         collector.feed(data, arrival_us)
-    if records:  # as live after the senders stop: the world clock ticks on until all sensors are silent
+        last_us = arrival_us
+    if last_us is not None:  # as live after the senders stop: the world clock ticks on until all are silent
         cfg = collector.config
-        collector.poll(records[-1][0] * 1e-6 + cfg.inactive_after_s + cfg.latency_s + 1e-3)
+        collector.poll(last_us * 1e-6 + cfg.inactive_after_s + cfg.latency_s + 1e-3)
     collector.flush()
-    return sink.frames, collector.stats()
+    return (kept[0].frames if kept else []), collector.stats()
 
 
 def fuse_recordings(recordings: Mapping[str, str | os.PathLike], rig: Rig, fusion: str | None = "robust",

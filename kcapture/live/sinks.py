@@ -10,7 +10,9 @@
 
 from __future__ import annotations
 
+import ipaddress
 import logging
+import math
 import os
 import socket
 import sys
@@ -19,12 +21,15 @@ from typing import Protocol
 
 import numpy as np
 
+from kcapture.errors import KcaptureError
 from kcapture.formats.fused import FusedFrame, frame_to_json
-from kcapture.formats.protocol import FUSED_SENSOR_ID, Frame, encode
+from kcapture.formats.protocol import FUSED_SENSOR_ID, SEQ_MODULUS, Frame, encode
 from kcapture.formats.recording import RecordingWriter
 from kcapture.skeleton import MAX_BODIES, N_JOINTS
 
 log = logging.getLogger(__name__)
+
+MAX_U64 = 2**64 - 1
 
 
 class Sink(Protocol):
@@ -50,6 +55,8 @@ class JsonlSink:
     """JSON lines to `path`, or to stdout when `path` is "-". A closed stdout (a pipe whose reader
     quit) stops the output with a warning instead of an error."""
 
+    name = "jsonl"
+
     def __init__(self, path: str | os.PathLike):
         self.stdout = str(path) == "-"
         if self.stdout:
@@ -61,7 +68,9 @@ class JsonlSink:
             self._part = self.path.with_name(self.path.name + ".part")
             self._f = open(self._part, "w", encoding="utf-8")
         self.lines = 0
-        self.broken = False  # stdout was closed by its reader
+        self.broken = False  # stdout was closed by its reader, or a write failed
+        self.failed: str | None = None  # the write error that stopped the output
+        self._where = "stdout" if self.stdout else str(self._part)
 
     def write(self, frame: FusedFrame) -> None:
         if self.broken:
@@ -74,6 +83,11 @@ class JsonlSink:
             self.broken = True
             log.warning("jsonl: stdout closed, no more output")
             return
+        except OSError as e:  # e.g. the disk is full: this output stops, the run goes on
+            self.broken = True
+            self.failed = f"{type(e).__name__}: {e}"
+            log.warning("jsonl: cannot write %s (%s); no more JSON lines output", self._where, e)
+            return
         self.lines += 1
 
     def close(self) -> None:
@@ -84,11 +98,28 @@ class JsonlSink:
                 except BrokenPipeError:
                     self.broken = True
             return
+        if self.failed is not None:  # incomplete: never under the final name
+            self.abort()
+            return
         if not self._f.closed:
             self._f.flush()
             os.fsync(self._f.fileno())
             self._f.close()
             os.replace(self._part, self.path)
+
+    def abort(self, keep: bool = True) -> None:
+        """A failed run: close without the final name. The partial output stays as `<path>.part`
+        (`keep`, said in a warning) or is removed; the final name is never given to it."""
+        if self.stdout:
+            self.close()
+            return
+        if not self._f.closed:
+            self._f.close()
+            if keep and self.lines:
+                log.warning("jsonl: run failed, the %d fused frames written are in %s", self.lines,
+                            self._part)
+            else:
+                self._part.unlink(missing_ok=True)
 
 
 def fused_to_frame(frame: FusedFrame) -> Frame:
@@ -105,16 +136,26 @@ def fused_to_frame(frame: FusedFrame) -> Frame:
         ok = np.all(np.isfinite(b.joints), axis=-1) & (np.asarray(b.state) > 0)
         positions[k][ok] = b.joints[ok]
         states[k] = np.where(ok, b.state, 0)
-    return Frame(FUSED_SENSOR_ID, frame.frame, max(0, round(frame.t * 1e6)), tracking_ids=ids,
+    timestamp_us = min(max(0, round(frame.t * 1e6)), MAX_U64) if math.isfinite(frame.t) else 0
+    return Frame(FUSED_SENSOR_ID, frame.frame % SEQ_MODULUS, timestamp_us, tracking_ids=ids,
                  positions=positions, states=states)
 
 
 class UdpSink:
-    """Fused frames as datagrams to (host, port)."""
+    """Fused frames as datagrams to (host, port). The host name is resolved once, here (an
+    unresolvable one is a KcaptureError before the run starts); a send error is logged once and
+    counted in `errors`, and the run goes on."""
+
+    name = "udp"
 
     def __init__(self, host: str, port: int):
-        self.address = (host, port)
+        self.address = resolve_udp(host, port)
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if ipaddress.ip_address(self.address[0]) == ipaddress.IPv4Address("255.255.255.255"):
+                self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+        except OSError as e:
+            log.warning("udp sink %s:%d: cannot enable broadcast (%s)", *self.address, e)
         self.sent = 0
         self.errors = 0
 
@@ -131,6 +172,15 @@ class UdpSink:
         self._sock.close()
 
 
+def resolve_udp(host: str, port: int) -> tuple[str, int]:
+    """(IPv4 address, port) for a sink's `host`, resolved once; KcaptureError when it cannot be."""
+    try:
+        infos = socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (OSError, UnicodeError) as e:
+        raise KcaptureError(f"cannot resolve the output host {host[:80]!r} ({e})") from None
+    return infos[0][4][0], int(port)
+
+
 class PacketRecorder:
     """Records (arrival_us, datagram) pairs to a `.kcrec` file; callable as the collector's recorder."""
 
@@ -144,3 +194,7 @@ class PacketRecorder:
 
     def close(self) -> None:
         self._writer.close()
+
+    def abort(self) -> None:
+        """A failed run: the partial recording stays as `<path>.part`, not under the final name."""
+        self._writer.abort()
