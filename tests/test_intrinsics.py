@@ -287,22 +287,29 @@ def test_too_few_usable_views(ir_views, tmp_path, capsys):
     assert re.search(r"k0: \d of 6 views had at least 6 ChArUco corners; need 10$", msg)
 
 
-def test_images_of_different_sizes(ir_views, tmp_path, capsys):
+def test_bad_images_are_skipped_and_reported_like_views_without_a_board(ir_views, tmp_path, capsys):
     import cv2
 
     folder = tmp_path / "mixed"
     folder.mkdir()
-    for name in ("ir_0000.png", "ir_0001.png"):
-        (folder / name).write_bytes((ir_views[0] / name).read_bytes())
-    cv2.imwrite(str(folder / "ir_0002.png"), np.zeros((480, 640), np.uint8))
-    msg = run_bad(tmp_path, capsys, folder)
-    assert msg.endswith("ir_0002.png: image size 640x480 differs from 512x424 of ir_0000.png")
+    for path in sorted(ir_views[0].glob("*.png")):
+        (folder / path.name).write_bytes(path.read_bytes())
+    cv2.imwrite(str(folder / "ir_0100.png"), np.zeros((480, 640), np.uint8))
+    (folder / "ir_0101.png").write_bytes(b"\x89PNG not really")
+    out = tmp_path / "k0.yaml"
+    assert main(["calibrate-intrinsics", "--images", str(folder), "--board", str(BOARD_YAML),
+                 "--out", str(out)]) == 0
+    found = read_intrinsics(out)
+    assert {"ir_0100.png", "ir_0101.png"} <= set(found.views_rejected)
+    assert_close_to_truth(found, IR)
+    text = capsys.readouterr().out
+    assert "ir_0100.png: image size 640x480 differs from 512x424 of ir_0000.png" in text
+    assert "ir_0101.png: unreadable: cannot read the image (not a PNG or JPEG, or damaged)" in text
 
 
-def test_unreadable_image(ir_views, tmp_path, capsys):
+def test_only_unreadable_images_is_an_error_naming_the_first(tmp_path, capsys):
     folder = tmp_path / "broken"
     folder.mkdir()
-    (folder / "ir_0000.png").write_bytes((ir_views[0] / "ir_0000.png").read_bytes())
     (folder / "ir_0001.png").write_bytes(b"\x89PNG not really")
     msg = run_bad(tmp_path, capsys, folder)
     assert msg.endswith("ir_0001.png: cannot read the image (not a PNG or JPEG, or damaged)")

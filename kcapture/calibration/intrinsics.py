@@ -24,16 +24,29 @@ from kcapture.calibration.detection import (
     detect_board,
     load_gray,
 )
+from kcapture.calibration.zhang import calib_flags
+from kcapture.calibration.zhang import fit as zhang_fit
 from kcapture.errors import CalibrationError, FormatError
 from kcapture.formats.board import Board
-from kcapture.formats.camera import DISTORTION_MODELS, Intrinsics
+from kcapture.formats.camera import Intrinsics
 from kcapture.transforms import transform_from_rvec
 
 OUTLIER_FACTOR: Final = 3.0     # a view is an outlier above 3x the median per-view RMS ...
 OUTLIER_MARGIN_PX: Final = 0.2  # ... and at least 0.2 px above the median (so sharp sets keep their views)
+# A view whose own focal length, with the other views' intrinsics and its own pose, is this many of its
+# standard deviations off (and this many times the views' median) pulls the intrinsics on its own:
+# another camera's view, a moved zoom or focus. Its pose absorbs most of its residual, so the residual
+# rule misses it; a near-frontal view carries no focal information and is neither caught nor harmful.
+INFLUENCE_MIN_SIGMA: Final = 4.0
+INFLUENCE_FACTOR: Final = 4.0
+# Focal lengths outside 0.1 w .. 20 w (fields of view wider than 157 deg or narrower than 2.9 deg)
+# mean the views did not determine them (all boards nearly parallel to the image plane).
+MIN_FOCAL_WIDTHS: Final = 0.1
+MAX_FOCAL_WIDTHS: Final = 20.0
 COVERAGE_GRID: Final = 4        # coverage is counted in a 4 x 4 grid of image cells
 COVERAGE_MIN_CELLS: Final = 12
 STD_NAMES: Final = ("fx", "fy", "cx", "cy")
+FACTORY_FILE: Final = "factory_intrinsics.yaml"  # the device's own intrinsics, beside the views folder
 
 
 @dataclass(frozen=True)
@@ -65,32 +78,6 @@ class IntrinsicsResult:
     iterations: int = 1
 
 
-def calib_flags(model: str, fix_aspect_ratio: bool = False) -> int:
-    """OpenCV calibrateCamera flags for a distortion model name of formats.md section 3."""
-    import cv2
-
-    if model not in DISTORTION_MODELS:
-        raise ValueError(f"model: expected one of {', '.join(DISTORTION_MODELS)}, got {model!r}")
-    flags = cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else 0
-    return flags | (cv2.CALIB_FIX_ASPECT_RATIO if fix_aspect_ratio else 0)
-
-
-def _zhang(detections: Sequence[Detection], image_size: tuple[int, int], model: str,
-           fix_aspect_ratio: bool):
-    """One cv2.calibrateCameraExtended run; returns (rms, K, dist, rvecs, tvecs, std, per-view RMS)."""
-    import cv2
-
-    obj = [d.object_points.astype(np.float32).reshape(-1, 1, 3) for d in detections]
-    img = [d.image_points.astype(np.float32).reshape(-1, 1, 2) for d in detections]
-    K0 = np.eye(3)
-    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    rms, K, dist, rvecs, tvecs, std_in, _, per_view = cv2.calibrateCameraExtended(
-        obj, img, tuple(int(v) for v in image_size), K0, None,
-        flags=calib_flags(model, fix_aspect_ratio), criteria=criteria)
-    n_dist = DISTORTION_MODELS[model]
-    return float(rms), K, dist.ravel()[:n_dist], rvecs, tvecs, std_in.ravel(), per_view.ravel()
-
-
 def coverage_cells(points: Sequence[np.ndarray], image_size: tuple[int, int],
                    grid: int = COVERAGE_GRID) -> int:
     """Cells of a `grid` x `grid` division of the image that hold at least one of the (N, 2) points."""
@@ -109,9 +96,10 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     """Zhang calibration from per-view detections, dropping outlier views one at a time.
 
     views : {name: Detection, or the reason the view has no usable board}, in input order.
-    After each fit the worst view is dropped while its RMS exceeds max(3 x median, median + 0.2 px)
-    and at least `min_views` remain. Raises CalibrationError with counts when fewer than
-    `min_views` views have a usable board.
+    After each fit the worst view is dropped while its RMS exceeds max(3 x median, median + 0.2 px),
+    or else while its focal length, fitted with the other views' intrinsics, is more than max(4, 4 x
+    the median) of its standard deviations off (its influence), and at least `min_views` remain. Raises
+    CalibrationError with counts when fewer than `min_views` views have a usable board.
     """
     import cv2
 
@@ -128,26 +116,45 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     while True:
         iterations += 1
         try:
-            rms, K, dist, rvecs, tvecs, std, per_view = _zhang([dets[n] for n in kept], image_size, model,
-                                                               fix_aspect_ratio)
+            f = zhang_fit([dets[n].object_points for n in kept], [dets[n].image_points for n in kept],
+                          image_size, model, fix_aspect_ratio)
         except cv2.error as e:  # degenerate geometry, e.g. every view nearly the same plane
             reason = str(e).strip().splitlines()[-1]
             raise CalibrationError(f"{camera_name}: OpenCV's calibration failed on {len(kept)} views "
                                    f"({reason})") from e
+        except np.linalg.LinAlgError as e:
+            raise CalibrationError(f"{camera_name}: the {len(kept)} views do not determine the intrinsics "
+                                   "(singular normal equations); tilt the board in some views") from e
+        per_view = f.per_view_rms
         median = float(np.median(per_view))
         threshold = max(OUTLIER_FACTOR * median, median + OUTLIER_MARGIN_PX)
         worst = int(np.argmax(per_view))
-        if per_view[worst] <= threshold:
+        reason = None
+        if per_view[worst] > threshold:
+            reason = f"outlier: {per_view[worst]:.2f} px > {threshold:.2f} px"
+        elif len(kept) > 3:
+            z = f.focal_z
+            limit = max(INFLUENCE_MIN_SIGMA, INFLUENCE_FACTOR * float(np.median(z)))
+            worst = int(np.argmax(z))
+            if z[worst] > limit:
+                k = int(np.argmax(f.influence_sigma[worst]))
+                moved, moved_sigma = f.influence[worst, k], f.influence_sigma[worst, k]
+                reason = (f"influence: its focal length is {100 * f.focal_offset[worst]:+.1f} % off the "
+                          f"other views' ({z[worst]:.1f} sigma > {limit:.1f}); leaving it out moves "
+                          f"{STD_NAMES[k]} by {moved:+.2f} px ({moved_sigma:.1f} sigma)")
+        if reason is None:
             break
         if len(kept) <= min_views:
-            warnings.append(f"{int(np.sum(per_view > threshold))} outlier views kept: rejecting more "
-                            f"would leave fewer than {min_views} views")
+            warnings.append(f"outlier view {kept[worst]} kept ({reason}): rejecting more would leave "
+                            f"fewer than {min_views} views")
             break
         name = kept.pop(worst)
         errors[name] = float(per_view[worst])
-        rejected[name] = f"outlier: {per_view[worst]:.2f} px > {threshold:.2f} px"
+        rejected[name] = reason
+    K, dist, rms = f.K, f.dist, f.rms
     w = image_size[0]
-    if not all(np.isfinite([K[0, 0], K[1, 1]])) or not all(0.1 * w < f < 20 * w for f in (K[0, 0], K[1, 1])):
+    focal_ok = all(MIN_FOCAL_WIDTHS * w < v < MAX_FOCAL_WIDTHS * w for v in (K[0, 0], K[1, 1]))
+    if not all(np.isfinite([K[0, 0], K[1, 1]])) or not focal_ok:
         raise CalibrationError(f"{camera_name}: the {len(kept)} views do not determine the focal length "
                                f"(fx {K[0, 0]:.4g}, fy {K[1, 1]:.4g} px); tilt the board in some views")
     errors.update({n: float(e) for n, e in zip(kept, per_view)})
@@ -160,13 +167,10 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     if mirrored:
         warnings.append(f"{len(mirrored)} views are mirrored left to right (e.g. {mirrored[0]}); their "
                         "corners were used un-mirrored. Store images un-mirrored (the Kinect SDK mirrors)")
-    n_dist = DISTORTION_MODELS[model]
-    std_px = {key: float(std[i]) for i, key in enumerate(STD_NAMES)}
-    if fix_aspect_ratio:  # OpenCV estimates fy only; fx is tied to it by the fixed ratio
-        std_px["fx"] = std_px["fy"] * float(K[0, 0] / K[1, 1])
-    std_px["dist"] = [float(v) for v in np.concatenate([std[4:9], std[9:12]])[:n_dist]]
+    std_px = {key: float(f.std[i]) for i, key in enumerate(STD_NAMES)}
+    std_px["dist"] = [float(v) for v in f.std[4:]]
     T_cv_from_board = {}
-    for name, rvec, tvec in zip(kept, rvecs, tvecs):
+    for name, rvec, tvec in zip(kept, f.rvecs, f.tvecs):
         T_cv_from_board[name] = transform_from_rvec(rvec, tvec)
     ordered_rejected = {n: rejected[n] for n in views if n in rejected}
     intr = Intrinsics.from_matrix(
@@ -205,27 +209,94 @@ def detect_images(paths: Sequence[Path], board: Board,
                   ) -> tuple[tuple[int, int], dict[str, Detection | str]]:
     """Read and detect every image: ((width, height), {file name: Detection or reason}).
 
-    Raises FormatError naming the file for an unreadable image or one whose size differs from the first.
+    An unreadable image, or one whose size differs from the first readable one, is not fatal: it is
+    reported like a view without a board (its reason names the problem). FormatError when no image
+    can be read at all (naming the first).
     """
     if not paths:
         raise FormatError("no images to detect")
     size = (0, 0)
     first = ""
     views: dict[str, Detection | str] = {}
+    first_error: FormatError | None = None
     for i, path in enumerate(paths):
-        gray = load_gray(path)
-        h, w = gray.shape
-        if not first:
-            size, first = (w, h), path.name
-        elif (w, h) != size:
-            raise FormatError(f"{path}: image size {w}x{h} differs from {size[0]}x{size[1]} of {first}")
         try:
-            views[path.name] = detect_board(gray, board)
-        except BoardNotFound as e:
-            views[path.name] = e.reason
+            gray = load_gray(path)
+        except FormatError as e:
+            views[path.name] = "unreadable: " + str(e).removeprefix(f"{path}: ")
+            first_error = first_error or e
+            gray = None
+        if gray is not None:
+            h, w = gray.shape
+            if not first:
+                size, first = (w, h), path.name
+            if (w, h) != size:
+                views[path.name] = f"image size {w}x{h} differs from {size[0]}x{size[1]} of {first}"
+            else:
+                try:
+                    views[path.name] = detect_board(gray, board)
+                except BoardNotFound as e:
+                    views[path.name] = e.reason
         if progress:
             progress(i + 1, len(paths))
+    if not first:
+        raise first_error
     return size, views
+
+
+def factory_intrinsics_path(images: str | os.PathLike) -> Path:
+    """Where `factory_intrinsics.yaml` sits for a views folder, glob or video: beside the views folder,
+    i.e. `<sensor>/factory_intrinsics.yaml` for `<sensor>/intrinsics/` (a video: beside the file)."""
+    spec = str(images)
+    if any(ch in spec for ch in "*?["):
+        return Path(spec).parent.parent / FACTORY_FILE
+    return Path(spec).parent / FACTORY_FILE
+
+
+@dataclass(frozen=True)
+class FactoryComparison:
+    """Zhang's result against the device's factory intrinsics on the same views.
+
+    delta_px : {"fx", "fy", "cx", "cy"} Zhang minus factory, pixels. rms_px : {"zhang", "factory"}
+    reprojection RMS over the kept views' corners (the factory's with each view's pose re-solved).
+    """
+
+    factory: Intrinsics
+    delta_px: dict[str, float]
+    rms_px: dict[str, float]
+    n_views: int
+
+
+def compare_with_factory(result: IntrinsicsResult, views: dict[str, Detection | str],
+                         factory: Intrinsics) -> FactoryComparison:
+    """Compare `result` with `factory` (same image size) on the views `result` kept."""
+    import cv2
+
+    zhang = result.intrinsics
+    if factory.image_size != zhang.image_size:
+        raise CalibrationError(f"factory intrinsics are for {factory.image_size[0]}x{factory.image_size[1]}"
+                               f" images, the views are {zhang.image_size[0]}x{zhang.image_size[1]}")
+    sq, n = 0.0, 0
+    for name in result.views_used:
+        d = views[name]
+        obj, img = d.object_points.astype(np.float64), d.image_points.astype(np.float64)
+        _, rvec, tvec = cv2.solvePnP(obj, img, factory.K, factory.dist_array, flags=cv2.SOLVEPNP_IPPE)
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, factory.K, factory.dist_array, rvec, tvec)
+        proj, _ = cv2.projectPoints(obj, rvec, tvec, factory.K, factory.dist_array)
+        sq += float(np.sum((proj.reshape(-1, 2) - img) ** 2))
+        n += len(obj)
+    delta = {k: float(getattr(zhang, k) - getattr(factory, k)) for k in STD_NAMES}
+    return FactoryComparison(factory, delta, {"zhang": result.rms_px, "factory": float(np.sqrt(sq / n))},
+                             len(result.views_used))
+
+
+def factory_text(c: FactoryComparison, where: str) -> str:
+    """Report lines of a FactoryComparison."""
+    parts = [f"{k} {getattr(c.factory, k):.2f} ({c.delta_px[k]:+.2f} px, "
+             f"{100 * c.delta_px[k] / getattr(c.factory, k):+.2f} %)" for k in STD_NAMES]
+    return (f"  factory intrinsics ({where}), Zhang minus factory: " + ", ".join(parts) + "\n"
+            f"  reprojection on the same {c.n_views} views: Zhang {c.rms_px['zhang']:.3f} px, "
+            f"factory {c.rms_px['factory']:.3f} px")
 
 
 def report_text(result: IntrinsicsResult) -> str:
@@ -316,4 +387,5 @@ def _error_bars(result: IntrinsicsResult, width: int) -> np.ndarray:
 
 
 __all__ = ["IntrinsicsResult", "calibrate", "calib_flags", "coverage_cells", "find_images",
-           "detect_images", "report_text", "draw_report"]
+           "detect_images", "report_text", "draw_report", "FactoryComparison", "compare_with_factory",
+           "factory_intrinsics_path", "factory_text", "FACTORY_FILE"]
