@@ -1,0 +1,201 @@
+"""The agent's control channel and body stream over real sockets: authentication both ways, refused
+and counted attacks (wrong token, replay, attachments, a taken sensor id), streaming that stops with
+the server connection, and the collector's studio checks on datagrams (auth tag, agent address)."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from kcapture.devices.sim import SimDevice
+from kcapture.errors import KcaptureError
+from kcapture.formats.protocol import Frame, datagram_key, decode, encode, sign_datagram, split_tag, verify_tag
+from kcapture.formats.rig import Rig, SensorCalib
+from kcapture.fusion import make_fuser
+from kcapture.live.collector import Collector
+from kcapture.studio import control
+from kcapture.studio.agent import Agent, AgentOptions
+from kcapture.studio.client import AgentClient, AgentLost
+from kcapture.studio.config import AgentEntry
+from kcapture.studio.staging import check_agent_file
+
+TOKEN = b"0123456789abcdef0123456789abcdef"
+
+
+@pytest.fixture
+def agent():
+    """A `sim` agent k0 (sensor id 0) serving on 127.0.0.1 in this process; yields (agent, entry)."""
+    device = SimDevice(seed=1, layout="ring", n_sensors=3, index=0, sensor_id=0)
+    device.open()
+    a = Agent(device, AgentOptions("k0", 0, TOKEN))
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(4)
+    stop = threading.Event()
+    thread = threading.Thread(target=a.serve, args=(sock, stop), daemon=True)
+    thread.start()
+    yield a, AgentEntry("k0", sock.getsockname(), 0)
+    stop.set()
+    thread.join(5)
+    sock.close()
+
+
+def _wait(predicate, timeout_s=20.0):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_hello_and_status_over_an_authenticated_channel(agent):
+    a, entry = agent
+    client = AgentClient(entry, TOKEN)
+    try:
+        hello = client.connect()
+        assert hello["name"] == "k0" and hello["sensor_id"] == 0 and hello["device"] == "sim"
+        assert hello["image_size"] == [512, 424] and hello["factory_intrinsics"]["image_width"] == 512
+        assert hello["truth"]["sim"] == {"seed": 1, "layout": "ring", "sensors": 3, "index": 0, "people": 1,
+                                         "fps": 30.0}
+        status = client.request("status").result
+        assert status["refused"] == {} and status["streaming"] is False
+        with pytest.raises(KcaptureError, match="unknown command"):
+            client.request("rm -rf /")
+    finally:
+        client.close()
+
+
+def test_wrong_token_is_refused_and_counted(agent):
+    a, entry = agent
+    client = AgentClient(entry, b"not the studio token, but long enough")
+    with pytest.raises(AgentLost, match="wrong studio token"):
+        client.connect()
+    assert _wait(lambda: a.refused["bad_tag"] == 1)
+    good = AgentClient(entry, TOKEN)
+    try:
+        assert good.connect()["name"] == "k0"  # the agent goes on serving
+        assert good.request("status").result["refused"] == {"bad_tag": 1}
+    finally:
+        good.close()
+
+
+def test_replayed_message_is_refused_and_counted(agent):
+    a, entry = agent
+    client = AgentClient(entry, TOKEN)
+    client.connect()
+    ch = client.channel
+    replay = control.pack({"type": "status", "args": {}}, counter=ch.sent, token=TOKEN,
+                          direction=ch.out_dir, nonces=ch.nonces)  # a counter already used
+    client.sock.sendall(replay)
+    with pytest.raises(control.ControlError, match="refused.*replay"):
+        ch.receive()
+    client.close()
+    # The same frame on a new connection fails authentication: the nonces differ.
+    second = AgentClient(entry, TOKEN)
+    second.connect()
+    second.sock.sendall(replay)
+    with pytest.raises(control.ControlError, match="refused.*bad_tag"):
+        second.channel.receive()
+    second.close()
+    assert _wait(lambda: a.refused["replay"] == 1 and a.refused["bad_tag"] == 1)
+
+
+def test_files_are_never_sent_to_an_agent_and_agent_file_names_are_checked(agent):
+    a, entry = agent
+    client = AgentClient(entry, TOKEN)
+    client.connect()
+    ch = client.channel
+    ch.send({"type": "cue", "args": {"scene": "room"}}, blob=b"/etc/passwd")
+    with pytest.raises(control.ControlError, match="refused.*too_large"):
+        ch.receive()
+    client.close()
+    assert _wait(lambda: a.refused["too_large"] == 1)
+    for bad in ("../k1/intrinsics/ir_0000.png", "/tmp/ir_0000.png", "ir_0000.png/..", "ir.png"):
+        with pytest.raises(KcaptureError, match="not a intrinsics file name"):
+            check_agent_file("intrinsics", bad, "k0")
+    assert check_agent_file("extrinsics", "depth_002.png", "k0") == "depth_002.png"
+
+
+def test_an_agent_claiming_another_sensor_id_is_refused(agent):
+    _, entry = agent
+    client = AgentClient(AgentEntry("k0", entry.address, 1), TOKEN)  # studio.yaml says sensor 1
+    with pytest.raises(KcaptureError, match="sensor id 0, studio.yaml expects 'k0' with sensor id 1"):
+        client.connect()
+    client.close()
+
+
+def test_stream_is_tagged_and_stops_when_the_server_connection_is_lost(agent):
+    a, entry = agent
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", 0))
+    rx.settimeout(0.5)
+    client = AgentClient(entry, TOKEN)
+    client.connect()
+    reply = client.request("stream_start", {"host": "127.0.0.1", "port": rx.getsockname()[1], "tag": True})
+    key = datagram_key(TOKEN)
+    got = []
+    deadline = time.monotonic() + 20
+    while len(got) < 10 and time.monotonic() < deadline:
+        try:
+            data, addr = rx.recvfrom(4096)
+        except TimeoutError:
+            continue
+        assert addr[1] == reply.result["source_port"]
+        assert verify_tag(data, key)
+        got.append(decode(split_tag(data)[0]))
+    assert len(got) == 10 and {f.sensor_id for f in got} == {0}
+    seqs = np.array([f.seq for f in got])
+    ts = np.array([f.timestamp_us for f in got])
+    np.testing.assert_array_equal(seqs, np.round(ts * 30e-6).astype(np.int64) % 2**32)  # the frame clock
+    client.sock.shutdown(socket.SHUT_RDWR)  # the server goes away
+    client.close()
+    assert _wait(lambda: a.streamer is None)
+    rx.settimeout(0.2)
+    try:  # drain what was in flight, then silence
+        while True:
+            rx.recvfrom(4096)
+    except TimeoutError:
+        pass
+    rx.settimeout(1.5)
+    with pytest.raises(TimeoutError):
+        rx.recvfrom(4096)
+    rx.close()
+
+
+def _rig():
+    eye = np.eye(4)
+    return Rig("k0", {"k0": SensorCalib("k0", 0, eye, address=("127.0.0.1",)),
+                      "k1": SensorCalib("k1", 1, eye, address=("127.0.0.1",))})
+
+
+def _datagram(sensor_id: int, seq: int) -> bytes:
+    positions = np.tile(np.array([0.0, 0.5, 2.0]), (1, 25, 1))
+    return encode(Frame(sensor_id, seq, int(seq / 30 * 1e6), tracking_ids=np.array([7], np.uint64),
+                        positions=positions, states=np.full((1, 25), 2, np.uint8)))
+
+
+def test_collector_refuses_untagged_forged_replayed_and_misattributed_datagrams():
+    rig = _rig()
+    key = datagram_key(TOKEN)
+    agents = {("127.0.0.1", 40000): 0, ("127.0.0.1", 40001): 1}
+    c = Collector(rig, make_fuser("mean", rig), auth_key=key, agents=agents)
+    t = 1_000_000
+    for seq in range(3000, 3005):
+        c.feed(sign_datagram(_datagram(0, seq), key), t + seq * 33_333, "127.0.0.1", 40000)
+    assert c.received["k0"] == 5
+    c.feed(_datagram(0, 3006), t, "127.0.0.1", 40000)  # no tag
+    c.feed(sign_datagram(_datagram(0, 3007), datagram_key(b"another studio's token....")), t, "127.0.0.1", 40000)
+    c.feed(sign_datagram(_datagram(0, 1000), key), t, "127.0.0.1", 40000)  # an old datagram replayed
+    c.feed(sign_datagram(_datagram(1, 3008), key), t, "127.0.0.1", 40000)  # k1's id from k0's agent
+    stats = c.stats()
+    assert stats.sensors["k0"].dropped["auth"] == 2 and stats.sensors["k0"].dropped["replay"] == 1
+    assert stats.sensors["k1"].dropped["agent"] == 1 and c.received["k1"] == 0
+    assert "auth 2" in stats.report() and "agent 1" in stats.report()
+    plain = Collector(rig, make_fuser("mean", rig))  # no key: tagged datagrams are read as plain v1
+    plain.feed(sign_datagram(_datagram(0, 5), key), t, "127.0.0.1", 40000)
+    assert plain.received["k0"] == 1 and not plain.malformed
