@@ -13,7 +13,15 @@ import pytest
 
 from kcapture.devices.sim import SimDevice
 from kcapture.errors import KcaptureError
-from kcapture.formats.protocol import Frame, datagram_key, decode, encode, sign_datagram, split_tag, verify_tag
+from kcapture.formats.protocol import (
+    Frame,
+    datagram_key,
+    decode,
+    encode,
+    sign_datagram,
+    split_tag,
+    verify_tag,
+)
 from kcapture.formats.rig import Rig, SensorCalib
 from kcapture.fusion import make_fuser
 from kcapture.live.collector import Collector
@@ -189,7 +197,8 @@ def test_collector_refuses_untagged_forged_replayed_and_misattributed_datagrams(
         c.feed(sign_datagram(_datagram(0, seq), key), t + seq * 33_333, "127.0.0.1", 40000)
     assert c.received["k0"] == 5
     c.feed(_datagram(0, 3006), t, "127.0.0.1", 40000)  # no tag
-    c.feed(sign_datagram(_datagram(0, 3007), datagram_key(b"another studio's token....")), t, "127.0.0.1", 40000)
+    other = datagram_key(b"another studio's token....")
+    c.feed(sign_datagram(_datagram(0, 3007), other), t, "127.0.0.1", 40000)  # a wrong key
     c.feed(sign_datagram(_datagram(0, 1000), key), t, "127.0.0.1", 40000)  # an old datagram replayed
     c.feed(sign_datagram(_datagram(1, 3008), key), t, "127.0.0.1", 40000)  # k1's id from k0's agent
     stats = c.stats()

@@ -49,7 +49,8 @@ def test_frameset_maps_to_the_expected_datagram():
     frame = frameset_to_frame(fs, sensor_id=3)
     assert frame.timestamp_us == 123_456_789
     assert frame.seq == seq_from_timestamp(123_456_789, 30.0) == round(123.456789 * 30)
-    assert frame.tracking_ids.tolist() == [72057594037928001, 72057594037928002]  # the untracked slot left out
+    # The untracked slot is left out.
+    assert frame.tracking_ids.tolist() == [72057594037928001, 72057594037928002]
     tracked = [bodies[0], bodies[2]]
     for k, body in enumerate(tracked):
         for j in range(25):
