@@ -116,14 +116,17 @@ def send_paced(schedule: Iterable[tuple[float, bytes]], address: tuple[str, int]
 
 class SimulatedSensors:
     """The simulator's virtual sensors sending their live stream (latency jitter, loss) over UDP,
-    one background thread per sensor. `rig` is the simulator's TRUE rig."""
+    one background thread per sensor. `rig` is the simulator's TRUE rig. `faults`: what real senders
+    do to the stream (`kcapture.simulator.live.Pause`, `ClockJump`, `Restart`)."""
 
-    def __init__(self, config, duration: float | None = None):
+    def __init__(self, config, duration: float | None = None, faults=()):
         from kcapture.simulator import build_rig, live_stream
+        from kcapture.simulator.live import apply_faults
 
         self.sim_rig = build_rig(config)
         self.rig = self.sim_rig.to_rig()
-        events = list(live_stream(config, self.sim_rig, duration))
+        events = apply_faults(live_stream(config, self.sim_rig, duration), faults)
+        self.events = events  # (send world s, name, Frame), what is sent
         t0 = events[0][0] if events else 0.0
         self.schedules = {name: [(t - t0, encode(f)) for t, n, f in events if n == name]
                           for name in self.sim_rig.names}

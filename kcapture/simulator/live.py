@@ -1,16 +1,19 @@
 """The simulated rig in live mode: every sensor's datagrams in the order a server would receive them.
 
-`kcapture.live.sender.SimulatedSensors` sends this stream over UDP in real time.
+`kcapture.live.sender.SimulatedSensors` sends this stream over UDP in real time. Sequence numbers
+are the sensor's frame numbers (its frame clock), so frames it captured but did not send are gaps
+in seq. `Pause`, `ClockJump` and `Restart` change the stream the way real senders do (`apply_faults`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
 
-from kcapture.formats.protocol import Frame
+from kcapture.formats.protocol import Frame, seq_from_timestamp
 
 if TYPE_CHECKING:
     from kcapture.simulator import SimConfig, SimRig
@@ -45,3 +48,65 @@ def live_stream(config: SimConfig, sim_rig: SimRig, duration: float | None = Non
     events.sort(key=lambda e: e[:3])
     for send_t, _, _, name, frame in events:
         yield send_t, name, frame
+
+
+# ---- what real senders do to their stream (issue 14): variants of one interface ----
+
+
+@dataclass(frozen=True)
+class Pause:
+    """The senders of `sensors` send nothing in world send time [start, end) (a pause between two
+    activities, or one sender's stall); their sensors' clocks run on, so seq and timestamp_us resume
+    where the frame clock is."""
+
+    sensors: tuple[str, ...]
+    start: float
+    end: float
+
+    def apply(self, events: list[tuple[float, str, Frame]]) -> list[tuple[float, str, Frame]]:
+        return [e for e in events if not (e[1] in self.sensors and self.start <= e[0] < self.end)]
+
+
+@dataclass(frozen=True)
+class ClockJump:
+    """From world send time `at`, sensor `sensor`'s timestamps jump by `shift_s` (its seq runs on)."""
+
+    sensor: str
+    at: float
+    shift_s: float
+
+    def apply(self, events: list[tuple[float, str, Frame]]) -> list[tuple[float, str, Frame]]:
+        shift_us = round(self.shift_s * 1e6)
+        return [(t, n, replace(f, timestamp_us=max(0, f.timestamp_us + shift_us)))
+                if n == self.sensor and t >= self.at else (t, n, f) for t, n, f in events]
+
+
+@dataclass(frozen=True)
+class Restart:
+    """From world send time `at`, sensor `sensor`'s sender restarts: its clock starts again from
+    `clock_s` and seq from that clock (`seq_from_timestamp`), as after a sensor-PC reboot."""
+
+    sensor: str
+    at: float
+    clock_s: float = 0.0
+    fps: float = 30.0
+
+    def apply(self, events: list[tuple[float, str, Frame]]) -> list[tuple[float, str, Frame]]:
+        first = next((f.timestamp_us for t, n, f in events if n == self.sensor and t >= self.at), None)
+        if first is None:
+            return events
+        out = []
+        for t, n, f in events:
+            if n == self.sensor and t >= self.at:
+                ts = f.timestamp_us - first + round(self.clock_s * 1e6)
+                f = replace(f, seq=seq_from_timestamp(ts, self.fps), timestamp_us=ts)
+            out.append((t, n, f))
+        return out
+
+
+def apply_faults(events: list[tuple[float, str, Frame]], faults) -> list[tuple[float, str, Frame]]:
+    """`live_stream` events with each fault applied in turn (Pause, ClockJump, Restart)."""
+    events = list(events)
+    for fault in faults:
+        events = fault.apply(events)
+    return events
