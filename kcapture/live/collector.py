@@ -123,23 +123,28 @@ class CollectorStats:
 
 
 class _SeqWindow:
-    """The seq numbers seen recently by one sensor, to tell duplicates from new frames."""
+    """The (seq, timestamp_us) pairs seen recently by one sensor, to tell duplicates from new frames:
+    a duplicate repeats both (a sender that restarted reuses seq numbers with a new clock, and a
+    forged seq must not make the real frame with that seq a "duplicate")."""
 
     def __init__(self):
         self.newest: int | None = None
-        self.seen: set[int] = set()
+        self.seen: set[tuple[int, int]] = set()
 
-    def is_duplicate(self, seq: int, restart_frames: int) -> bool:
+    def is_duplicate(self, seq: int, restart_frames: int, timestamp_us: int = 0) -> bool:
+        key = (seq, timestamp_us)
         if self.newest is None or abs(seq_delta(seq, self.newest)) > restart_frames:
-            self.newest, self.seen = seq, {seq}
+            self.newest, self.seen = seq, {key}
             return False
-        if seq in self.seen:
+        if key in self.seen:
             return True
-        self.seen.add(seq)
+        self.seen.add(key)
         if seq_delta(seq, self.newest) > 0:
             self.newest = seq
-            if len(self.seen) > 2 * DUP_WINDOW:
-                self.seen = {s for s in self.seen if seq_delta(self.newest, s) < DUP_WINDOW}
+        if len(self.seen) > 2 * DUP_WINDOW:  # bounded, even under a flood of forged timestamps
+            self.seen = {k for k in self.seen if 0 <= seq_delta(self.newest, k[0]) < DUP_WINDOW // 2}
+            if len(self.seen) > DUP_WINDOW:
+                self.seen = {key}
         return False
 
 
@@ -206,7 +211,7 @@ class Collector:
             self.unknown[frame.sensor_id] += 1
             return self._handle(self.aligner.advance(arrival_s))
         self.received[sensor.name] += 1
-        if self._seq[sensor.name].is_duplicate(frame.seq, self._restart_frames):
+        if self._seq[sensor.name].is_duplicate(frame.seq, self._restart_frames, frame.timestamp_us):
             self.dropped[sensor.name]["duplicate"] += 1
             return self._handle(self.aligner.advance(arrival_s))
         return self._handle(self.aligner.push(sensor.name, frame, arrival_s))
