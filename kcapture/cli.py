@@ -33,6 +33,7 @@ COMMAND_MODULES = (
     "kcapture.commands.run",
     "kcapture.commands.send",
     "kcapture.commands.fuse",
+    "kcapture.commands.split",
 )
 
 

@@ -365,3 +365,53 @@ def test_200ppm_drift_over_10_minutes_keeps_every_frame_matched(tmp_path, capsys
     used = int(re.search(r"k1: received \d+, used (\d+),", err).group(1))
     assert f"k1: received {n_k1}," in err and used >= n_main - 2 and "drift +" in err
     assert len(list(read_recording(tmp_path / "drift.kcrec"))) == len(frames)
+
+
+def test_record_only_then_split_into_a_session_for_calibrate_sync_and_fuse(tmp_path, capsys):
+    from kcapture.formats.rig import read_rig
+    from kcapture.formats.session import Session, SessionSensor, write_session
+
+    rig = make_rig(2)
+    write_rig(tmp_path / "rig.yaml", rig)
+    streams = make_streams(rig, duration=2.0, seed=35)
+    schedule = sorted((a - 100.0, encode(f)) for fs in streams.values() for a, f, _ in fs)
+    schedule += [(1.0, b"junk"), (1.1, encode(replace(streams["k1"][0][1], sensor_id=9)))]
+    port = _free_port()
+    rc = {}
+    run_args = ["run", "--rig", str(tmp_path / "rig.yaml"), "--listen", f"127.0.0.1:{port}",
+                "--duration", "3.0", "--record-only", "--record", str(tmp_path / "rx.kcrec")]
+    collector = threading.Thread(target=lambda: rc.setdefault("run", main(run_args)))
+    collector.start()
+    time.sleep(0.5)
+    send_paced(sorted(schedule, key=lambda x: x[0]), ("127.0.0.1", port))
+    collector.join()
+    out, err = capsys.readouterr()
+    assert rc == {"run": 0} and out == "" and "fused frames 0" in err
+    assert main(["run", "--rig", str(tmp_path / "rig.yaml"), "--record-only"]) == 2  # needs --record
+    session = Session(tmp_path / "session", "k0", "board.yaml",
+                      tuple(SessionSensor(n, s.sensor_id) for n, s in rig.sensors.items()), FPS)
+    write_session(session)
+    for take in ("calib_motion", "take"):
+        assert main(["split", "--recording", str(tmp_path / "rx.kcrec"), "--session", str(session.root),
+                     "--as", take]) == 0
+        err = capsys.readouterr().err
+        counts = f"k0 {len(streams['k0'])}, k1 {len(streams['k1'])}"
+        assert f"{counts} (left out: malformed 1, unknown_sensor 1)" in err
+        for name in rig.sensors:
+            assert len(list(read_recording(session.recording(name, take)))) == len(streams[name])
+    assert main(["split", "--recording", str(tmp_path / "rx.kcrec"), "--session", str(session.root),
+                 "--as", "take"]) == 1  # already there
+    assert "--force" in capsys.readouterr().err
+    # fuse --session on the split take = fuse --recording on the live recording.
+    fused = {}
+    for key, source in (("session", ["--session", str(session.root)]),
+                        ("recording", ["--recording", str(tmp_path / "rx.kcrec")])):
+        assert main(["fuse", *source, "--rig", str(tmp_path / "rig.yaml"), "--fusion", "mean",
+                     "--out", str(tmp_path / f"{key}.jsonl")]) == 0
+        fused[key] = (tmp_path / f"{key}.jsonl").read_text()
+    assert fused["session"] == fused["recording"] and len(fused["session"].splitlines()) >= 2.0 * FPS
+    # calibrate-sync takes the split calibration motion.
+    assert main(["calibrate-sync", "--session", str(session.root), "--rig", str(tmp_path / "rig.yaml"),
+                 "--out", str(tmp_path / "synced.yaml")]) == 0
+    synced = read_rig(tmp_path / "synced.yaml").sensors["k1"].time_offset
+    assert abs(synced - rig.sensors["k1"].time_offset) < 0.005

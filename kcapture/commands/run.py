@@ -33,6 +33,8 @@ def register(sub) -> None:
                         "as in calibration/robot.yaml)")
     add_output_args(p)
     p.add_argument("--record", metavar="FILE", help="record every datagram received (.kcrec)")
+    p.add_argument("--record-only", action="store_true", help="with --record: only record (e.g. a "
+                   "calibration motion for calibrate-sync), no fusion and no fused output")
     p.add_argument("--frames", type=int, help="stop after N fused frames")
     p.add_argument("--duration", type=float, help="stop after S seconds")
     sim = p.add_argument_group("embedded simulation (without --rig)")
@@ -46,10 +48,13 @@ def register(sub) -> None:
 
 
 def make_sinks(args) -> list:
-    """The sinks the output flags ask for; JSON lines to stdout when none is given."""
+    """The sinks the output flags ask for; JSON lines to stdout when none is given (none with
+    --record-only)."""
     from kcapture.live.sinks import JsonlSink, UdpSink
 
     sinks = []
+    if getattr(args, "record_only", False):
+        return sinks
     if args.out_jsonl or not (args.out_udp or args.out_osc or args.out_robot or args.out_lsl
                               or args.out_rerun):
         sinks.append(JsonlSink(args.out_jsonl or "-"))
@@ -81,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError(f"--frames must be at least 1, got {args.frames}")
     if args.duration is not None and not args.duration > 0:
         raise UsageError(f"--duration must be positive, got {args.duration}")
+    if args.record_only and not args.record:
+        raise UsageError("--record-only needs --record FILE")
     config = AlignerConfig(fps=args.fps, latency_s=args.latency_ms * 1e-3)
     simulated = None
     if args.rig:
@@ -116,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
         sinks += outputs.sinks
         recorder = PacketRecorder(args.record) if args.record else None
         collector = Collector(rig, outputs.wrap(fuser), sinks, config, clock=time.monotonic,
-                              recorder=recorder, max_frames=args.frames)
+                              recorder=recorder, max_frames=0 if args.record_only else args.frames)
         outputs.attach(collector)
         status = StatusLine(collector, sys.stderr)
         if simulated is not None:
@@ -154,7 +161,7 @@ def _serve_until_ctrl_c(collector, sock, stop, args, status) -> bool:
 
     def on_status():
         status.update()
-        if all(getattr(sink, "broken", False) for sink in collector.sinks):
+        if collector.sinks and all(getattr(sink, "broken", False) for sink in collector.sinks):
             stop.set()  # e.g. `kcapture run | head`: nobody reads the output any more
 
     previous = None

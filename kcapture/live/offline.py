@@ -97,3 +97,41 @@ def fuse_session(session: Session, rig: Rig, take: str = "take", fusion: str | N
         log.warning("fuse: sensor(s) %s of the session are not in the rig; their frames are dropped",
                     ", ".join(unknown))
     return fuse_recordings(recordings, rig, fusion, config or AlignerConfig(fps=session.fps))
+
+
+def split_recording(path: str | os.PathLike, session: Session, take: str, force: bool = False,
+                    ) -> tuple[dict[str, int], dict[str, int]]:
+    """Write the datagrams of one recording (e.g. `run --record`) as the session's
+    `<sensor>/<take>.kcrec`, one per sensor by the header's sensor_id, arrival times kept.
+
+    Returns (datagrams written per sensor name, datagrams left out by reason: "malformed" (no KCAP
+    header) or "unknown_sensor"); the others are kept byte for byte (the readers check them).
+    Raises FormatError when a target exists (unless force) or none would be written.
+    """
+    from kcapture.formats.protocol import HEADER_SIZE, MAGIC
+    from kcapture.formats.recording import write_recording
+
+    by_id = {s.sensor_id: s.id for s in session.sensors}
+    out: dict[str, list[tuple[int, bytes]]] = {name: [] for name in session.sensor_names}
+    left = {"malformed": 0, "unknown_sensor": 0}
+    for arrival_us, data in read_recording(path):
+        if len(data) < HEADER_SIZE or data[:4] != MAGIC:  # no sensor to give it to
+            left["malformed"] += 1
+            continue
+        name = by_id.get(int.from_bytes(data[6:8], "little"))  # the header's u16 sensor_id
+        if name is None:
+            left["unknown_sensor"] += 1
+            continue
+        out[name].append((arrival_us, data))
+    if not any(out.values()):
+        raise FormatError(f"{path}: no datagram of the session's sensors "
+                          f"({', '.join(f'{n} = id {i}' for i, n in by_id.items())})")
+    targets = {name: session.recording(name, take) for name, records in out.items() if records}
+    existing = [str(p) for p in targets.values() if p.exists()]
+    if existing and not force:
+        raise FormatError(f"{', '.join(existing)}: already there (use --force to replace)")
+    for name, target in targets.items():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        write_recording(target, out[name])
+        log.info("split: %s: %d datagrams -> %s", name, len(out[name]), target)
+    return {name: len(records) for name, records in out.items()}, left
