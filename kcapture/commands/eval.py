@@ -74,8 +74,8 @@ def sensor_arrays(track, calib):
 def run(args: argparse.Namespace) -> int:
     from kcapture.calibration.sync_session import read_track
     from kcapture.errors import KcaptureError
-    from kcapture.evaluation.metrics import evaluate, fused_arrays, view_stats
-    from kcapture.formats.fused import read_fused
+    from kcapture.evaluation.metrics import evaluate, view_stats
+    from kcapture.formats.fused import FusedArrays, read_fused
     from kcapture.formats.rig import read_rig
     from kcapture.formats.session import read_session
 
@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
             track, _ = read_track(path)
             sources.append((name, sensor_arrays(track, calib)))
     if args.fused is not None:
-        sources.append((args.fused.stem, fused_arrays(list(read_fused(args.fused)))))
+        sources.append((args.fused.stem, stacked(read_fused(args.fused))))
     if modes:
         try:
             from kcapture.live.offline import fuse_session
@@ -104,7 +104,9 @@ def run(args: argparse.Namespace) -> int:
             raise KcaptureError(f"--compare needs the offline fuser ({e})") from e
         for mode in modes:
             print(f"fusing {args.take} with {mode} ...", file=sys.stderr)
-            sources.append((mode, fused_arrays(fuse_session(session, rig, take=args.take, fusion=mode))))
+            stack = FusedArrays()  # streamed: the fused frames are stacked, not kept
+            fuse_session(session, rig, take=args.take, fusion=mode, sinks=[stack], keep=False)
+            sources.append((mode, stack.arrays()))
     if args.across_views:
         stats = [view_stats(name, *arrays) for name, arrays in sources]
         print(format_across_views(stats, sources, 1.0 / session.fps))
@@ -119,6 +121,16 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, [report_to_dict(r) for r in reports])
     return 0
+
+
+def stacked(frames):
+    """A fused file's frames as evaluation arrays, read line by line (see FusedArrays)."""
+    from kcapture.formats.fused import FusedArrays
+
+    stack = FusedArrays()
+    for frame in frames:
+        stack.add(frame)
+    return stack.arrays()
 
 
 def write_json(path: Path, rows: list) -> None:

@@ -78,16 +78,22 @@ class Matching:
     id_switches: np.ndarray
 
 
+_MATCH_CHUNK = 1024  # frames per block of match_bodies' distances: memory flat in the take's length
+
+
 def match_bodies(ids: np.ndarray, joints: np.ndarray, truth_joints: np.ndarray, truth_present: np.ndarray,
                  gate_m: float = MATCH_GATE_M) -> Matching:
     """Per frame, Hungarian assignment of bodies (F, B) to truth persons (F, P, 25, 3) on the mean
     distance of the joints a body has, gated at `gate_m`."""
     n, b_max = ids.shape
     p_max = truth_joints.shape[1]
-    diff = np.linalg.norm(joints[:, :, None] - truth_joints[:, None], axis=-1)  # (F, B, P, 25)
-    ok = np.isfinite(diff)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cost = np.where(ok, diff, 0.0).sum(-1) / ok.sum(-1)
+    cost = np.empty((n, b_max, p_max))
+    for s in range(0, n, _MATCH_CHUNK):  # in blocks of frames: the (F, B, P, 25) distances of a long take
+        diff = np.linalg.norm(joints[s:s + _MATCH_CHUNK, :, None] - truth_joints[s:s + _MATCH_CHUNK, None],
+                              axis=-1)  # (chunk, B, P, 25)
+        ok = np.isfinite(diff)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cost[s:s + _MATCH_CHUNK] = np.where(ok, diff, 0.0).sum(-1) / ok.sum(-1)
     cost = np.where((ids >= 0)[:, :, None] & truth_present[:, None, :] & np.isfinite(cost), cost, np.inf)
     body = np.full((n, p_max), -1, np.int64)
     for i in range(n):

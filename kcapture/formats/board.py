@@ -9,6 +9,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from kcapture.errors import quote
 from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 
 BOARD_TYPES = ("charuco", "chessboard")
@@ -171,11 +172,12 @@ _IMPLEMENTATIONS: dict[str, type[Board]] = {"charuco": CharucoBoard, "chessboard
 
 def _check_dictionary(name: str, k: Keys) -> None:
     if not name.startswith("DICT_"):
-        raise k.error("dictionary", f"expected an OpenCV dictionary name such as DICT_5X5_100, got {name!r}")
+        raise k.error("dictionary",
+                      f"expected an OpenCV dictionary name such as DICT_5X5_100, got {quote(name)}")
     import cv2
 
     if not hasattr(cv2.aruco, name):
-        raise k.error("dictionary", f"unknown OpenCV ArUco dictionary {name!r}")
+        raise k.error("dictionary", f"unknown OpenCV ArUco dictionary {quote(name)}")
 
 
 def read_board(path: str | os.PathLike) -> Board:

@@ -13,6 +13,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.errors import quote
 from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 from kcapture.transforms import check_shape
 
@@ -133,7 +134,7 @@ def _matrix(k: Keys, key: str, rows: int, cols: int | None) -> np.ndarray:
     if r != rows or (cols is not None and c != cols):
         raise k.error(key, f"expected {rows}x{cols or 'N'}, got {r}x{c}")
     if not isinstance(data, list) or len(data) != r * c:
-        raise k.error(key, f"data: expected {r * c} numbers, got {data!r}")
+        raise k.error(key, f"data: expected {r * c} numbers, got {quote(data)}")
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in data):
         raise k.error(key, "data: expected numbers only")
     arr = np.array(data, dtype=np.float64).reshape(r, c)

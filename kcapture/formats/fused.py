@@ -223,3 +223,51 @@ def to_arrays(frames: list[FusedFrame], body_id: int | None = None):
                 joints[i], state[i] = b.joints, b.state
                 break
     return t, joints, state
+
+
+class FusedArrays:
+    """Fused frames stacked into arrays as they come, without keeping the frames (a fused file of
+    a long take read line by line, or a sink of the fusion): memory is the arrays' own.
+
+    `add(frame)` per frame, then `arrays()` gives t (F,), ids (F, B) int64 (-1 = no body),
+    joints (F, B, 25, 3) world metres (NaN where missing or state 0), states (F, B, 25) uint8,
+    with B the most bodies of any frame (at least 1).
+    """
+
+    def __init__(self, capacity: int = 1024):
+        self._n = 0
+        self._alloc(max(1, capacity), 1)
+
+    def _alloc(self, capacity: int, bodies: int) -> None:
+        old = None if self._n == 0 else (self._t, self._ids, self._joints, self._states)
+        self._t = np.zeros(capacity)
+        self._ids = np.full((capacity, bodies), -1, np.int64)
+        self._joints = np.full((capacity, bodies, N_JOINTS, 3), np.nan)
+        self._states = np.zeros((capacity, bodies, N_JOINTS), np.uint8)
+        if old is not None:
+            n, b = self._n, old[1].shape[1]
+            self._t[:n] = old[0][:n]
+            self._ids[:n, :b] = old[1][:n]
+            self._joints[:n, :b] = old[2][:n]
+            self._states[:n, :b] = old[3][:n]
+
+    def add(self, frame: FusedFrame) -> None:
+        capacity, bodies = self._ids.shape
+        if self._n == capacity or len(frame.bodies) > bodies:
+            self._alloc(capacity * 2 if self._n == capacity else capacity, max(bodies, len(frame.bodies)))
+        i = self._n
+        self._t[i] = frame.t
+        for b, body in enumerate(frame.bodies):
+            self._ids[i, b] = body.id
+            self._joints[i, b] = np.where((body.state > 0)[:, None], body.joints, np.nan)
+            self._states[i, b] = body.state
+        self._n += 1
+
+    write = add  # a sink of the fusion
+
+    def close(self) -> None:
+        pass
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        n = self._n
+        return self._t[:n], self._ids[:n], self._joints[:n], self._states[:n]

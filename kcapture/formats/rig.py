@@ -147,7 +147,7 @@ def _check_rig(world: str, sensors: dict[str, SensorCalib], where: str) -> None:
                               f"sensor {seen[s.sensor_id]} (duplicate sensor_id)")
         seen[s.sensor_id] = name
     if world != "board" and world not in sensors:
-        raise FormatError(f"{where} world: {world!r} names no sensor "
+        raise FormatError(f"{where} world: {quote(world)} names no sensor "
                           f"(sensors are {', '.join(sensors)}; or use 'board')")
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kcapture.errors import FormatError
+from kcapture.errors import FormatError, quote
 from kcapture.formats.fileio import Keys, load_yaml_mapping, write_yaml
 from kcapture.formats.recording import RECORDING_SUFFIX
 from kcapture.formats.rig import FUSED_SENSOR_ID, check_sensor_name
@@ -50,7 +50,7 @@ class Session:
         for s in self.sensors:
             if s.id == name:
                 return s
-        raise FormatError(f"{self.root / 'session.yaml'}: no sensor {name!r} "
+        raise FormatError(f"{self.root / 'session.yaml'}: no sensor {quote(name)} "
                           f"(sensors are {', '.join(self.sensor_names)})")
 
     @property
@@ -123,7 +123,7 @@ def read_session(root: str | os.PathLike) -> Session:
         raise k.error("sensors", "duplicate sensor id")
     main = k.string("main", default=names[0])
     if main not in names:
-        raise k.error("main", f"{main!r} names no sensor")
+        raise k.error("main", f"{quote(main)} names no sensor")
     return Session(root, main, k.string("board", default="board.yaml"), tuple(sensors),
                    k.number("fps", default=30.0, low=MIN_FPS, high=MAX_FPS, unit=" frames per second"),
                    k.string("world_board") if k.has("world_board") else None)

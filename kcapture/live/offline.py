@@ -76,17 +76,20 @@ def fuse_records(records: Iterable[tuple[int, bytes]], rig: Rig, fusion: str | N
 
 
 def fuse_recordings(recordings: Mapping[str, str | os.PathLike], rig: Rig, fusion: str | None = "robust",
-                    config: AlignerConfig | None = None) -> list[FusedFrame]:
-    """Fuse recordings (name -> .kcrec path) with `rig`; see the module doc."""
+                    config: AlignerConfig | None = None, *, sinks: Sequence = (),
+                    keep: bool = True) -> list[FusedFrame]:
+    """Fuse recordings (name -> .kcrec path) with `rig`; see the module doc. `sinks` and `keep`
+    as in `fuse_records` (keep False: the frames only go to the sinks, memory stays flat)."""
     if not recordings:
         raise ValueError("fuse_recordings: no recordings given")
-    frames, stats = fuse_records(merge_records(recordings), rig, fusion, config)
+    frames, stats = fuse_records(merge_records(recordings), rig, fusion, config, sinks=sinks, keep=keep)
     log.info("%s", stats.report())
     return frames
 
 
 def fuse_session(session: Session, rig: Rig, take: str = "take", fusion: str | None = "robust",
-                 config: AlignerConfig | None = None) -> list[FusedFrame]:
+                 config: AlignerConfig | None = None, *, sinks: Sequence = (),
+                 keep: bool = True) -> list[FusedFrame]:
     """Fuse the `<sensor>/<take>.kcrec` recordings of a session folder."""
     recordings = {name: session.recording(name, take) for name in session.sensor_names}
     missing = [str(p) for p in recordings.values() if not p.is_file()]
@@ -96,7 +99,8 @@ def fuse_session(session: Session, rig: Rig, take: str = "take", fusion: str | N
     if unknown:
         log.warning("fuse: sensor(s) %s of the session are not in the rig; their frames are dropped",
                     ", ".join(unknown))
-    return fuse_recordings(recordings, rig, fusion, config or AlignerConfig(fps=session.fps))
+    return fuse_recordings(recordings, rig, fusion, config or AlignerConfig(fps=session.fps), sinks=sinks,
+                           keep=keep)
 
 
 def split_recording(path: str | os.PathLike, session: Session, take: str, force: bool = False,
