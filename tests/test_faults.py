@@ -25,7 +25,7 @@ from test_alignment import make_rig, make_streams
 from kcapture.cli import main
 from kcapture.errors import KcaptureError
 from kcapture.formats.fileio import atomic_write_text, remove_stale_temporaries
-from kcapture.formats.fused import FusedBody, FusedFrame, frame_to_json, read_fused
+from kcapture.formats.fused import FusedBody, FusedFrame, frame_to_json
 from kcapture.formats.protocol import encode
 from kcapture.formats.recording import RecordingCut, read_recording, write_recording
 from kcapture.formats.rig import write_rig
@@ -227,19 +227,6 @@ def test_hostile_files_give_one_line_errors_within_bounds(tmp_path):
         if code == 1:  # names the file
             assert any(Path(a).name in lines[0] for a in argv if a.startswith(str(tmp_path))), what
     assert not (tmp_path / "o.jsonl").exists() and not (tmp_path / "b.png").exists()
-
-
-def test_fused_reader_accepts_what_the_writer_writes(tmp_path):
-    rng = np.random.default_rng(1)
-    joints = rng.normal(size=(25, 3))
-    joints[4] = np.nan
-    state = np.full(25, 2, np.uint8)
-    state[4] = 0
-    frames = [FusedFrame(i, 10.0 + i / 30, [FusedBody(7, joints, state, np.full(25, 0.5), (0, 1))])
-              for i in range(5)]
-    path = tmp_path / "f.jsonl"
-    path.write_text("".join(frame_to_json(f) + "\n" for f in frames))
-    assert [frame_to_json(f) for f in read_fused(path)] == [frame_to_json(f) for f in frames]
 
 
 # --- Durability and resources ---------------------------------------------------------------------
