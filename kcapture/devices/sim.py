@@ -154,26 +154,32 @@ class SimDevice(Device):
             if start <= t < end:
                 return frames.get(k) or self._empty(k)
         start = math.floor(t / IDLE_S) * IDLE_S
-        frames = self._idle(start)
-        if t > start + IDLE_S / 2 and start + IDLE_S not in self._prefetched:
-            self._prefetched.add(start + IDLE_S)  # simulate the next loop ahead, off the frame clock's path
-            threading.Thread(target=self._idle, args=(start + IDLE_S,), daemon=True).start()
+        frames = self._idle_ready(start)
+        if t > start + IDLE_S / 2:  # simulate the next loop ahead, off the frame clock's path
+            self._idle_ready(start + IDLE_S)
+        if frames is None:  # still being simulated: the frame clock does not wait, the room is empty
+            return self._empty(k)
         return frames.get(k) or self._empty(k)
 
-    def _idle(self, start: float) -> dict[int, Frame]:
-        """The idle loop of the people from world time `start` (simulated once, kept)."""
+    def _idle_ready(self, start: float) -> dict[int, Frame] | None:
+        """The people's idle loop from world time `start` if simulated, else None (and its
+        simulation started in the background)."""
+        for s0, _, frames in self._segments:
+            if s0 == start:
+                return frames
+        if start not in self._prefetched:
+            self._prefetched.add(start)
+            threading.Thread(target=self._idle, args=(start,), daemon=True).start()
+        return None
+
+    def _idle(self, start: float) -> None:
         with self._idle_lock:
-            for s0, _, frames in self._segments:
-                if s0 == start:
-                    return frames
             frames = self._simulate(IDLE_MOTIONS, start, IDLE_S)
             self._segments = [*self._segments[-(MAX_SEGMENTS - 1) :], (start, start + IDLE_S, frames)]
-            return frames
 
     def open(self) -> None:
         """Simulate the people's current idle loop in the background, so the first frames are on time."""
-        now = self.clock()
-        threading.Thread(target=self._idle, args=(math.floor(now / IDLE_S) * IDLE_S,), daemon=True).start()
+        self._idle_ready(math.floor(self.clock() / IDLE_S) * IDLE_S)
 
     def _empty(self, k: int) -> Frame:
         stamp = self._stamp_us(k)

@@ -123,6 +123,8 @@ class Agent:
         self.streamer: Streamer | None = None
         self.connected: str | None = None
         self._conn_lock = threading.Lock()
+        self._busy = threading.Event()  # a job is running
+        self._job_kind = ""
 
     # --- sockets ----------------------------------------------------------------------------------
     def serve(self, sock: socket.socket, stop: threading.Event) -> None:
@@ -225,10 +227,11 @@ class Agent:
                 self.commands[kind] += 1
                 if kind in QUICK:
                     self._quick(kind, message, reply)
-                elif job is not None and job.is_alive():
+                elif self._busy.is_set():
                     reply(message.counter, error=f"busy: a {self._job_kind} is running")
                 else:
                     self._job_kind = kind
+                    self._busy.set()
                     job = threading.Thread(
                         target=self._run_job,
                         args=(kind, message, reply, lost),
@@ -245,6 +248,7 @@ class Agent:
             self._stop_stream()
             if job is not None:
                 job.join(timeout=5.0)
+            self._busy.clear()
 
     # --- commands ---------------------------------------------------------------------------------
     def _quick(self, kind: str, message, reply) -> None:
@@ -289,11 +293,13 @@ class Agent:
         except Exception as e:  # every command is answered: a one-line error
             log.warning("%s: %s failed: %s", self.options.name, kind, e)
             text = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            self._busy.clear()
             try:
                 reply(message.counter, error=f"{kind}: {text}")
             except OSError:
                 pass
             return
+        self._busy.clear()  # before the reply: the server may send the next command at once
         try:
             reply(message.counter, result, files)
         except OSError:

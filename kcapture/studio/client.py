@@ -66,6 +66,7 @@ class AgentClient:
 
     def connect(self, timeout_s: float = CONNECT_S) -> dict:
         """Connect, authenticate both ways; returns the agent's hello."""
+        self._stop = threading.Event()
         try:
             sock = socket.create_connection(self.entry.address, timeout=timeout_s)
         except OSError as e:
@@ -160,12 +161,13 @@ class AgentClient:
 
     def close(self) -> None:
         self._stop.set()
-        if self.sock is not None:
-            try:
-                self.sock.close()
-            except OSError:
-                pass
-        self.sock, self.channel = None, None
+        with self._lock:
+            if self.sock is not None:
+                try:
+                    self.sock.close()
+                except OSError:
+                    pass
+            self.sock, self.channel = None, None
 
 
 class StudioClients:
