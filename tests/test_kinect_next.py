@@ -100,3 +100,14 @@ def test_factory_intrinsics_convert_cx_and_project_consistently(tmp_path):
     assert doc["projection_matrix"]["data"] == pytest.approx([fx, 0, W - 1 - cx, 0, 0, fy, cy, 0, 0, 0, 1, 0])
     with pytest.raises(ValueError, match="fx, fy > 0"):
         factory_intrinsics(0.0, 0.0, 0.0, 0.0)
+
+
+def test_the_pykinect_sender_is_retired_loudly():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-m", "kcapture.pykinect_sender", "--to", "127.0.0.1:9750"],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1 and "kcapture agent --device kinect2" in done.stderr
+    with pytest.raises(ImportError, match="retired"):
+        from kcapture.pykinect_sender import body_frame_to_frame  # noqa: F401

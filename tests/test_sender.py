@@ -5,7 +5,6 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,7 +15,6 @@ from kcapture.formats.protocol import Frame, decode, encode, seq_delta
 from kcapture.formats.recording import write_recording
 from kcapture.formats.session import Session, SessionSensor, write_session
 from kcapture.live.sender import replay_schedule, rewrite_header, send_paced
-from kcapture.pykinect_sender import body_frame_to_frame
 
 
 def _records(n=30, sensor_id=1, period_us=33_333, start_us=5_000_000):
@@ -109,36 +107,3 @@ def test_send_command_streams_a_session_sensor(tmp_path, capsys):
     assert got == [f for _, f, _ in streams["k1"]]
     assert f"sent {len(got)} datagrams" in capsys.readouterr().err
     assert main(["send", "--session", str(tmp_path), "--to", f"127.0.0.1:{port}"]) == 2  # no --sensor
-
-
-def _stand_in_body(tracking_id, positions, states, tracked=True):
-    joints = [SimpleNamespace(Position=SimpleNamespace(x=p[0], y=p[1], z=p[2]), TrackingState=s, JointType=j)
-              for j, (p, s) in enumerate(zip(positions, states))]
-    return SimpleNamespace(is_tracked=tracked, tracking_id=tracking_id, joints=joints)
-
-
-def test_pykinect_body_frame_maps_to_a_protocol_frame():
-    rng = np.random.default_rng(0)
-    positions = rng.normal(0, 1, (2, 25, 3))
-    positions[1, 5] = [np.nan, 0.0, 1.0]  # the SDK can hand out a non-finite joint
-    states = rng.integers(0, 3, (2, 25))
-    bodies = [_stand_in_body(0, np.zeros((25, 3)), np.zeros(25, int), tracked=False),
-              _stand_in_body(72057594037930001, positions[0], states[0]),
-              None,
-              _stand_in_body(72057594037930002, positions[1], states[1])] + [None] * 2
-    body_frame = SimpleNamespace(relative_time=123_456_789_0, bodies=bodies)
-    frame = body_frame_to_frame(body_frame, sensor_id=3, seq=17)
-    assert (frame.sensor_id, frame.seq, frame.timestamp_us) == (3, 17, 123_456_789)
-    assert frame.tracking_ids.tolist() == [72057594037930001, 72057594037930002]
-    want_states = states.copy()
-    want_states[1, 5] = 0
-    assert np.array_equal(frame.states, want_states)
-    want = np.nan_to_num(positions, nan=0.0)
-    want[1, 5] = 0.0
-    assert np.allclose(frame.positions, want)
-    again = decode(encode(frame))  # the wire carries it unchanged (float32)
-    assert np.allclose(again.positions, frame.positions, atol=1e-6)
-    no_time = SimpleNamespace(bodies=None)
-    assert body_frame_to_frame(no_time, 3, 0, fallback_us=99).timestamp_us == 99
-    with pytest.raises(ValueError, match="relative_time"):
-        body_frame_to_frame(no_time, 3, 0)
