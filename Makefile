@@ -4,7 +4,7 @@
 VENV    := .venv
 PY      := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
-APT_PKGS := libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers
+APT_PKGS := libusb-1.0-0 libgomp1 libvulkan1 mesa-vulkan-drivers chromium
 
 .PHONY: demo test system-deps clean
 

@@ -28,6 +28,7 @@ COMMAND_MODULES = (
     "kcapture.commands.calibrate_sync",
     "kcapture.commands.eval",
     "kcapture.commands.render",
+    "kcapture.commands.view",
     "kcapture.commands.export",
     "kcapture.commands.export_calibration",
     "kcapture.commands.run",

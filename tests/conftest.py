@@ -24,6 +24,21 @@ def shared_data():
     return SHARED_DATA
 
 
+@pytest.fixture(scope="session")
+def small_sim_session(tmp_path_factory):
+    """One short front-back session from `kcapture simulate` (3 s take, 2 s calibration motion, one
+    board view per sensor), fused with the true rig into fused.jsonl; shared by the render and view
+    tests (simulating costs seconds). Tests may add files; none changes the ones written here."""
+    from kcapture.cli import main
+
+    root = tmp_path_factory.mktemp("small_sim") / "sim"
+    assert main(["simulate", "--out", str(root), "--duration", "3", "--calib-duration", "2",
+                 "--views", "1", "--ir-bits", "8", "--quiet"]) == 0
+    assert main(["fuse", "--session", str(root), "--rig", str(root / "truth" / "rig.yaml"),
+                 "--out", str(root / "fused.jsonl")]) == 0
+    return root
+
+
 # A standing person facing +z, y up, arms hanging at 30 degrees, metres (not the exporter's T-pose).
 REST = np.array([
     [0.0, 0.95, 0.0], [0.0, 1.20, -0.01], [0.0, 1.50, 0.0], [0.0, 1.62, 0.02],     # spine, neck, head

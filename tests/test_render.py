@@ -172,16 +172,9 @@ def test_axes_and_clouds_show_their_colours_where_they_project(renderer):
 
 
 @pytest.fixture(scope="module")
-def sim_session(tmp_path_factory, renderer):
-    """A 3 s front-back session from `kcapture simulate`, fused with the true rig."""
-    from kcapture.cli import main
-
-    root = tmp_path_factory.mktemp("render") / "sim"
-    assert main(["simulate", "--out", str(root), "--duration", "3", "--calib-duration", "2",
-                 "--views", "1", "--ir-bits", "8", "--quiet"]) == 0
-    assert main(["fuse", "--session", str(root), "--rig", str(root / "truth" / "rig.yaml"),
-                 "--out", str(root / "fused.jsonl")]) == 0
-    return root
+def sim_session(small_sim_session, renderer):
+    """A 3 s front-back session from `kcapture simulate`, fused with the true rig (conftest's)."""
+    return small_sim_session
 
 
 def perturbed_rig(rig, angle_deg: float, shift_m: float):
