@@ -33,6 +33,8 @@ def register(sub) -> None:
                         "as in calibration/robot.yaml)")
     add_output_args(p)
     p.add_argument("--record", metavar="FILE", help="record every datagram received (.kcrec)")
+    p.add_argument("--view", type=host_port, nargs="?", const=("127.0.0.1", 8080), metavar="HOST:PORT",
+                   help="serve a live 3D web view (default 127.0.0.1:8080; 0.0.0.0:PORT for other machines)")
     p.add_argument("--record-only", action="store_true", help="with --record: only record (e.g. a "
                    "calibration motion for calibrate-sync), no fusion and no fused output")
     p.add_argument("--frames", type=int, help="stop after N fused frames")
@@ -115,16 +117,26 @@ def run(args: argparse.Namespace) -> int:
     host, port = sock.getsockname()
     print(f"kcapture run: listening on {host}:{port}, fusion {fusion}, latency {args.latency_ms:g} ms",
           file=sys.stderr)
-    sinks, recorder = [], None
+    sinks, recorder, view = [], None, None
     stop = threading.Event()
     try:
         sinks = make_sinks(args)
         outputs = make_outputs(args, rig, fps=args.fps, latency_s=config.latency_s)
         sinks += outputs.sinks
         recorder = PacketRecorder(args.record) if args.record else None
-        collector = Collector(rig, outputs.wrap(fuser), sinks, config, clock=time.monotonic,
+        fuser = outputs.wrap(fuser)
+        if args.view is not None:
+            from kcapture.render.skeletons import drawing_intrinsics
+            from kcapture.view.live import LiveView
+
+            view = LiveView(rig, *args.view, intrinsics=drawing_intrinsics(rig), nominal_fps=args.fps)
+            fuser = view.wrap(fuser)
+            print(f"kcapture run: live view on {view.address.url}", file=sys.stderr)
+        collector = Collector(rig, fuser, sinks, config, clock=time.monotonic,
                               recorder=recorder, max_frames=0 if args.record_only else args.frames)
         outputs.attach(collector)
+        if view is not None:
+            view.start(collector)
         status = StatusLine(collector, sys.stderr)
         if simulated is not None:
             simulated.start((host, port), stop, tail_s=config.inactive_after_s + 0.5)
@@ -138,6 +150,8 @@ def run(args: argparse.Namespace) -> int:
         if simulated is not None:
             simulated.join()
         sock.close()
+        if view is not None:
+            view.close()
         for sink in sinks:
             sink.close()
         if recorder is not None:
