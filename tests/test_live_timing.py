@@ -415,3 +415,28 @@ def test_record_only_then_split_into_a_session_for_calibrate_sync_and_fuse(tmp_p
                  "--out", str(tmp_path / "synced.yaml")]) == 0
     synced = read_rig(tmp_path / "synced.yaml").sensors["k1"].time_offset
     assert abs(synced - rig.sensors["k1"].time_offset) < 0.005
+
+
+def test_after_a_pause_of_every_sensor_the_first_tick_waits_for_those_paused_together():
+    """Both senders pause 12 s; on resume k1's first frame arrives a little after k0's (within the
+    wait): it is fused in the first tick, not dropped as late."""
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=16.0, seed=36)
+    items = []
+    for name, fs in streams.items():
+        for a, f, t in fs:
+            if 102.0 <= t < 114.0 - PERIOD / 2:
+                continue
+            late = name == "k1" and t < 114.1  # k1 resumes a little after k0
+            items.append((a + (0.012 if late and t > 110.0 else 0.0), name, f, t))
+    items.sort(key=lambda x: x[0])
+    al = Aligner(rig, AlignerConfig())
+    ticks = []
+    for a, n, f, _ in items:
+        ticks += al.push(n, f, a)
+    ticks += al.advance(items[-1][0] + 2.0) + al.flush()
+    st = al.stats()
+    assert st["k0"].late == st["k1"].late == 0 and st["k0"].clock.pauses == st["k1"].clock.pauses == 1
+    assert st["k1"].resyncs == 0 and st["k1"].restarts == 0
+    after = [t for t in ticks if 114.0 - PERIOD / 2 < t.t < 115.9]
+    assert after and all(set(t.frames) == {"k0", "k1"} for t in after)

@@ -171,6 +171,7 @@ class Aligner:
         self._next_cache: tuple[float, float] | None = None  # (t_prev, next tick time)
         self._count = 0
         self._first_arrival: float | None = None
+        self._expected: set[str] = set()  # after a pause of every sensor: those not back yet
         period = self.config.period
         self._tol = self.config.offset_tolerance_frames * period
         self._consistent = CONSISTENT_FRAMES * period
@@ -448,18 +449,25 @@ class Aligner:
                   and now <= tr.last_arrival + inactive_after]  # as _active()
         if not active:
             ticks = [self._emit(now, "idle") for _ in range(len(self._pending))]
+            if not self._restart:  # every sensor fell silent (a pause): those that went together are
+                seen = [tr for tr in self._tracks.values() if not tr.dropped and tr.last_arrival is not None]
+                last = max((tr.last_arrival for tr in seen), default=now)  # expected back together
+                self._expected = {tr.name for tr in seen if tr.last_arrival >= last - inactive_after}
             self._restart = True
             return ticks
         if main not in active:
             self._materialise(max(max(tr.latest_t for tr in active), clock))
         half = self.config.period / 2
         ticks = []
+        if self._expected:
+            self._expected -= {tr.name for tr in active}
         while self._pending:
             t = self._pending[0]
-            if all(tr.latest_t >= t - half for tr in active):
+            if not self._expected and all(tr.latest_t >= t - half for tr in active):
                 ticks.append(self._emit(now, "complete"))
             elif now >= t + self._lag_est + self.config.latency_s:
                 ticks.append(self._emit(t + self._lag_est + self.config.latency_s, "deadline"))
+                self._expected = set()  # who is not back by the first deadline is not waited for
             else:
                 break
         return ticks
