@@ -146,9 +146,9 @@ def _check_rig(world: str, sensors: dict[str, SensorCalib], where: str) -> None:
             raise FormatError(f"{where} sensors.{name}.sensor_id: {s.sensor_id} is also the id of "
                               f"sensor {seen[s.sensor_id]} (duplicate sensor_id)")
         seen[s.sensor_id] = name
-    if world != "board" and world not in sensors:
+    if world not in ("board", "floor") and world not in sensors:
         raise FormatError(f"{where} world: {quote(world)} names no sensor "
-                          f"(sensors are {', '.join(sensors)}; or use 'board')")
+                          f"(sensors are {', '.join(sensors)}; or use 'board' or 'floor')")
 
 
 def _sensor_from(name: str, s: Keys) -> SensorCalib:
