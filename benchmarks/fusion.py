@@ -26,8 +26,9 @@ from kcapture.fusion.mean import MeanFuser
 from kcapture.fusion.paper import PaperFuser, paper_fuse, paper_fuse_loop
 from kcapture.fusion.robust import RobustFuser, RobustOptions
 from kcapture.simulator import SimConfig, build_rig, simulate_take
-from kcapture.skeleton import N_JOINTS
-from kcapture.transforms import apply
+from kcapture.simulator.motion import Choreography
+from kcapture.skeleton import MIRROR_INDEX, N_JOINTS, facing_direction
+from kcapture.transforms import apply, look_at
 
 ABLATIONS = ("leftright", "weight_state", "weight_distance", "weight_angle", "weight_border",
              "weight_prediction", "outliers", "filter", "bodymodel")
@@ -165,16 +166,89 @@ def _time(fn, number: int) -> float:
     return min(timeit.repeat(fn, number=number, repeat=5)) / number
 
 
-def _views(rng, S: int, G: int, t: float, base: np.ndarray) -> list[SensorView]:
-    views = []
-    for s in range(S):
-        a = 2 * np.pi * s / S
-        T = np.eye(4)
-        T[:3, 3] = [4.0 * np.sin(a), 0.0, 4.0 * np.cos(a)]
-        joints = base + rng.normal(0.0, 0.01, base.shape)
-        views.append(SensorView(s, f"k{s}", t, np.arange(G, dtype=np.uint64) + 100 * s, joints,
-                                np.full((G, N_JOINTS), 2, np.uint8), T))
-    return views
+def _studio(rng, S: int, G: int, n_ticks: int = 150):
+    """A studio scene for the speed runs: S sensors on a 4 m ring looking at G people who turn on
+    the spot side by side (the simulator's 'turn' motion), at 30 Hz. Each sensor reports every
+    person with 1 cm noise, all joints Tracked, and left and right swapped for a person whose back
+    it sees, as a Kinect does. Returns the rig and the views of each tick."""
+    heights = tuple(rng.uniform(1.55, 1.9, G))
+    t = np.arange(n_ticks) / 30.0
+    truth = Choreography(heights, ("turn",), 0.0, 20.0).joints(t)  # (T, G, 25, 3), faces +Z at 0
+    T_world = [look_at(np.array([4.0 * np.sin(2 * np.pi * s / S), 1.2, 4.0 * np.cos(2 * np.pi * s / S)]),
+                       np.array([0.0, 1.0, 0.0])) for s in range(S)]
+    rig = Rig("k0", {f"k{s}": SensorCalib(f"k{s}", s, T) for s, T in enumerate(T_world)},
+              dmax={f"k{s}": np.full(N_JOINTS, 0.1) for s in range(S)})
+    facing = facing_direction(truth)  # (T, G, 3)
+    seq = []
+    for k in range(n_ticks):
+        views = []
+        for s, T in enumerate(T_world):
+            away = ((T[:3, 3] - truth[k, :, 0]) * facing[k]).sum(-1) < 0  # (G,) seen from behind
+            joints = np.where(away[:, None, None], truth[k][:, MIRROR_INDEX], truth[k])
+            views.append(SensorView(s, f"k{s}", float(t[k]), np.arange(G, dtype=np.uint64) + 100 * s,
+                                    joints + rng.normal(0.0, 0.01, joints.shape),
+                                    np.full((G, N_JOINTS), 2, np.uint8), T))
+        seq.append(views)
+    return rig, seq
+
+
+ROBUST_STAGES = ("_correct_leftright", "_predict", "_weights", "_reject", "_measure", "_filter",
+                 "_hold_unseen", "_body_model", "_bodies")
+
+
+class StageTimer:
+    """Exclusive CPU seconds per wrapped method: a wrapped call inside another is not counted twice."""
+
+    def __init__(self):
+        self.seconds: dict[str, float] = {}
+        self._stack: list[float] = []
+
+    def wrap(self, obj, method: str, label: str) -> None:
+        fn = getattr(obj, method)
+
+        def timed(*args, **kwargs):
+            start = time.process_time()
+            self._stack.append(0.0)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                inner = self._stack.pop()
+                total = time.process_time() - start
+                self.seconds[label] = self.seconds.get(label, 0.0) + total - inner
+                if self._stack:
+                    self._stack[-1] += total
+
+        setattr(obj, method, timed)
+
+
+def _step_time(fuser, seq) -> float:
+    """CPU seconds per step (process time: the machine is shared, and other processes' load should
+    not count): 30 warm-up steps, then the best of 4 runs of 30, the fuser's state carried on."""
+    for k in range(30):
+        fuser.step(k, k / 30, seq[k])
+    best = np.inf
+    for rep in range(4):
+        start = time.process_time()
+        for k in range(30 + 30 * rep, 60 + 30 * rep):
+            fuser.step(k, k / 30, seq[k])
+        best = min(best, (time.process_time() - start) / 30)
+    return best
+
+
+def _part_costs(fuser, seq, stages) -> dict[str, float]:
+    """Mean seconds per step of each stage (exclusive), 'association' being Associator.update,
+    'rest' what the step spends outside the stages; over 120 steps after 30 warm-up steps."""
+    timer = StageTimer()
+    timer.wrap(fuser, "step", "rest")
+    timer.wrap(fuser.associator, "update", "association")
+    for name in stages:
+        timer.wrap(fuser, name, name.strip("_"))
+    for k in range(30):
+        fuser.step(k, k / 30, seq[k])
+    timer.seconds.clear()
+    for k in range(30, 150):
+        fuser.step(k, k / 30, seq[k])
+    return {label: sec / 120 for label, sec in timer.seconds.items()}
 
 
 def speed() -> None:
@@ -193,29 +267,28 @@ def speed() -> None:
             t_fast = _time(lambda p=problem: paper_fuse(*p), max(5, 200 // F)) / F
             print(f"{S:>2} x {G:<13} {F:>6} {1000 * t_loop:10.3f} {1000 * t_fast:12.4f} "
                   f"{t_loop / t_fast:7.0f} {1 / t_fast:9.0f} {diff:9.1e}")
-    print("\nwhole Fuser.step (association, fusion, and for robust left/right, filter, body model)")
-    print(f"{'sensors x bodies':<18} {'paper ms':>9} {'robust ms':>10} {'mean ms':>9}")
+    print("\nwhole Fuser.step (association, fusion, and for robust left/right, filter, body model);")
+    print("CPU ms per step, best of 4 runs of 30 steps in this run; target robust / paper <= 2 at 10 x 6")
+    print(f"{'sensors x bodies':<18} {'paper ms':>9} {'robust ms':>10} {'mean ms':>9} {'robust/paper':>13}")
+    costs = {}
     for S, G in ((2, 1), (10, 6)):
-        base = np.zeros((G, N_JOINTS, 3))
-        base[:, :, 1] = np.linspace(0.1, 1.7, N_JOINTS)
-        base[:, :, 0] = 1.2 * (np.arange(G) - G / 2)[:, None]
-        rig = Rig("k0", {v.name: SensorCalib(v.name, v.sensor_id, v.T_world_from_sensor)
-                         for v in _views(rng, S, G, 0.0, base)},
-                  dmax={f"k{s}": np.full(N_JOINTS, 0.1) for s in range(S)})
-        times = []
-        seq = [_views(rng, S, G, k / 30, base) for k in range(150)]
-        for make in (PaperFuser, RobustFuser, MeanFuser):
-            fuser = make(rig)
-            for k in range(30):
-                fuser.step(k, k / 30, seq[k])
-            best = np.inf
-            for rep in range(4):  # best of 4 runs of 30 steps, the fuser's state carried on
-                start = time.perf_counter()
-                for k in range(30 + 30 * rep, 60 + 30 * rep):
-                    fuser.step(k, k / 30, seq[k])
-                best = min(best, (time.perf_counter() - start) / 30)
-            times.append(best)
-        print(f"{S:>2} x {G:<13} {1000 * times[0]:9.3f} {1000 * times[1]:10.3f} {1000 * times[2]:9.3f}")
+        rig, seq = _studio(rng, S, G)
+        times = [_step_time(make(rig), seq) for make in (PaperFuser, RobustFuser, MeanFuser)]
+        print(f"{S:>2} x {G:<13} {1000 * times[0]:9.3f} {1000 * times[1]:10.3f} {1000 * times[2]:9.3f} "
+              f"{times[1] / times[0]:13.2f}")
+        costs[(S, G)] = (_part_costs(RobustFuser(rig), seq, ROBUST_STAGES),
+                         _part_costs(PaperFuser(rig), seq, ()))
+    print("\nper-part cost of one step, CPU ms (mean of 120 steps with each stage timed; 'rest' = the")
+    print("step's own code outside the stages: for paper, eq. 4-11 with its previous-frame lookup)")
+    labels = ["association"] + [name.strip("_") for name in ROBUST_STAGES] + ["rest"]
+    print(f"{'part':<16}" + "".join(f" {f'robust {S}x{G}':>12} {f'paper {S}x{G}':>11}" for S, G in costs))
+    for label in labels + ["total"]:
+        line = f"{label:<16}"
+        for robust, paper in costs.values():
+            r = sum(robust.values()) if label == "total" else robust.get(label, np.nan)
+            p = sum(paper.values()) if label == "total" else paper.get(label, np.nan)
+            line += f" {1000 * r:12.3f} {1000 * p:11.3f}".replace("nan", "  -")
+        print(line)
 
 
 def main() -> int:

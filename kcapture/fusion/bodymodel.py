@@ -27,6 +27,8 @@ _BONES: Final = np.asarray(BONES)
 # (24, 25) incidence of each bone's parent and child joint, to sum per-bone corrections per joint.
 _PARENT_OF: Final = np.eye(N_JOINTS)[_BONES[:, 0]]
 _CHILD_OF: Final = np.eye(N_JOINTS)[_BONES[:, 1]]
+_SPREAD: Final = np.concatenate([_PARENT_OF, _CHILD_OF]).T  # (25, 48): bone shares to joints
+_TOUCH: Final = _PARENT_OF + _CHILD_OF  # (24, 25) the two joints of each bone
 MIN_TOTAL_MOBILITY: Final = 1e-9  # keeps the share of two fixed joints (mobility 0) finite
 MIN_LENGTH_M: Final = 1e-6  # a bone shorter than this has no direction to correct along
 
@@ -89,17 +91,16 @@ class BoneModel:
         m_p, m_c = mobility[:, _BONES[:, 0]], mobility[:, _BONES[:, 1]]
         total = np.maximum(m_p + m_c, MIN_TOTAL_MOBILITY)
         strength = np.maximum(m_p, m_c)
-        share_p, share_c = m_p / total, m_c / total
+        # per bone, its correction's share at the parent (+) and at the child (-): (G, 48)
+        share = np.concatenate([strength * m_p / total, -strength * m_c / total], axis=1)[..., None]
         out = joints.copy()
         for _ in range(ITERATIONS):
             vec = out[:, _BONES[:, 1]] - out[:, _BONES[:, 0]]
-            length = np.linalg.norm(vec, axis=-1)
+            length = np.sqrt((vec * vec).sum(-1))
             ok = ready & np.isfinite(length) & (length > MIN_LENGTH_M)
-            err = np.where(ok, length - np.where(ok, L, 0.0), 0.0)
-            direction = np.where(ok[..., None], vec / np.where(ok, length, 1.0)[..., None], 0.0)
-            step = (strength * err)[..., None] * direction  # (G, 24, 3)
-            delta = (np.einsum("bj,gbk->gjk", _PARENT_OF, step * share_p[..., None])
-                     - np.einsum("bj,gbk->gjk", _CHILD_OF, step * share_c[..., None]))
-            counts = ok.astype(np.float64) @ (_PARENT_OF + _CHILD_OF)  # (G, 25)
+            stretch = np.where(ok, (length - np.where(ok, L, 0.0)) / np.where(ok, length, 1.0), 0.0)
+            step = np.where(ok[..., None], vec, 0.0) * stretch[..., None]  # (G, 24, 3) along the bone
+            delta = _SPREAD @ (np.concatenate([step, step], axis=1) * share)  # (G, 25, 3)
+            counts = ok.astype(np.float64) @ _TOUCH  # (G, 25) bones enforced at each joint
             out = out + delta / np.maximum(counts, 1)[..., None]
         return out

@@ -35,14 +35,22 @@ FEET_DECAY: Final = 0.9
 FEET_WEIGHT: Final = 0.5  # weight of each foot's forward direction in the facing update
 INFERRED_PAIR_WEIGHT: Final = 0.2  # a shoulder or hip pair with an Inferred joint, in the normal
 YAW_RATE_DECAY: Final = 0.8  # per tick without any facing measurement
-_FEET: Final = ((Joint.AnkleLeft, Joint.FootLeft), (Joint.AnkleRight, Joint.FootRight))
 
 
 MIN_NORM: Final = 1e-9  # a shorter vector has no direction
+_TORSO: Final = [Joint.ShoulderLeft, Joint.ShoulderRight, Joint.HipLeft, Joint.HipRight]
+_FEET_JOINTS: Final = [Joint.AnkleLeft, Joint.FootLeft, Joint.AnkleRight, Joint.FootRight]
+_PAIR_WEIGHT: Final = np.zeros(256)  # by the lower state of a pair: Tracked 1, Inferred a little
+_PAIR_WEIGHT[TrackingState.Tracked], _PAIR_WEIGHT[TrackingState.Inferred] = 1.0, INFERRED_PAIR_WEIGHT
+
+
+def _skew(u: np.ndarray) -> np.ndarray:
+    """(3, 3) K with a @ K = a x u for row vectors a (..., 3)."""
+    return np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    n = np.sqrt((v * v).sum(-1))[..., None]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(n > MIN_NORM, v / n, np.nan)
 
@@ -59,16 +67,16 @@ def torso_normals(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
     INFERRED_PAIR_WEIGHT for one with an Inferred joint, 0 for a missing one), averaged and crossed
     with up, the convention of `skeleton.facing_direction`. joints (..., 25, 3), states (..., 25) ->
     normals (..., 3) unit, NaN without a usable pair; weight (...) in [0, 2]."""
-    pairs = ((Joint.ShoulderLeft, Joint.ShoulderRight), (Joint.HipLeft, Joint.HipRight))
-    lateral = np.stack([joints[..., a, :] - joints[..., b, :] for a, b in pairs])  # (2, ..., 3)
-    st = np.stack([np.minimum(states[..., a], states[..., b]) for a, b in pairs])  # (2, ...)
-    w = np.select([st == TrackingState.Tracked, st == TrackingState.Inferred],
-                  [1.0, INFERRED_PAIR_WEIGHT], 0.0)
-    w = np.where(np.isfinite(lateral).all(-1), w, 0.0)
-    total = w.sum(0)
+    torso = joints[..., _TORSO, :]  # (..., 4, 3)
+    lateral = torso[..., 0::2, :] - torso[..., 1::2, :]  # (..., 2, 3) shoulders, hips
+    st = states[..., _TORSO]
+    w = _PAIR_WEIGHT[np.minimum(st[..., 0::2], st[..., 1::2])]  # (..., 2)
+    finite = np.isfinite(lateral).all(-1)
+    w = np.where(finite, w, 0.0)
+    total = w.sum(-1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = np.where(w[..., None] > 0, lateral * w[..., None], 0.0).sum(0) / total[..., None]
-    return _unit(planar(np.cross(mean, up), up)), total
+        mean = (np.where(finite[..., None], lateral, 0.0) * w[..., None]).sum(-2) / total[..., None]
+    return _unit(mean @ _skew(up)), total  # mean x up lies in the floor plane
 
 
 def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
@@ -76,13 +84,12 @@ def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
 
     joints (S, ..., 25, 3), states (S, ..., 25) -> the mean per contributing foot (..., 3) m, NaN
     if none, and the number of feet that contributed (...)."""
-    total, n = 0.0, 0
-    for ankle, foot in _FEET:
-        ok = ((states[..., ankle] == TrackingState.Tracked) & (states[..., foot] == TrackingState.Tracked)
-              & np.isfinite(joints[..., foot, :] - joints[..., ankle, :]).all(-1))
-        step = planar(joints[..., foot, :] - joints[..., ankle, :], up)
-        total = total + np.where(ok[..., None], step, 0.0).sum(0)
-        n = n + ok.sum(0)
+    feet = joints[..., _FEET_JOINTS, :]
+    step = feet[..., 1::2, :] - feet[..., 0::2, :]  # (S, ..., 2, 3) foot - ankle, left and right
+    st = states[..., _FEET_JOINTS]
+    ok = (np.minimum(st[..., 0::2], st[..., 1::2]) == TrackingState.Tracked) & np.isfinite(step).all(-1)
+    total = planar(np.where(ok[..., None], step, 0.0).sum((0, -2)), up)
+    n = ok.sum((0, -1))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where((n > 0)[..., None], total / np.maximum(n, 1)[..., None], np.nan), n
 
@@ -134,41 +141,46 @@ class LeftRight:
         return np.array([self._column[sid] for sid in sensor_ids], np.int64)
 
     def correct_many(self, people, t: float, sensor_ids: list[int], sensor_pos: np.ndarray,
-                     joints: np.ndarray, states: np.ndarray, up: np.ndarray):
-        """`correct` for G people (ids) at once: joints (S, G, 25, 3), states (S, G, 25) ->
-        joints, states (swapped copies) and back (S, G) bool."""
+                     joints: np.ndarray, states: np.ndarray, up: np.ndarray,
+                     present: np.ndarray | None = None):
+        """`correct` for G people (ids) at once: joints (S, G, 25, 3), states (S, G, 25), present
+        (S, G, 25) the joints with a position if known -> joints, states (swapped copies, or the
+        inputs when no view is swapped) and back (S, G) bool."""
         S, G = joints.shape[:2]
         cols = self._columns(list(sensor_ids))
         tab = self.table
-        seen = np.isfinite(joints).all(-1).any(-1)  # (S, G)
+        if present is None:
+            present = np.isfinite(joints).all(-1)
+        seen = present.any(-1)  # (S, G)
         normals, weight = torso_normals(joints, states, up)  # (S, G, 3), (S, G)
-        if self.use_feet:
-            feet, n_feet = feet_direction(np.where(seen[..., None, None], joints, np.nan),
-                                          np.where(seen[..., None], states, 0), up)
+        if self.use_feet:  # (a sensor that does not see a person has no joint positions for them)
+            feet, n_feet = feet_direction(joints, states, up)
             with np.errstate(invalid="ignore"):
-                feet_ok = (n_feet > 0) & (np.linalg.norm(feet, axis=-1) > FEET_MIN_M)
+                feet_ok = (n_feet > 0) & ((feet * feet).sum(-1) > FEET_MIN_M**2)
         else:
             feet, n_feet, feet_ok = np.full((G, 3), np.nan), np.zeros(G, np.int64), np.zeros(G, bool)
         feet_unit = np.where(feet_ok[:, None], _unit(feet), np.nan)
         found = tab.find(people)
         old = found >= 0
-        facing = np.where(old[:, None], tab.facing[np.maximum(found, 0)], np.nan)
-        new_facing = self._new_facing(normals, states, feet_unit)  # NaN where no usable normal
-        active = old | np.isfinite(new_facing).all(-1)
-        rows = np.full(G, -1, np.int64)
-        rows[active] = tab.rows([p for p, a in zip(people, active) if a])
+        facing = tab.facing[np.maximum(found, 0)]
+        if old.all():
+            active, rows = old, found
+        else:
+            new_facing = self._new_facing(normals, states, feet_unit)  # NaN where no usable normal
+            facing[~old] = new_facing[~old]
+            active = old | np.isfinite(new_facing).all(-1)
+            rows = np.full(G, -1, np.int64)
+            rows[active] = tab.rows([p for p, a in zip(people, active) if a])
         if old.any():
             r = rows[old]
             facing[old], tab.yaw_rate[r] = _update_facing(
                 facing[old], t - tab.t[r], tab.yaw_rate[r], normals[:, old], weight[:, old],
                 feet_unit[old], np.minimum(n_feet[old], 2) * FEET_WEIGHT, up)
-        facing[~old] = new_facing[~old]
         a_rows = rows[active]
         tab.t[a_rows] = t
         dots = _dot(normals, facing[None])  # (S, G)
-        finite = np.isfinite(joints).all(-1) & seen[..., None]  # (S, G, 25)
-        n_pts = finite.sum((0, 2))
-        centre = np.where(finite[..., None], joints, 0.0).sum((0, 2)) / np.maximum(n_pts, 1)[:, None]
+        n_pts = present.sum((0, 2))
+        centre = np.where(present[..., None], joints, 0.0).sum((0, 2)) / np.maximum(n_pts, 1)[:, None]
         geo = _dot(_unit(planar(sensor_pos[:, None] - centre[None], up)), facing[None])  # (S, G)
         h = self.hysteresis
         last = np.full((S, G), np.nan)
@@ -187,8 +199,9 @@ class LeftRight:
         tab.facing[a_rows] = np.where(flip[:, None], -facing[active], facing[active])
         tab.back[a_rows[flip]] = 1.0 - tab.back[a_rows[flip]]  # NaN (unknown) stays NaN
         tab.feet_score[a_rows] = np.where(flip, 0.0, score)
-        joints = np.where(back[..., None, None], joints[:, :, MIRROR_INDEX], joints)
-        states = np.where(back[..., None], states[:, :, MIRROR_INDEX], states)
+        if back.any():
+            joints = np.where(back[..., None, None], joints[:, :, MIRROR_INDEX], joints)
+            states = np.where(back[..., None], states[:, :, MIRROR_INDEX], states)
         return joints, states, back
 
     @staticmethod
@@ -222,7 +235,7 @@ def _update_facing(facing: np.ndarray, dt: np.ndarray, yaw_rate: np.ndarray, nor
     has = np.isfinite(measured).all(-1)
     new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * np.nan_to_num(measured))
     with np.errstate(invalid="ignore", divide="ignore"):
-        turn = np.arctan2(_dot(np.cross(facing, new), up), _dot(facing, new)) / dt
+        turn = np.arctan2(_dot(facing, new @ _skew(up)), _dot(facing, new)) / dt  # (f x n) . up
     rate = np.clip((1 - YAW_RATE_GAIN) * yaw_rate + YAW_RATE_GAIN * turn, -MAX_YAW_RATE, MAX_YAW_RATE)
     rate = np.where(dt > 0, rate, yaw_rate)
     return (np.where(has[:, None], new, predicted),
@@ -232,4 +245,4 @@ def _update_facing(facing: np.ndarray, dt: np.ndarray, yaw_rate: np.ndarray, nor
 def _rotate(v: np.ndarray, up: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """v (..., 3) turned by angle (...) rad about the unit axis up (3,) (Rodrigues)."""
     c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
-    return v * c + np.cross(up, v) * s + up * (v @ up)[..., None] * (1 - c)
+    return v * c - (v @ _skew(up)) * s + up * (v @ up)[..., None] * (1 - c)  # up x v = -(v x up)

@@ -25,6 +25,7 @@ filter's prediction while a joint is briefly unseen (max_coast_s), 0 missing.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -39,7 +40,15 @@ from kcapture.fusion.bodymodel import BoneModel
 from kcapture.fusion.filters import KalmanBank, KalmanParams
 from kcapture.fusion.leftright import LeftRight
 from kcapture.fusion.people import PersonTable
-from kcapture.skeleton import BONES, END_JOINTS, N_JOINTS, PARENT, TrackingState, facing_direction
+from kcapture.skeleton import (
+    BONES,
+    END_JOINTS,
+    MIRROR_INDEX,
+    N_JOINTS,
+    PARENT,
+    TrackingState,
+    facing_direction,
+)
 from kcapture.transforms import T_cv_from_sensor, invert
 
 PREDICTION_FLOOR: Final = 1e-3  # keeps an observation far from the prediction from weighing 0
@@ -113,6 +122,23 @@ def reject_outliers(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarr
     the weighted median of the other sensors and the prediction.
 
     joints (S, G, 25, 3), weights (S, G, 25), predicted (G, 25, 3) NaN where none -> (S, G, 25)."""
+    # Each reference lies in the box around the observations and the prediction, so no observation
+    # of a joint whose box is within gate_m across can be dropped: only the others need the medians.
+    with np.errstate(invalid="ignore"):
+        hi = np.fmax(np.fmax.reduce(joints, axis=0), predicted)  # NaN ignored
+        lo = np.fmin(np.fmin.reduce(joints, axis=0), predicted)
+        span = hi - lo
+        candidate = (span * span).sum(-1) > (SCREEN_MARGIN * gate_m) ** 2
+    if not candidate.any():
+        return weights
+    g, j = np.nonzero(candidate)
+    out = weights.copy()
+    out[:, g, j] = _reject(joints[:, g, j], weights[:, g, j], predicted[g, j], gate_m)
+    return out
+
+
+def _reject(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarray, gate_m: float) -> np.ndarray:
+    """reject_outliers on N joints: joints (S, N, 3), weights (S, N), predicted (N, 3) -> (S, N)."""
     S = len(joints)
     used = weights > 0
     n_used = used.sum(0)
@@ -120,27 +146,14 @@ def reject_outliers(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarr
     has_pred = np.isfinite(predicted).all(-1)
     pts = np.concatenate([joints, np.where(has_pred[..., None], predicted, np.nan)[None]], 0)
     w_all = np.concatenate([weights, np.where(has_pred, mean_w, 0.0)[None]], 0)
-    # Each reference lies in the box around the weighed points, so no observation of a joint whose
-    # box is within gate_m across can be dropped: only the others need the medians.
-    pos = (w_all > 0)[..., None]
-    with np.errstate(invalid="ignore"):
-        across = np.linalg.norm(np.where(pos, pts, -np.inf).max(0) - np.where(pos, pts, np.inf).min(0),
-                                axis=-1)
-    candidate = (across > SCREEN_MARGIN * gate_m) & ((n_used + has_pred) >= 2) & (n_used > 0)
-    if not candidate.any():
-        return weights
-    g, j = np.nonzero(candidate)
-    pts, w_all, used, obs = pts[:, g, j], w_all[:, g, j], used[:, g, j], joints[:, g, j]  # (K, N, ...)
     others = np.broadcast_to(w_all[None], (S,) + w_all.shape).copy()
     others[np.arange(S), np.arange(S)] = 0.0  # leave each sensor out of its own reference
     ref = _weighted_median(pts, others)  # (S, N, 3)
-    dev = np.where(used, np.linalg.norm(obs - ref, axis=-1), np.nan)
+    dev = np.where(used, np.linalg.norm(joints - ref, axis=-1), np.nan)
     dev = np.where(np.isfinite(dev), dev, -1.0)
     worst = np.argmax(dev, axis=0)
-    drop = (np.arange(S)[:, None] == worst[None]) & (dev > gate_m)
-    out = weights.copy()
-    out[:, g, j] = np.where(drop, 0.0, weights[:, g, j])
-    return out
+    drop = (np.arange(S)[:, None] == worst[None]) & (dev > gate_m) & ((n_used + has_pred) >= 2)
+    return np.where(drop, 0.0, weights)
 
 
 def border_weight(joints: np.ndarray, T_sensor_from_world: np.ndarray, intrinsics: list[Intrinsics],
@@ -150,12 +163,22 @@ def border_weight(joints: np.ndarray, T_sensor_from_world: np.ndarray, intrinsic
     joints (S, G, 25, 3) world, T_sensor_from_world (S, 4, 4) -> (S, G, 25)."""
     T_cv = T_cv_from_sensor @ T_sensor_from_world
     p = np.einsum("sij,sgkj->sgki", T_cv[:, :3, :3], joints) + T_cv[:, None, None, :3, 3]
-    K = np.array([[i.fx, i.fy, i.cx, i.cy, i.image_size[0], i.image_size[1]] for i in intrinsics])
+    return _margin_weight(p, _camera_rows(intrinsics), border_px)
+
+
+def _camera_rows(intrinsics: list[Intrinsics]) -> np.ndarray:
+    """(S, 6) fx, fy, cx, cy, width, height of each sensor."""
+    return np.array([[i.fx, i.fy, i.cx, i.cy, i.image_size[0], i.image_size[1]] for i in intrinsics])
+
+
+def _margin_weight(p_cv: np.ndarray, K: np.ndarray, border_px: float) -> np.ndarray:
+    """border_weight of points p_cv (S, G, 25, 3) in each sensor's OpenCV camera frame, cameras K
+    (S, 6) as `_camera_rows` gives them."""
     K = K[:, None, None, :]
     with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.where(p[..., 2] > MIN_DEPTH_M, p[..., 2], np.nan)
-        u = K[..., 0] * p[..., 0] / z + K[..., 2]
-        v = K[..., 1] * p[..., 1] / z + K[..., 3]
+        z = np.where(p_cv[..., 2] > MIN_DEPTH_M, p_cv[..., 2], np.nan)
+        u = K[..., 0] * p_cv[..., 0] / z + K[..., 2]
+        v = K[..., 1] * p_cv[..., 1] / z + K[..., 3]
         margin = np.minimum(np.minimum(u, K[..., 4] - 1 - u), np.minimum(v, K[..., 5] - 1 - v))
         w = np.clip(margin / border_px, 0.0, 1.0)
     return np.where(np.isfinite(w), w, 0.0)
@@ -167,7 +190,8 @@ class Tick:
 
     ids (G,) fused person ids; groups, views as the associator gave them; joints (S, G, 25, 3) world
     metres, NaN where unseen; states (S, G, 25); back (S, G) seen from behind (labels swapped);
-    sensor_pos (S, 3) and T_world (S, 4, 4) of the views' sensors; up (3,) the rig's up axis;
+    present (S, G, 25) the observations with a position; sensor_pos (S, 3) and T_world (S, 4, 4)
+    of the views' sensors; up (3,) the rig's up axis;
     predicted (G, 25, 3) the filter's prediction, NaN where none."""
 
     t: float
@@ -176,15 +200,11 @@ class Tick:
     ids: list[int]
     joints: np.ndarray
     states: np.ndarray
+    present: np.ndarray  # (S, G, 25) observations with a position
     back: np.ndarray
     T_world: np.ndarray
     up: np.ndarray
     predicted: np.ndarray | None = None
-
-    @property
-    def present(self) -> np.ndarray:
-        """(S, G, 25) observations with a position."""
-        return np.isfinite(self.joints).all(-1)
 
     @property
     def sensor_pos(self) -> np.ndarray:
@@ -222,7 +242,7 @@ class RobustFuser:
         self.kalman = KalmanBank(N_JOINTS, options.kalman)
         self._offsets = PersonTable(offset=((N_JOINTS, 3), np.nan))  # last fused joint - parent
         self._kinect = Intrinsics.kinect_default()
-        self._border_cache: tuple[np.ndarray, np.ndarray] | None = None
+        self._camera_cache: tuple | None = None
 
     def _intrinsics(self, name: str) -> Intrinsics:
         return self.intrinsics.get(name) or self._kinect
@@ -258,14 +278,16 @@ class RobustFuser:
             return None
         joints, states, _ = dense(views, groups)
         T_world = np.stack([v.T_world_from_sensor for v in views])
-        return Tick(t, groups, views, [g.id for g in groups], joints, states,
+        return Tick(t, groups, views, [g.id for g in groups], joints, states, np.isfinite(joints).all(-1),
                     np.zeros(joints.shape[:2], bool), T_world, rig_up(list(T_world)))
 
     def _correct_leftright(self, tick: Tick) -> None:
         """Swap the labels of the back views (in place on tick.joints, states, back)."""
         tick.joints, tick.states, tick.back = self.leftright.correct_many(
             tick.ids, tick.t, [v.sensor_id for v in tick.views], tick.sensor_pos, tick.joints,
-            tick.states, tick.up)
+            tick.states, tick.up, tick.present)
+        if tick.back.any():
+            tick.present = np.where(tick.back[..., None], tick.present[:, :, MIRROR_INDEX], tick.present)
 
     def _predict(self, tick: Tick) -> np.ndarray:
         """(G, 25, 3) the filter's prediction at tick.t, NaN where none."""
@@ -277,15 +299,15 @@ class RobustFuser:
         o = self.options
         joints, states, present = tick.joints, tick.states, tick.present
         if o.weight_state:
-            w = np.select([states == TrackingState.Tracked, states == TrackingState.Inferred],
-                          [1.0, o.inferred_weight], 0.0)
+            w = _state_weight(o.inferred_weight)[states]
         else:
             w = (states > 0).astype(np.float64)
         w = np.where(present, w, 0.0)
         sensor_pos = tick.sensor_pos
+        offset = joints - sensor_pos[:, None, None, :]  # (S, G, 25, 3) sensor to joint, world
         if o.weight_distance:
-            dist = np.linalg.norm(joints - sensor_pos[:, None, None, :], axis=-1)
-            w = w / (1.0 + (np.nan_to_num(dist) / o.distance_ref_m) ** 2) ** 2
+            d2 = np.nan_to_num(np.einsum("sgjk,sgjk->sgj", offset, offset))
+            w = w / (1.0 + d2 / o.distance_ref_m**2) ** 2
         if o.weight_angle or o.leftright:
             centre = np.stack([g.centre for g in tick.groups])  # (G, 3)
             to_sensor = planar(sensor_pos[:, None, :] - centre[None], tick.up)
@@ -296,32 +318,41 @@ class RobustFuser:
                 factor = factor * (o.angle_floor + (1.0 - o.angle_floor) * cos)
             w = w * factor[..., None]
         if o.weight_border:
-            w = w * border_weight(joints, self._T_sensor_from_world(tick),
-                                  [self._intrinsics(v.name) for v in tick.views], o.border_px)
+            R_cv, K = self._cameras(tick)
+            S = len(joints)
+            p_cv = (offset.reshape(S, -1, 3) @ R_cv.transpose(0, 2, 1)).reshape(joints.shape)
+            w = w * _margin_weight(p_cv, K, o.border_px)
         agree = np.ones_like(w)
         if o.weight_prediction and o.filter:
-            err = np.linalg.norm(joints - tick.predicted[None], axis=-1)
-            agree = np.where(np.isfinite(err),
-                             np.exp(-0.5 * (err / o.prediction_sigma_m) ** 2) + PREDICTION_FLOOR, 1.0)
+            miss = joints - tick.predicted[None]
+            e2 = np.einsum("sgjk,sgjk->sgj", miss, miss)
+            agree = np.where(np.isfinite(e2),
+                             np.exp(-0.5 * e2 / o.prediction_sigma_m**2) + PREDICTION_FLOOR, 1.0)
         return np.where(present, w, 0.0), agree
 
-    def _T_sensor_from_world(self, tick: Tick) -> np.ndarray:
-        """(S, 4, 4) inverses of the views' poses, kept while the poses do not change."""
-        cached = self._border_cache
-        same = cached is not None and cached[0].shape == tick.T_world.shape \
-            and np.array_equal(cached[0], tick.T_world)
-        if not same:
-            cached = self._border_cache = (tick.T_world.copy(), invert(tick.T_world))
-        return cached[1]
+    def _cameras(self, tick: Tick) -> tuple[np.ndarray, np.ndarray]:
+        """(S, 3, 3) rotations from world to each view's OpenCV camera frame and (S, 6) its camera
+        (`_camera_rows`), kept while the views' sensors and poses do not change."""
+        key = (tuple(v.name for v in tick.views), tick.T_world.tobytes())
+        if self._camera_cache is None or self._camera_cache[0] != key:
+            R_cv = (T_cv_from_sensor @ invert(tick.T_world))[:, :3, :3]
+            K = _camera_rows([self._intrinsics(v.name) for v in tick.views])
+            self._camera_cache = (key, (R_cv, K))
+        return self._camera_cache[1]
 
     def _facing(self, tick: Tick) -> np.ndarray:
         """(S, G, 3) facing of each person as each sensor should weigh it: the tracked facing if
         known, else each sensor's own torso normal."""
+        S, G = tick.joints.shape[:2]
+        if self.options.leftright:
+            known = self.leftright.facings(tick.ids)  # (G, 3)
+            has = np.isfinite(known).all(-1)
+            if has.all():
+                return np.broadcast_to(known[None], (S, G, 3))
         own = planar(facing_direction(tick.joints), tick.up)
         if not self.options.leftright:
             return own
-        known = self.leftright.facings(tick.ids)  # (G, 3)
-        return np.where(np.isfinite(known).all(-1)[None, :, None], known[None], own)
+        return np.where(has[None, :, None], known[None], own)
 
     def _reject(self, tick: Tick, weights: np.ndarray) -> np.ndarray:
         """The weights (S, G, 25) with each joint's outlying observation dropped."""
@@ -357,12 +388,13 @@ class RobustFuser:
         rows = self._offsets.rows(tick.ids)
         offsets = self._offsets.offset[rows]  # (G, 25, 3)
         out = joints.copy()
-        finite_offset = np.isfinite(offsets).all(-1)
-        for parent, child in _BONE_LEVELS:  # parents are placed before their children
-            hold = (unseen[:, child] & np.isfinite(out[:, child]).all(-1) & finite_offset[:, child]
-                    & np.isfinite(out[:, parent]).all(-1))
-            out[:, child] = np.where(hold[..., None], out[:, parent] + offsets[:, child], out[:, child])
-        seen = ~unseen & np.isfinite(out).all(-1)
+        finite = np.isfinite(out).all(-1)  # holding keeps a joint finite or not
+        if (unseen[:, 1:] & finite[:, 1:]).any():
+            finite_offset = np.isfinite(offsets).all(-1)
+            for parent, child in _BONE_LEVELS:  # parents are placed before their children
+                hold = unseen[:, child] & finite[:, child] & finite_offset[:, child] & finite[:, parent]
+                out[:, child] = np.where(hold[..., None], out[:, parent] + offsets[:, child], out[:, child])
+        seen = ~unseen & finite
         seen[:, 0] = False  # the root has no parent
         self._offsets.offset[rows] = np.where(seen[..., None], out - out[:, PARENT], offsets)
         return out
@@ -383,6 +415,14 @@ class RobustFuser:
         return [FusedBody(grp.id, joints[g], state[g], confidence[g],
                           tuple(sorted({tick.views[s].sensor_id for s, _ in grp.members})))
                 for g, grp in enumerate(tick.groups)]
+
+
+@functools.cache
+def _state_weight(inferred_weight: float) -> np.ndarray:
+    """(256,) weight by tracking state: Tracked 1, Inferred inferred_weight, anything else 0."""
+    table = np.zeros(256)
+    table[TrackingState.Tracked], table[TrackingState.Inferred] = 1.0, inferred_weight
+    return table
 
 
 def _bone_levels() -> tuple[tuple[np.ndarray, np.ndarray], ...]:
