@@ -338,7 +338,7 @@ def test_real_two_kinect_logs_steadier_than_the_mean(shared_data):
         assert np.nanmean(bone_length_std(fused)) < np.nanmean(bone_length_std(plain))
 
 
-def test_leftright_decides_per_sensor_and_keeps_the_decision_when_ambiguous():
+def test_leftright_decides_per_sensor_and_follows_the_geometry_when_ambiguous():
     from kcapture.fusion.leftright import LeftRight
 
     rig = front_back_rig(2)  # k0 at z = 0.5, k1 at z = 5.5, both looking at (0, 1, 3)
@@ -353,18 +353,23 @@ def test_leftright_decides_per_sensor_and_keeps_the_decision_when_ambiguous():
     fixed, _, back = lr.correct(1, 0.0, [0, 1], sensor_pos, joints, states, up)
     assert back.tolist() == [False, True]
     np.testing.assert_allclose(fixed, np.stack([truth, truth]), atol=0.03)
-    # Turning to side-on, a little past it towards k1 (so k0 now sees the back, from its labels),
-    # with no torso in k1's view: neither k1's normal nor the geometry (|cos| < hysteresis)
-    # decides, so k1 keeps its back decision.
-    for k in range(1, 21):
-        yaw = np.pi - (np.pi / 2 + 0.05) * k / 20
-        views = observe(rig, place(standing_body(), 0.0, 3.0, yaw), k / 30, rng, 0.005)
+    # Turning past side-on towards k1, with no torso in k1's view: k1's normal cannot tell, so the
+    # geometry's sign decides, and k1's back decision ends where the tracker (`observe`, like the
+    # simulator and a Kinect) stops swapping its labels, at side-on, not 17 degrees later.
+    wrong = 0
+    for k in range(1, 31):
+        yaw = np.pi - (np.pi / 2 + 0.4) * k / 30
+        body = place(standing_body(), 0.0, 3.0, yaw)
+        views = observe(rig, body, k / 30, rng, 0.005)
         joints = np.stack([v.joints[0] for v in views])
         joints[1, [Joint.ShoulderLeft, Joint.ShoulderRight, Joint.HipLeft, Joint.HipRight]] = np.nan
         _, _, back = lr.correct(1, k / 30, [0, 1], sensor_pos, joints, states, up)
-        assert back[1]
-    assert back[0]
-    assert abs(lr.facing(1) @ [0.0, 0.0, 1.0]) < 0.3
+        facing = np.cross(body[Joint.ShoulderLeft] - body[Joint.ShoulderRight], up)
+        wrong += bool(back[1]) != bool(facing @ (sensor_pos[1] - body[Joint.SpineMid]) < 0)
+    assert wrong <= 1  # at most the frame of the crossing itself
+    assert back[0] and not back[1]
+    true_facing = np.array([np.sin(yaw), 0.0, np.cos(yaw)])
+    assert lr.facing(1) @ true_facing > np.cos(0.15)
 
 
 def test_robust_does_not_depend_on_the_choice_of_world_frame():

@@ -1,5 +1,5 @@
 """Left/right correction: which sensors see a person from behind (and so report the skeleton with
-left and right swapped), decided per person and sensor, with hysteresis, across all sensors.
+left and right swapped), decided per person and sensor, across all sensors.
 
 The Kinect tracker assumes the person faces it, so a skeleton seen from behind comes with the
 labels swapped, and its torso normal (`skeleton.facing_direction`, from shoulders and hips) then
@@ -9,8 +9,9 @@ torso normals (Tracked shoulder and hip pairs count fully, pairs with an Inferre
 their signs resolved by continuity, and from the one label-free cue, the feet (each foot joint lies
 ahead of its ankle, whatever the labels). Sensor n is then a back view when its raw normal points
 against the facing (label test, decided when |cos| > hysteresis); when its normal is unusable or
-ambiguous (side-on, occluded torso) the geometry decides (the facing against the direction to the
-sensor, when |cos| > hysteresis); otherwise the last decision stands. The feet also set a new
+ambiguous (side-on, occluded torso) the geometry decides by its sign (the facing against the
+direction to the sensor), since the tracker itself swaps its labels the moment the person turns
+past side-on; only without a facing the last decision stands. The feet also set a new
 person's facing and flip it when it persistently points backwards; a new person without usable
 feet is taken as facing the sensor that tracks most of its joints.
 """
@@ -25,7 +26,7 @@ from kcapture.fusion.association import planar
 from kcapture.fusion.people import PersonTable
 from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState
 
-HYSTERESIS: Final = 0.3  # |cos| under which a test is ambiguous: label test, then geometry, then last
+HYSTERESIS: Final = 0.3  # |cos| under which the label test is ambiguous and the geometry decides
 FACING_GAIN: Final = 0.5  # weight of this tick's normals in the facing update
 YAW_RATE_GAIN: Final = 0.3  # weight of this tick's turn in the yaw-rate estimate
 MAX_YAW_RATE: Final = 6.0  # rad/s, a fast pirouette
@@ -187,7 +188,7 @@ class LeftRight:
         last[:, active] = tab.back[a_rows][:, cols].T
         with np.errstate(invalid="ignore"):
             fallback = np.where(np.isnan(last), geo < 0, last > 0.5)
-            back = np.where(np.abs(dots) > h, dots < 0, np.where(np.abs(geo) > h, geo < 0, fallback))
+            back = np.where(np.abs(dots) > h, dots < 0, np.where(np.isfinite(geo), geo < 0, fallback))
         back &= seen & active[None]
         decided = tab.back[a_rows][:, cols]  # (A, S)
         tab.back[a_rows[:, None], cols[None]] = np.where(seen[:, active].T, back[:, active].T, decided)
