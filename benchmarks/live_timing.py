@@ -1,6 +1,6 @@
 """Real senders' timing through the collector (issue 14, issue 21 part 1), at the real 30 Hz scale.
 
-    .venv/bin/python benchmarks/live_timing.py [--seeds 5] [--cases pause,stall,...]
+    .venv/bin/python benchmarks/live_timing.py [--seeds 5] [--cases pause,stall,...] [--cost REV]
 
 Each case: the simulator's two-sensor "arc" rig, its live stream (2-15 ms latency jitter) with a
 sender fault applied, fed to the collector on the recorded arrival times (the offline path, which
@@ -14,6 +14,9 @@ timestamps +5 s, seq runs on), offset (k1's time_offset 1 h off in the rig), res
 and seq from 0), drift (k1 200 ppm fast for 10 minutes, no bodies: the aligner's figures only),
 forged (120 datagrams/s with random seq and timestamp for both sensors, and four with seq near the
 real one), silent (a 3-sensor rig whose k2 never sends but for one 24-byte timestamp 2**64-1).
+
+--cost REV: CPU per frame of `Aligner.push` (+ its ticks) on a clean 10-sensor, 30 Hz, 60 s stream,
+now against the aligner of git revision REV (loaded from `git show`), best of 3, as a ratio.
 """
 
 from __future__ import annotations
@@ -165,11 +168,57 @@ def drift(seed):
     return out
 
 
+def cost(rev: str) -> None:
+    import importlib.util
+    import subprocess
+    import tempfile
+
+    root = Path(__file__).resolve().parents[1]
+    source = subprocess.run(["git", "show", f"{rev}:kcapture/live/alignment.py"], cwd=root, check=True,
+                            capture_output=True, text=True).stdout
+    with tempfile.NamedTemporaryFile("w", suffix=".py", delete=False) as f:
+        f.write(source)
+    spec = importlib.util.spec_from_file_location("old_alignment", f.name)
+    old = importlib.util.module_from_spec(spec)
+    sys.modules["old_alignment"] = old  # dataclasses look their module up
+    spec.loader.exec_module(old)
+    from kcapture.live import alignment
+
+    rng = np.random.default_rng(3)
+    sensors = {f"k{i}": SensorCalib(f"k{i}", i, np.eye(4), time_offset=0.0) for i in range(10)}
+    rig = Rig("k0", sensors)
+    items = []
+    for i, name in enumerate(sensors):
+        phase = rng.uniform(0, 1 / FPS)
+        for k in range(int(60 * FPS)):
+            t = 100.0 + phase + k / FPS
+            items.append((t + 0.002 + 0.013 * rng.beta(1.5, 4.0), name, Frame(i, k, round(t * 1e6))))
+    items.sort(key=lambda x: x[0])
+    times = {}
+    for label, module in (("before", old), ("now", alignment)):
+        best = float("inf")
+        for _ in range(3):
+            al = module.Aligner(rig, module.AlignerConfig(fps=FPS))
+            t0 = time.process_time()
+            n = 0
+            for a, name, frame in items:
+                n += len(al.push(name, frame, a))
+            best = min(best, time.process_time() - t0)
+        times[label] = best / len(items)
+        where = rev if label == "before" else "working tree"
+        print(f"  {label} ({where}): {times[label] * 1e6:.1f} us per frame, {n} ticks")
+    print(f"  ratio now / before: {times['now'] / times['before']:.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--cost", metavar="REV", help="only the CPU cost against the aligner of REV")
     args = ap.parse_args()
+    if args.cost:
+        cost(args.cost)
+        return
     for name in args.cases.split(","):
         t0 = time.perf_counter()
         results = [case(name, seed) for seed in range(args.seeds)]

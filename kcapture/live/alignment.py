@@ -18,8 +18,9 @@ Ticks:
 
 Clocks, judged with both clocks (the sensor's timestamps and the arrival times); `seq` is a hint:
 - A frame's arrival lag (arrival - world time) is checked against the sensor's lag floor. Within
-  `offset_tolerance_frames` it is good, whatever happened in between: a gap in sensor time matched by
-  the same gap in arrivals is a pause or a stall (the mapping is kept, the frames missing counted).
+  `offset_tolerance_frames` below it, or `late_tolerance_s` above it (a delayed frame), it is good,
+  whatever happened in between: a gap in sensor time matched by the same gap in arrivals is a pause
+  or a stall (the mapping is kept, the frames missing counted).
 - A frame out of line is held, not used. If `confirm_frames` held frames agree on one new lag (within
   1.5 frames) before a good frame comes, the sensor's clock changed: a clock jump (re-synchronised
   exactly from `seq` when seq runs on with the arrivals, else from the arrival times) or, when seq and
@@ -63,7 +64,9 @@ MAX_FILL_S: Final = 10.0  # a tick grid never fills a gap wider than this (it re
 @dataclass(frozen=True)
 class AlignerConfig:
     """fps: nominal frame rate (Hz); latency_s: the wait for late sensors; jump_threshold_s: a gap in
-    sensor time longer than this is reported as a pause; the rest as in the module doc."""
+    sensor time longer than this is reported as a pause; late_tolerance_s: a frame arriving up to this
+    much later than its sensor's lag floor is a delayed frame, used as it is (a clock that went back
+    by more is caught as a jump); the rest as in the module doc."""
 
     fps: float = 30.0
     latency_s: float = 0.050
@@ -74,12 +77,13 @@ class AlignerConfig:
     lag_window_s: float = 2.0
     confirm_frames: int = 4
     offset_tolerance_frames: float = 3.0
+    late_tolerance_s: float = 0.25
     drift_window_s: float = 60.0
     drift_min_span_s: float = 20.0
 
     def __post_init__(self):
         for name in ("fps", "latency_s", "inactive_after_s", "jump_threshold_s", "lag_window_s",
-                     "offset_tolerance_frames", "drift_window_s", "drift_min_span_s"):
+                     "offset_tolerance_frames", "late_tolerance_s", "drift_window_s", "drift_min_span_s"):
             value = getattr(self, name)
             if not (value > 0 and math.isfinite(value)):
                 raise ValueError(f"AlignerConfig.{name} must be positive and finite, got {value!r}")
@@ -174,6 +178,7 @@ class Aligner:
         self._expected: set[str] = set()  # after a pause of every sensor: those not back yet
         period = self.config.period
         self._tol = self.config.offset_tolerance_frames * period
+        self._late_tol = max(self._tol, self.config.late_tolerance_s)
         self._consistent = CONSISTENT_FRAMES * period
 
     # ---- public ----
@@ -252,20 +257,18 @@ class Aligner:
     def _check(self, tr: _Track, frame: Frame, arrival: float) -> list[tuple[float, Frame, float]]:
         """The frames of `tr` that become usable with this one: [(arrival, frame, world t)]."""
         c = tr.clock
+        if c.locked:
+            t = c.world(frame.timestamp_us * 1e-6)
+            if -self._tol <= arrival - t - c.floor() <= self._late_tol:  # in line (a pause included)
+                out = self._resolve(tr) if c.held else []
+                self._note(tr, frame, arrival, t)
+                out.append((arrival, frame, t))
+                return out
         c.held.append(Held(arrival, frame))
         if len(c.held) > self.config.buffer_frames:
             del c.held[0]
             c.implausible += 1
-        if not c.locked:
-            return self._acquire(tr, arrival)
-        ts = frame.timestamp_us * 1e-6
-        t = c.world(ts)
-        if abs(arrival - t - c.floor()) <= self._tol:  # in line with the mapping (a pause included)
-            c.held.pop()
-            out = self._resolve(tr)
-            self._note(tr, frame, arrival, t)
-            return out + [(arrival, frame, t)]
-        return self._confirm_change(tr)
+        return self._confirm_change(tr) if c.locked else self._acquire(tr, arrival)
 
     def _reference(self, tr: _Track, now: float) -> float | None | str:
         """The lag floor `tr` is checked against: the main sensor's, else the least of the other trusted

@@ -120,6 +120,7 @@ class SensorClock:
         self._bucket: list[float] | None = None  # [index, min raw lag, its arrival, min lag]
         self._fit: deque[tuple[float, float]] = deque()  # (arrival, min raw lag) per finished bucket
         self._floors: deque[tuple[int, float]] = deque()  # (bucket index, min lag)
+        self._floor_done = math.inf  # the least of _floors
         self.pauses = self.frames_missing = self.resyncs = self.restarts = self.reestimates = 0
         self.implausible = 0
         self.latest_ts: float | None = None
@@ -149,10 +150,7 @@ class SensorClock:
 
     def floor(self) -> float:
         """The least arrival lag (s) of the last FLOOR_S of good frames (inf before any)."""
-        values = [z for _, z in self._floors]
-        if self._bucket is not None:
-            values.append(self._bucket[3])
-        return min(values) if values else math.inf
+        return self._floor_done if self._bucket is None else min(self._floor_done, self._bucket[3])
 
     def note(self, frame: Frame, arrival: float, world: float, main_slope: float | None) -> None:
         """A good frame: update the floor, the drift fit and the missing-frame count. main_slope: the
@@ -184,6 +182,7 @@ class SensorClock:
         self._floors.append((index, b[3]))
         while self._floors and self._floors[0][0] <= index - FLOOR_S / BUCKET_S:
             self._floors.popleft()
+        self._floor_done = min(z for _, z in self._floors)
         if not math.isfinite(b[1]):
             return
         self._fit.append((b[2], b[1]))
