@@ -230,7 +230,7 @@ class StatusLine:
         fps = " ".join(f"{n} {(c.received[n] - received0.get(n, 0)) / dt:4.1f}" for n in c.rig.sensors)
         drops = sum(c.malformed.values()) + sum(c.unknown.values()) + sum(c.address.values()) + sum(
             sum(d.values()) for d in c.dropped.values()) + sum(
-            s.late + s.clock_dropped for s in c.aligner.stats().values())
+            s.late + s.clock_dropped + s.implausible for s in c.aligner.stats().values())
         recent = c.latencies[lat0:]
         latency = f"{sorted(recent)[len(recent) // 2] * 1e3:5.1f} ms" if recent else "  -  "
         line = f"fps {fps} | drops {drops} | fused {(c.fused - fused0) / dt:4.1f} fps | latency {latency}"
