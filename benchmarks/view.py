@@ -1,17 +1,20 @@
 """Does the live web view slow the collector? Its highest sustained datagram rate without the view,
 with the view serving nobody, and with a real browser connected.
 
-    .venv/bin/python benchmarks/view.py [--rates 2000,5000,10000,20000] [--seconds 2]
+    .venv/bin/python benchmarks/view.py [--rates 2000,3000,5000,7000,10000] [--seconds 2] [--repeats 3]
 
 The load is benchmarks/collector.py's rate test: 6-body datagrams (2,022 bytes) from 10 sensors at
 increasing rates, each for --seconds, sent by another process; sustained = nothing dropped, the
-backlog drained within 0.2 s of the last send, and the rate reached. The collector runs with a
-no-op fuser, so every tick carries 10 sensors x 6 bodies = 60 sensor skeletons for the view to draw
-(a heavier scene than any studio's). Receivers:
+backlog drained within 0.2 s of the last send, and the rate reached. Each rate runs --repeats times
+per receiver, the receivers interleaved; a receiver holds a rate when every run sustained it. The
+collector runs with a no-op fuser, so every tick carries 10 sensors x 6 bodies = 60 sensor
+skeletons for the view to draw (a heavier scene than any studio's). Receivers:
 
 - baseline: the collector alone (`serve` in a thread);
 - view: the same with `kcapture run --view`'s LiveView (FrameTap + view thread + viser), no browser;
-- browser: the same with Debian's chromium (headless, software WebGL) showing the page.
+- browser: the same with Debian's chromium (headless, software WebGL) showing the page, on the
+  same machine (so the browser's rendering competes for its cores, which a studio's laptop would
+  not).
 
 Per rate: dropped datagrams, drain time, the receive thread's CPU microseconds per datagram (which
 the machine's other jobs do not change much, unlike wall time), the view updates sent and, with the
@@ -23,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import logging
 import os
 import sys
 import threading
@@ -97,9 +101,11 @@ def main(argv=None) -> int:
     from kcapture.view.browser import chromium_available, open_browser
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--rates", default="2000,5000,10000,20000", help="datagram rates, comma-separated")
+    p.add_argument("--rates", default="2000,3000,5000,7000,10000", help="datagram rates, comma-separated")
     p.add_argument("--seconds", type=float, default=2.0, help="seconds per rate (default 2)")
+    p.add_argument("--repeats", type=int, default=3, help="runs per rate and receiver (default 3)")
     args = p.parse_args(argv)
+    logging.getLogger("kcapture.live.alignment").setLevel(logging.ERROR)  # overload warnings, per sensor
     rates = [float(r) for r in args.rates.split(",")]
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}", flush=True)
     why = chromium_available()
@@ -108,18 +114,20 @@ def main(argv=None) -> int:
         print(f"no browser runs: {why}")
     print(f"{'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} {'cpu us/dg':>9} "
           f"{'view upd/s':>10} {'page frames/s':>13} sustained")
-    best = dict.fromkeys(modes, 0.0)
+    held = {m: {} for m in modes}  # mode -> rate -> runs sustained
     with open_browser() if not why else _nothing() as context:
         for rate in rates:
-            for mode in modes:
-                r = run_rate(rate, mode, args.seconds, context)
-                print(f"{r['rate']:8.0f} {mode:>9} {r['sent_rate']:8.0f} {r['dropped']:8d} "
-                      f"{r['drain_s']:8.3f} {r['cpu_us']:9.1f} {r['updates_per_s']:10.1f} "
-                      f"{r['page_frames_per_s']:13.1f} "
-                      f"{'yes' if r['sustained'] else 'no'}", flush=True)
-                if r["sustained"]:
-                    best[mode] = max(best[mode], rate)
-    print("highest sustained rate: " + ", ".join(f"{m} {best[m]:.0f}/s" for m in modes))
+            for _ in range(args.repeats):
+                for mode in modes:  # interleaved, so a burst of load elsewhere hits every receiver
+                    r = run_rate(rate, mode, args.seconds, context)
+                    print(f"{r['rate']:8.0f} {mode:>9} {r['sent_rate']:8.0f} {r['dropped']:8d} "
+                          f"{r['drain_s']:8.3f} {r['cpu_us']:9.1f} {r['updates_per_s']:10.1f} "
+                          f"{r['page_frames_per_s']:13.1f} {'yes' if r['sustained'] else 'no'}", flush=True)
+                    held[mode][rate] = held[mode].get(rate, 0) + r["sustained"]
+    print(f"runs sustained of {args.repeats}: " + "; ".join(
+        f"{m} " + " ".join(f"{rate:.0f}:{held[m][rate]}" for rate in rates) for m in modes))
+    best = {m: max([rate for rate in rates if held[m][rate] == args.repeats], default=0.0) for m in modes}
+    print("highest rate sustained in every run: " + ", ".join(f"{m} {best[m]:.0f}/s" for m in modes))
     for m in modes[1:]:
         if best["baseline"]:
             print(f"  {m} / baseline: {best[m] / best['baseline']:.2f}")

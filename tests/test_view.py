@@ -96,6 +96,11 @@ def test_sensor_panel_puts_its_warnings_first():
     assert text.index("**⚠ refused 4") < text.index("fps **12.0**") and "+150 ppm" in text
     gone = SensorHealth("k2", 0.0, 10, 10, {}, float("nan"), 0.0, None, 0, False, 0)
     assert gone.warnings == ["inactive (no datagram for a second)"]
+    stale = SensorHealth("k3", 30.0, 90, 60, {}, 0.0, 3600.2, None, 0, True, 0, clock_state="holding",
+                         offset_change_s=0.2, arrival_lag_ms=4.0)
+    assert stale.warnings == ["clock: frames out of line held",
+                              "time_offset re-estimated by +200 ms: run calibrate-sync"]
+    assert "arrival lag vs main +4.0 ms" in panel_markdown(stale)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -194,6 +199,10 @@ def test_live_page_holds_the_fused_json_lines_and_pauses(browser, tmp_path):
         page.wait_for_function(f"window.kcaptureScene.history.length >= {frozen + 10}", timeout=60_000)
         moved = scene_picture(page)
         seen = history(page)
+        with page.expect_download(timeout=60_000) as download:  # the page's own Screenshot button
+            page.get_by_role("button", name="Screenshot").dispatch_event("click")
+        saved = tmp_path / download.value.suggested_filename
+        download.value.save_as(saved)
     finally:
         proc.send_signal(signal.SIGINT)  # as a user's Ctrl-C: the output is flushed
         assert proc.wait(timeout=60) == 0
@@ -210,6 +219,11 @@ def test_live_page_holds_the_fused_json_lines_and_pauses(browser, tmp_path):
         sources_shown += sources == set(snapshot["sensors"])
     assert sources_shown >= 0.9 * len(shown)  # a sensor view the fusion set aside is still drawn
     assert_not_blank(still_a)
+    import cv2
+
+    button_shot = cv2.imread(str(saved))
+    assert saved.name == "kcapture_live_001.png" and button_shot.shape == (720, 1280, 3)
+    assert_not_blank(button_shot)
     assert changed_pixels(still_a, still_b) == 0
     assert changed_pixels(still_a, moved) > 200  # the person walked on (and the trail with them)
 

@@ -19,7 +19,7 @@ from kcapture.errors import KcaptureError
 from kcapture.formats.camera import Intrinsics
 from kcapture.formats.rig import Rig
 from kcapture.formats.session import Session
-from kcapture.transforms import T_sensor_from_cv, apply, invert
+from kcapture.transforms import T_sensor_from_cv, apply
 
 log = logging.getLogger(__name__)
 
@@ -54,10 +54,21 @@ def outline_segments(outline: np.ndarray) -> np.ndarray:
 
 
 def marker_poses(session: Session, rig: Rig, intrinsics: dict[str, Intrinsics]) -> dict[str, np.ndarray]:
-    """`T_world_from_sensor` (4, 4) per sensor from the world-origin board in its extrinsics/ir.png
-    (PnP with the rig's intrinsics, in the rig's world), for the sensors that see the board."""
+    """`T_world_from_sensor` (4, 4) per sensor from the world-origin board in its extrinsics/ir.png,
+    in the rig's world, for the sensors that see the board: the marker stage of
+    `calibrate-extrinsics` (PnP, then the depth-plane refinement where depth frames exist) with the
+    rig's intrinsics."""
     from kcapture.calibration.detection import BoardNotFound
-    from kcapture.calibration.extrinsics import detect_world_board, solve_board_pose, world_poses
+    from kcapture.calibration.extrinsics import (
+        MarkerPose,
+        depth_files,
+        detect_world_board,
+        read_depth,
+        refine_with_depth_plane,
+        solve_board_pose,
+        world_poses,
+    )
+    from kcapture.calibration.registration import average_depth
     from kcapture.formats.board import read_board
 
     if not session.world_board_path.is_file():
@@ -69,13 +80,19 @@ def marker_poses(session: Session, rig: Rig, intrinsics: dict[str, Intrinsics]) 
         path = session.extrinsics_dir(name) / "ir.png"
         if not path.is_file():
             continue
+        intr = intrinsics[name]
         try:
             det = detect_world_board(path, board)
-            T_cv_from_board, _ = solve_board_pose(det.object_points, det.image_points, intrinsics[name])
+            T_cv_from_board, rms = solve_board_pose(det.object_points, det.image_points, intr)
+            pose = MarkerPose(T_cv_from_board, rms, det.n_corners)
+            files = depth_files(session.extrinsics_dir(name))
+            if files:
+                depth = average_depth([read_depth(f, intr) for f in files])
+                pose = refine_with_depth_plane(pose, det.object_points, det.image_points, intr, board, depth)
         except (BoardNotFound, KcaptureError) as e:
             log.warning("%s: %s: no marker pose (%s)", name, path, e)
             continue
-        T_board_from_sensor[name] = invert(T_cv_from_board) @ T_sensor_from_cv
+        T_board_from_sensor[name] = pose.T_board_from_sensor
     if rig.world == "board":
         return world_poses(T_board_from_sensor, "board", rig.world)
     if rig.world not in T_board_from_sensor:

@@ -97,20 +97,27 @@ class CollectorProbe:
         received = dict(c.received)
         tracks = c.aligner.stats()
         recent = c.latencies[lat0:]
+        main = c.rig.world if c.rig.world in tracks else next(iter(tracks))
+        main_lag = tracks[main].clock.lag_s if tracks[main].clock is not None else math.nan
         sensors = []
         for name, calib in c.rig.sensors.items():
             tr = tracks[name]
             dropped = dict(c.dropped[name])
             dropped.update(late=tr.late, clock=tr.clock_dropped)
             lags = self._lags[name]
-            sensors.append(SensorHealth(
-                name=name, fps=(received.get(name, 0) - received0.get(name, 0)) / dt,
-                received=received.get(name, 0), used=tr.used,
-                dropped={k: v for k, v in dropped.items() if k != "address"},
-                tick_lag_ms=float(np.median(lags)) if lags else math.nan,
-                offset_s=calib.time_offset, drift_ppm=None, resyncs=tr.resyncs, active=tr.active,
-                refused=dropped.get("address", 0), late_recent=tr.late - self._late.get(name, 0),
-                nominal_fps=self.nominal_fps))
+            clock = {}
+            if tr.clock is not None:  # the aligner's clock estimates (kcapture.live.clock.ClockHealth)
+                clock = dict(offset_s=tr.clock.offset_s, offset_change_s=tr.clock.time_offset_change_s,
+                             drift_ppm=tr.clock.drift_ppm if math.isfinite(tr.clock.drift_ppm) else None,
+                             arrival_lag_ms=(tr.clock.lag_s - main_lag) * 1e3, clock_state=tr.clock.state)
+            sensors.append(SensorHealth(**{
+                "name": name, "fps": (received.get(name, 0) - received0.get(name, 0)) / dt,
+                "received": received.get(name, 0), "used": tr.used,
+                "dropped": {k: v for k, v in dropped.items() if k != "address"},
+                "tick_lag_ms": float(np.median(lags)) if lags else math.nan,
+                "offset_s": calib.time_offset, "drift_ppm": None, "resyncs": tr.resyncs, "active": tr.active,
+                "refused": dropped.get("address", 0), "late_recent": tr.late - self._late.get(name, 0),
+                "nominal_fps": self.nominal_fps, **clock}))
             self._late[name] = tr.late
             lags.clear()
         health = CollectorHealth(
@@ -236,7 +243,7 @@ def set_initial_camera(server, rig: Rig | None, up: np.ndarray, points: np.ndarr
         shown = [sensors, main.T_world_from_sensor[:3, 3] + 2.5 * forward[None]]
     if points is not None and len(points):
         shown.append(np.asarray(points, float).reshape(-1, 3))
-    center, radius = framing(np.concatenate(shown), min_radius=1.5, margin=0.8)
+    center, radius = framing(np.concatenate(shown), min_radius=1.5, margin=0.65)
     camera = camera_preset("iso", center, radius, up=up, forward=forward)
     server.initial_camera.position = tuple(invert(camera.T_cv_from_world)[:3, 3])
     server.initial_camera.look_at = tuple(center)

@@ -32,6 +32,7 @@ SPEEDS: Final = ("0.25x", "0.5x", "1x", "2x", "4x")
 POSES: Final = ("rig", "marker")
 CLOUD_POINT_M: Final = 0.012
 GHOST_COLOUR: Final = (0.55, 0.55, 0.55)  # the pose not chosen, drawn for comparison
+SAME_POSE: Final = 1e-6  # poses this close (matrix entries) are one: no grey twin is drawn
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,7 +208,8 @@ class SessionReplay:
                 segs = np.concatenate([outline_segments(o) for o in c.boards.values()]).astype(np.float32)
                 self.server.scene.add_line_segments(f"/calib/{name}/intrinsics_boards", segs, colour,
                                                     thickness=0.004)
-            if name in self.marker_poses:
+            marker = self.marker_poses.get(name)
+            if marker is not None and not np.allclose(marker, calib.T_world_from_sensor, atol=SAME_POSE):
                 intr = intrinsics.get(name) or Intrinsics.kinect_default(name)
                 self._ghosts[name] = add_frustum(self.server, f"/calib_other_pose/{name}", intr,
                                                  self.marker_poses[name], GHOST_COLOUR)

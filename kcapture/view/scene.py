@@ -27,7 +27,7 @@ FUSED_BONE_M: Final = 0.014
 SENSOR_BONE_M: Final = 0.007
 TRAIL_M: Final = 0.006
 TRAIL_COLOUR: Final = (0.85, 0.10, 0.10)
-FRUSTUM_SCALE_M: Final = 0.25
+FRUSTUM_SCALE_M: Final = 0.35
 GRID_SIZE_M: Final = 8.0
 FRAME_LABEL_ABOVE_M: Final = 0.5  # the frame caption floats this far above the world origin
 

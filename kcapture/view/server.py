@@ -93,7 +93,8 @@ class Controls:
                 log.warning("view: screenshot failed (%s)", e)
                 return
             self.shots += 1
-            event.client.send_file_download(f"{self.name}_{self.shots:03d}.png", encode_png(image))
+            event.client.send_file_download(f"{self.name}_{self.shots:03d}.png", encode_png(image),
+                                            save_immediately=True)
 
     @property
     def paused(self) -> bool:

@@ -165,10 +165,11 @@ def frame_scene(frame: FusedFrame | None, sensor_bodies: Mapping[str, tuple[np.n
 class SensorHealth:
     """One sensor's panel. fps over the last update interval; dropped: reason -> count since the
     start; tick_lag_ms: median of (fused tick time - the sensor frame's world time) over the
-    interval, the sensor's timing against the fused timeline; offset_s: its time_offset (rig, or the
-    live estimate); drift_ppm: the live drift estimate or None; refused: datagrams dropped by the
-    address allowlist. Warnings are about now (inactive, refused, low rate, late frames during the
-    interval) or about the run (clock re-syncs)."""
+    interval, the sensor's timing against the fused timeline; offset_s: world - sensor time (the
+    aligner's live estimate, else rig.yaml's time_offset); drift_ppm: the live drift estimate or
+    None; refused: datagrams dropped by the address allowlist. Warnings are about now (inactive,
+    refused, low rate, late frames during the interval, the clock's state) or about the run (a
+    re-estimated time_offset, clock re-syncs)."""
 
     name: str
     fps: float
@@ -183,6 +184,11 @@ class SensorHealth:
     refused: int
     late_recent: int = 0  # frames dropped as late during the last update interval
     nominal_fps: float = 30.0
+    clock_state: str = "ok"  # the aligner's ClockHealth.state: acquiring, ok, holding, inactive, dropped
+    offset_change_s: float = 0.0  # the live offset minus rig.yaml's time_offset
+    # arrival minus world time (the least of the last seconds) against the main sensor's: network
+    # delay and offset error relative to the main sensor (the clocks' epochs cancel)
+    arrival_lag_ms: float = math.nan
 
     @property
     def warnings(self) -> list[str]:
@@ -193,6 +199,13 @@ class SensorHealth:
             out.append(f"refused {self.refused} datagrams from outside its address allowlist")
         if self.active and self.fps < LOW_FPS_SHARE * self.nominal_fps:
             out.append(f"low frame rate {self.fps:.1f} fps")
+        if self.clock_state in ("acquiring", "holding", "dropped"):
+            out.append({"acquiring": "clock: acquiring (frames held until it is trusted)",
+                        "holding": "clock: frames out of line held",
+                        "dropped": "dropped: its clock kept jumping"}[self.clock_state])
+        if abs(self.offset_change_s) * self.nominal_fps > 1.0:
+            out.append(f"time_offset re-estimated by {self.offset_change_s * 1e3:+.0f} ms: "
+                       "run calibrate-sync")
         if self.resyncs:
             out.append(f"clock re-synchronised {self.resyncs} times")
         if self.late_recent:
@@ -206,10 +219,12 @@ def panel_markdown(h: SensorHealth) -> str:
     drops = ", ".join(f"{k} {v}" for k, v in sorted(h.dropped.items()) if v) or "none"
     lag = "–" if math.isnan(h.tick_lag_ms) else f"{h.tick_lag_ms:+.1f} ms"
     drift = "–" if h.drift_ppm is None else f"{h.drift_ppm:+.0f} ppm"
+    arrival = "–" if math.isnan(h.arrival_lag_ms) else f"{h.arrival_lag_ms:+.1f} ms"
     lines += [f"fps **{h.fps:.1f}** · received {h.received} · fused {h.used}",
               f"dropped: {drops}",
-              f"timing vs fused tick: {lag}",
-              f"clock: offset {h.offset_s * 1e3:+.1f} ms · drift {drift} · re-syncs {h.resyncs}"]
+              f"arrival lag vs main {arrival} · timing vs fused tick {lag}",
+              f"clock {h.clock_state}: offset {h.offset_s * 1e3:+.1f} ms · drift {drift} · "
+              f"re-syncs {h.resyncs}"]
     return "  \n".join(lines)
 
 
