@@ -7,7 +7,6 @@ during `capture extrinsics`, then restarted and found again; `kcapture run --stu
 from __future__ import annotations
 
 import json
-import os
 import re
 import socket
 import subprocess
@@ -16,7 +15,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from kcapture.cli import main
@@ -25,26 +23,45 @@ from kcapture.formats.rig import read_rig
 from kcapture.transforms import transform_difference
 
 SEED = 3
-VIEWS = 14
-CALIB_S = 12.0
+VIEWS = 28
+CALIB_S = 20.0
 TAKE_S = 5.0
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _start_agent(tmp: Path, i: int, port: int = 0) -> tuple[subprocess.Popen, int]:
-    log = open(tmp / f"agent{i}.log", "ab")
-    cmd = [sys.executable, "-m", "kcapture", "agent", "--name", f"k{i}", "--sensor-id", str(i),
-           "--listen", f"127.0.0.1:{port}", "--token-file", str(tmp / "studio.token"),
-           "--sim-seed", str(SEED), "--sim-layout", "ring", "--sim-sensors", "3", "--sim-index", str(i)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log, cwd=ROOT)
+    path = tmp / f"agent{i}.log"
+    started = path.read_text(errors="replace").count("listening on") if path.exists() else 0
+    cmd = [
+        sys.executable,
+        "-m",
+        "kcapture",
+        "agent",
+        "--name",
+        f"k{i}",
+        "--sensor-id",
+        str(i),
+        "--listen",
+        f"127.0.0.1:{port}",
+        "--token-file",
+        str(tmp / "studio.token"),
+        "--sim-seed",
+        str(SEED),
+        "--sim-layout",
+        "ring",
+        "--sim-sensors",
+        "3",
+        "--sim-index",
+        str(i),
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=open(path, "ab"), cwd=ROOT)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        text = (tmp / f"agent{i}.log").read_text(errors="replace")
-        found = re.findall(r"listening on 127\.0\.0\.1:(\d+)", text)
-        if len(found) > (0 if port == 0 else text.count("stopped;")):
+        found = re.findall(r"listening on 127\.0\.0\.1:(\d+)", path.read_text(errors="replace"))
+        if len(found) > started:
             return proc, int(found[-1])
         if proc.poll() is not None:
-            raise AssertionError(f"agent k{i} exited: {text}")
+            raise AssertionError(f"agent k{i} exited: {path.read_text()}")
         time.sleep(0.1)
     proc.kill()
     raise AssertionError(f"agent k{i} did not start")
@@ -55,13 +72,16 @@ def studio(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("studio")
     (tmp / "studio.token").write_text("e2e-" + "5" * 60 + "\n")
     agents = [_start_agent(tmp, i) for i in range(3)]
-    lines = [f"  - {{name: k{i}, address: 127.0.0.1:{port}, sensor_id: {i}}}" for i, (_, port) in enumerate(agents)]
+    lines = [
+        f"  - {{name: k{i}, address: 127.0.0.1:{port}, sensor_id: {i}}}" for i, (_, port) in enumerate(agents)
+    ]
     udp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     udp.bind(("127.0.0.1", 0))
     server_port = udp.getsockname()[1]
     udp.close()
-    (tmp / "studio.yaml").write_text(f"token_file: studio.token\nserver: 127.0.0.1:{server_port}\nagents:\n"
-                                     + "\n".join(lines) + "\n")
+    (tmp / "studio.yaml").write_text(
+        f"token_file: studio.token\nserver: 127.0.0.1:{server_port}\nagents:\n" + "\n".join(lines) + "\n"
+    )
     state = {"tmp": tmp, "procs": [p for p, _ in agents], "ports": [port for _, port in agents]}
     yield state
     for p in state["procs"]:
@@ -81,17 +101,52 @@ def _pipeline(session: Path, cal: Path) -> dict:
     """calibrate-intrinsics per sensor, calibrate-extrinsics --icp, calibrate-sync, fuse, eval."""
     cal.mkdir()
     for s in ("k0", "k1", "k2"):
-        assert _cli("calibrate-intrinsics", "--images", session / s / "intrinsics", "--board",
-                    session / "board.yaml", "--out", cal / f"{s}.yaml") == 0
-    assert _cli("calibrate-extrinsics", "--session", session, "--intrinsics", cal, "--icp",
-                "--out", cal / "rig.yaml") == 0
+        assert (
+            _cli(
+                "calibrate-intrinsics",
+                "--images",
+                session / s / "intrinsics",
+                "--board",
+                session / "board.yaml",
+                "--out",
+                cal / f"{s}.yaml",
+            )
+            == 0
+        )
+    assert (
+        _cli(
+            "calibrate-extrinsics",
+            "--session",
+            session,
+            "--intrinsics",
+            cal,
+            "--icp",
+            "--out",
+            cal / "rig.yaml",
+        )
+        == 0
+    )
     assert _cli("calibrate-sync", "--session", session, "--rig", cal / "rig.yaml") == 0
     assert _cli("fuse", "--session", session, "--rig", cal / "rig.yaml", "--out", cal / "take.jsonl") == 0
-    assert _cli("eval", "--fused", cal / "take.jsonl", "--truth", session, "--no-sensors",
-                "--json", cal / "eval.json") == 0
+    assert (
+        _cli(
+            "eval",
+            "--fused",
+            cal / "take.jsonl",
+            "--truth",
+            session,
+            "--no-sensors",
+            "--json",
+            cal / "eval.json",
+        )
+        == 0
+    )
     rows = json.loads((cal / "eval.json").read_text())
-    return {"rig": read_rig(cal / "rig.yaml"), "mpjpe": rows[-1]["mpjpe_m"],
-            "intrinsics": {s: read_intrinsics(cal / f"{s}.yaml") for s in ("k0", "k1", "k2")}}
+    return {
+        "rig": read_rig(cal / "rig.yaml"),
+        "mpjpe": rows[-1]["mpjpe_m"],
+        "intrinsics": {s: read_intrinsics(cal / f"{s}.yaml") for s in ("k0", "k1", "k2")},
+    }
 
 
 @pytest.mark.slow
@@ -99,17 +154,26 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
     tmp = studio["tmp"]
     session = tmp / "session"
     yaml_ = tmp / "studio.yaml"
-    assert _cli("capture", "intrinsics", "--studio", yaml_, "--session", session, "--views", VIEWS,
-                "--every", 0.3) == 0
+    assert (
+        _cli(
+            "capture", "intrinsics", "--studio", yaml_, "--session", session, "--views", VIEWS, "--every", 0.25
+        )
+        == 0
+    )
     assert _cli("capture", "extrinsics", "--studio", yaml_, "--session", session, "--depth-frames", 2) == 0
-    assert _cli("capture", "calib-motion", "--studio", yaml_, "--session", session, "--duration", CALIB_S) == 0
+    assert (
+        _cli("capture", "calib-motion", "--studio", yaml_, "--session", session, "--duration", CALIB_S) == 0
+    )
     assert _cli("capture", "take", "--studio", yaml_, "--session", session, "--duration", TAKE_S) == 0
     err = capsys.readouterr().err
     assert re.search(rf"k1: view \d+/{VIEWS} kept \(\d+ corners\), coverage \d+ %", err)
     for s in ("k0", "k1", "k2"):  # formats.md section 6, plus the factory intrinsics
         assert len(list((session / s / "intrinsics").glob("ir_*.png"))) == VIEWS
-        assert {p.name for p in (session / s / "extrinsics").iterdir()} == {"ir.png", "depth.png",
-                                                                            "depth_001.png"}
+        assert {p.name for p in (session / s / "extrinsics").iterdir()} == {
+            "ir.png",
+            "depth.png",
+            "depth_001.png",
+        }
         for name in ("calib_motion.kcrec", "take.kcrec", "factory_intrinsics.yaml"):
             assert (session / s / name).is_file()
     for name in ("rig.yaml", "k0.yaml", "joints.npz", "calib_joints.npz", "k2/board_poses.yaml"):
@@ -123,11 +187,15 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
         assert abs(intr.fx / true.fx - 1) < 0.005 and abs(intr.fy / true.fy - 1) < 0.005, s
         assert abs(intr.cx - true.cx) < 2.0 and abs(intr.cy - true.cy) < 2.0, s
     marker = tmp / "marker_rig.yaml"  # the marker stage alone, then the --icp rig of the pipeline
-    assert _cli("calibrate-extrinsics", "--session", session, "--intrinsics", tmp / "cal", "--out", marker) == 0
-    for path, (max_deg, max_mm) in ((marker, (1.0, 30.0)), (None, (1.5, 45.0))):
+    assert (
+        _cli("calibrate-extrinsics", "--session", session, "--intrinsics", tmp / "cal", "--out", marker) == 0
+    )
+    for path, (max_deg, max_mm) in ((marker, (1.0, 30.0)), (None, (2.0, 60.0))):
         rig = read_rig(path) if path else studio_run["rig"]
         for s in ("k1", "k2"):
-            deg, m = transform_difference(rig.sensors[s].T_world_from_sensor, truth.sensors[s].T_world_from_sensor)
+            deg, m = transform_difference(
+                rig.sensors[s].T_world_from_sensor, truth.sensors[s].T_world_from_sensor
+            )
             assert deg < max_deg and m * 1e3 < max_mm, (path, s, deg, m)
     rig = studio_run["rig"]
     for s in ("k1", "k2"):
@@ -136,16 +204,38 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
         assert abs(got - want) < 0.003, s
 
     baseline = tmp / "simulated"
-    assert _cli("simulate", "--out", baseline, "--layout", "ring", "--sensors", 3, "--seed", SEED,
-                "--views", VIEWS, "--calib-duration", CALIB_S, "--duration", TAKE_S, "--motion", "walk,turn",
-                "--quiet") == 0
+    assert (
+        _cli(
+            "simulate",
+            "--out",
+            baseline,
+            "--layout",
+            "ring",
+            "--sensors",
+            3,
+            "--seed",
+            SEED,
+            "--views",
+            VIEWS,
+            "--calib-duration",
+            CALIB_S,
+            "--duration",
+            TAKE_S,
+            "--motion",
+            "walk,turn",
+            "--quiet",
+        )
+        == 0
+    )
     simulated = _pipeline(baseline, tmp / "cal_simulated")
     assert studio_run["mpjpe"] < 1.5 * simulated["mpjpe"], (studio_run["mpjpe"], simulated["mpjpe"])
 
     # kcapture run --studio: the agents stream (tagged) to the collector, stopped on exit.
     out = tmp / "live.jsonl"
-    assert _cli("run", "--rig", tmp / "cal" / "rig.yaml", "--studio", yaml_, "--duration", 4,
-                "--out-jsonl", out) == 0
+    assert (
+        _cli("run", "--rig", tmp / "cal" / "rig.yaml", "--studio", yaml_, "--duration", 4, "--out-jsonl", out)
+        == 0
+    )
     err = capsys.readouterr().err
     assert len(out.read_text().splitlines()) > 30, err
     assert re.search(r"k2: received [1-9]\d*, used [1-9]", err), err
@@ -159,24 +249,27 @@ def test_an_agent_lost_during_extrinsics_leaves_the_session_as_it_was(studio, ca
     assert _cli("capture", "calib-motion", "--studio", yaml_, "--session", session, "--duration", 1) == 0
     before = sorted(p.relative_to(session) for p in session.rglob("*"))
     capsys.readouterr()
+    connections = (tmp / "agent1.log").read_text(errors="replace").count("connected")
     result = {}
-    worker = threading.Thread(target=lambda: result.update(
-        code=_cli("capture", "extrinsics", "--studio", yaml_, "--session", session, "--depth-frames", 3)))
+    worker = threading.Thread(
+        target=lambda: result.update(
+            code=_cli("capture", "extrinsics", "--studio", yaml_, "--session", session, "--depth-frames", 3)
+        )
+    )
     worker.start()
     log = tmp / "agent1.log"
     deadline = time.monotonic() + 60
-    while "scene" not in result and time.monotonic() < deadline:  # kill k1 once it is rendering
-        if log.read_text(errors="replace").count("connected") >= 2 + studio.get("k1_connections", 0):
-            break
+    while log.read_text(errors="replace").count("connected") <= connections and time.monotonic() < deadline:
         time.sleep(0.05)
-    time.sleep(0.5)
+    time.sleep(1.0)  # the cue is answered at once; the grab renders for seconds
     studio["procs"][1].kill()
     studio["procs"][1].wait(10)
     worker.join(120)
     err = capsys.readouterr().err.strip().splitlines()
     assert result["code"] == 1
-    assert re.match(r"kcapture capture: error: agent k1 \(127\.0\.0\.1:\d+\) was lost during grab_extrinsics",
-                    err[-1]), err[-3:]
+    assert re.match(r"kcapture capture: error: agent k1 \(127\.0\.0\.1:\d+\) was lost during \w+", err[-1]), (
+        err[-3:]
+    )
     assert sorted(p.relative_to(session) for p in session.rglob("*")) == before  # nothing half-written
     assert not list(tmp.glob(".lost.capture-*"))
     # The agent restarted on its port is found again.

@@ -38,7 +38,7 @@ log = logging.getLogger(__name__)
 
 IDLE_S: Final = 20.0  # length of one idle loop of the people
 IDLE_MOTIONS: Final = ("walk", "turn", "arms")
-HOLD_S: Final = 0.4  # the carried intrinsics board holds each pose this long
+HOLD_S: Final = 0.25  # the carried intrinsics board holds each pose this long
 N_SCRIPTED_VIEWS: Final = 48  # poses of the carried board before the script repeats
 MAX_SEGMENTS: Final = 4  # simulated stretches of people kept in memory
 CUE_CLEAR_S: Final = 10.0  # the room is empty this long before and after a cued recording

@@ -100,7 +100,7 @@ class AgentClient:
             reply = self._wait_reply(1, timeout_s)
         except control.ControlError as e:
             self.close()
-            hint = " (wrong studio token?)" if e.reason in ("bad_tag", "refused") else ""
+            hint = " (wrong studio token?)" if "bad_tag" in (e.reason, str(e).rsplit(" ", 1)[-1]) else ""
             raise self._lost(f"{e}{hint}") from e
         except (OSError, ValueError) as e:
             self.close()

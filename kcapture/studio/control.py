@@ -203,7 +203,7 @@ class Channel:
         message = parse(head, body, blob)
         if message.type == "refused" and message.tag == _ZERO_TAG:
             raise ControlError(
-                "refused", f"the agent refused the connection: {str(message.body.get('reason', '?'))[:80]}"
+                "refused", f"refused the connection: {str(message.body.get('reason', '?'))[:80]}"
             )
         verify(
             message,
