@@ -156,7 +156,16 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
     yaml_ = tmp / "studio.yaml"
     assert (
         _cli(
-            "capture", "intrinsics", "--studio", yaml_, "--session", session, "--views", VIEWS, "--every", 0.25
+            "capture",
+            "intrinsics",
+            "--studio",
+            yaml_,
+            "--session",
+            session,
+            "--views",
+            VIEWS,
+            "--every",
+            0.25,
         )
         == 0
     )
