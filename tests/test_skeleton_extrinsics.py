@@ -44,12 +44,13 @@ def assert_close_to_truth(rig_of: dict, offsets: dict, truth: Rig, deg_tol: floa
 
 @pytest.fixture(scope="module")
 def front_back(tmp_path_factory) -> Path:
-    return simulate(tmp_path_factory.mktemp("fb") / "session", "front-back", 2, images=True)
+    return simulate(tmp_path_factory.mktemp("fb") / "session", "front-back", 2)
 
 
 @pytest.fixture(scope="module")
 def arc(tmp_path_factory) -> tuple[Path, dict, Rig]:
-    root = simulate(tmp_path_factory.mktemp("arc") / "session", "arc", 3)
+    """An arc of 3 with depth frames (for --icp): the depth constrains ICP there."""
+    root = simulate(tmp_path_factory.mktemp("arc") / "session", "arc", 3, images=True)
     truth = read_rig(root / "truth" / "rig.yaml")
     return root, session_tracks(read_session(root), truth.names), truth
 
@@ -59,25 +60,32 @@ def calibrate(root: Path, out: Path, *extra: str) -> int:
                  str(root / "truth"), "--out", str(out), *extra])
 
 
-def test_front_back_from_skeletons_then_icp(front_back, tmp_path, capsys):
+def test_front_back_from_skeletons_cli(front_back, tmp_path, capsys):
     truth = read_rig(front_back / "truth" / "rig.yaml")
     out = tmp_path / "rig.yaml"
     assert calibrate(front_back, out) == 0
     rig = read_rig(out)
     assert rig.world == "k0" and {s.source for s in rig.sensors.values()} == {"skeleton"}
+    intrinsics = (out.parent / rig.sensors["k1"].intrinsics).resolve()
+    assert intrinsics == (front_back / "truth" / "k1.yaml").resolve()
     assert_close_to_truth({n: s.T_world_from_sensor for n, s in rig.sensors.items()},
                           {n: s.time_offset for n, s in rig.sensors.items()}, truth, SKELETON_DEG, SKELETON_M)
     k1 = rig.sensors["k1"]
     assert k1.skeleton["frames"] > 0.9 * CALIB_S * 30 and 10 < k1.skeleton["residual_mm"] < 150
     printed = capsys.readouterr()
     assert "skeleton" in printed.out and "mirrored" in printed.err
-    out_icp = tmp_path / "rig_icp.yaml"
-    assert calibrate(front_back, out_icp, "--icp") == 0
-    rig = read_rig(out_icp)
+
+
+def test_arc_from_skeletons_then_icp_cli(arc, tmp_path, capsys):
+    root, _, truth = arc
+    out = tmp_path / "rig.yaml"
+    assert calibrate(root, out, "--icp") == 0
+    rig = read_rig(out)
+    assert {rig.sensors[n].source for n in ("k1", "k2")} == {"icp"}  # the depth constrains every pair
     assert_close_to_truth({n: s.T_world_from_sensor for n, s in rig.sensors.items()},
                           {n: s.time_offset for n, s in rig.sensors.items()}, truth, ICP_DEG, ICP_M)
     assert rig.sensors["k1"].icp is not None and rig.sensors["k1"].skeleton is not None
-    assert "icp k1 -> k0" in capsys.readouterr().err
+    assert "pose graph" in capsys.readouterr().err
 
 
 def test_back_view_converges_only_with_left_right_mirroring(front_back):
@@ -145,6 +153,15 @@ def test_check_flags_a_moved_sensor_and_stays_quiet_on_the_true_rig(arc, tmp_pat
         assert float(rows[pair][5]) > 50  # mm
     assert rows["k0-k1"][-1] != "moved?"
     assert "warning: k2 seems to have moved" in printed.err
+
+
+def test_check_of_an_unsynchronised_rig_flags_the_clock_not_the_pose(front_back, capsys):
+    truth = read_rig(front_back / "truth" / "rig.yaml")  # k1's clock is 0.41 s off the main's
+    poses = {n: s.T_world_from_sensor for n, s in truth.sensors.items()}
+    (check,) = check_rig(session_tracks(read_session(front_back), truth.names), poses, {"k0": 0.0, "k1": 0.0})
+    assert check.clock and not check.moved, check
+    assert check.offset_s == pytest.approx(truth.sensors["k1"].time_offset, abs=OFFSET_S)
+    assert check.median_m > 0.1  # the joints under the rig's wrong offsets disagree
 
 
 def test_bad_input_one_line(arc, tmp_path, capsys):

@@ -61,7 +61,6 @@ OUTLIER_CHI2: Final = 16.0  # d^2 / sigma^2 beyond this (chi-square, 3 dof, p ~ 
 CHI2_3_MEDIAN: Final = 2.366  # median of a chi-square with 3 degrees of freedom
 MIN_SIGMA_SAMPLES: Final = 20  # joint residuals needed to replace a joint's prior noise by its own
 GRID_FRAME_STEP: Final = 3  # the offset search scores every third frame of a (neighbours are alike)
-CHECK_WINDOW_S: Final = 0.25  # the cross-check's offset search around the rig's own offsets
 EQ3_WINDOW_S: Final = 0.2  # eq. 3's window around the rigid-fit search's offset (a few frames off at most)
 _LEFT: Final = np.array([left for left, _ in MIRROR_PAIRS])
 _RIGHT: Final = np.array([right for _, right in MIRROR_PAIRS])
@@ -80,7 +79,8 @@ class SkeletonOptions:
     frame's labelling (off only to show what it buys); min_frames: inlier frame pairs a pair needs;
     max_gap_frames: the widest gap (frames) interpolated over; max_correspondences: joint pairs per
     sensor pair in the joint optimisation (an even subsample beyond); moved_deg, moved_m: a suggested
-    correction beyond either means a sensor moved (cross-check); seed: RANSAC's generator.
+    correction beyond either means a sensor moved (cross-check); clock_s: a clock correction beyond it
+    means the rig's time offsets are stale (cross-check); seed: RANSAC's generator.
     """
 
     fps: float = 30.0
@@ -96,6 +96,7 @@ class SkeletonOptions:
     max_correspondences: int = 3000
     moved_deg: float = 2.0
     moved_m: float = 0.05
+    clock_s: float = 0.010
     seed: int = 0
 
     def __post_init__(self):
@@ -647,7 +648,8 @@ def _sensor_fits(names: list[str], T: dict, offsets: dict, pairs: dict, mirror: 
 class PairCheck:
     """One pair under a rig: frames paired; median_m, p90_m: Tracked joints' disagreement under the
     rig (each frame in its better labelling); correction_deg, correction_m: the skeleton fit against
-    the rig's T_a_from_b; offset_s: the skeletons' clock correction (rel_offset - the rig's); moved."""
+    the rig's T_a_from_b; offset_s: the skeletons' clock correction (rel_offset - the rig's); moved: the
+    correction is beyond options.moved_deg or moved_m; clock: |offset_s| is beyond options.clock_s."""
 
     a: str
     b: str
@@ -658,6 +660,7 @@ class PairCheck:
     correction_m: float
     offset_s: float
     moved: bool
+    clock: bool
 
 
 def check_rig(tracks: dict[str, Track], T_world_from_sensor: dict[str, np.ndarray],
@@ -668,8 +671,7 @@ def check_rig(tracks: dict[str, Track], T_world_from_sensor: dict[str, np.ndarra
     options.moved_deg or moved_m). Pairs with too few shared frames are left out."""
     names = [n for n in tracks if n in T_world_from_sensor]
     views = {n: view_from_track(tracks[n]) for n in names}
-    # a rig's offsets come from calibrate-sync or this path: a narrower search, one alternation
-    search = replace(options, f_max_s=min(options.f_max_s, CHECK_WINDOW_S), alternations=1)
+    search = replace(options, alternations=1)  # the check's fit needs no last tenth of a millisecond
     out = []
     for i, a in enumerate(names):
         for b in names[i + 1:]:
@@ -681,14 +683,19 @@ def check_rig(tracks: dict[str, Track], T_world_from_sensor: dict[str, np.ndarra
                 continue
             lab = _labelled(p, T_rig, PRIOR_SIGMA_M ** 2, options.mirror)
             d = np.sqrt(lab.d2[np.isfinite(lab.d2)])
+            # the fit's offset search starts from the arrival times where known: a rig whose offsets
+            # were never synchronised (a marker rig without calibrate-sync) is still checked fairly
+            prior = prior_from_arrivals(tracks[a], tracks[b])
             try:
-                fit = fit_pair(tracks[a], tracks[b], (a, b), rel, options=search)
+                fit = fit_pair(tracks[a], tracks[b], (a, b), prior if np.isfinite(prior) else rel,
+                               options=search)
             except CalibrationError as e:
                 log.info("check %s-%s: no skeleton fit (%s)", a, b, e)
                 continue
             deg, m = transform_difference(T_rig, fit.T_a_from_b)
             out.append(PairCheck(a, b, len(p), float(np.median(d)), float(np.percentile(d, 90)), deg, m,
-                                 fit.rel_offset - rel, deg > options.moved_deg or m > options.moved_m))
+                                 fit.rel_offset - rel, deg > options.moved_deg or m > options.moved_m,
+                                 abs(fit.rel_offset - rel) > options.clock_s))
     return out
 
 

@@ -95,11 +95,15 @@ def run_skeletons(args: argparse.Namespace) -> int:
             print(f"{c.a + '-' + c.b:10} {c.frames:6d} {c.median_m * 1000:9.0f} {c.p90_m * 1000:7.0f}  "
                   f"{c.correction_deg:13.2f} {c.correction_m * 1000:6.0f} {c.offset_s * 1000:+8.1f}"
                   f"{'  moved?' if c.moved else ''}")
+        for c in result.pairs:
+            if c.clock:
+                _log(f"warning: {c.a}-{c.b}: the rig's clock offsets are {c.offset_s * 1000:+.0f} ms off "
+                     f"(rerun calibrate-sync)")
         for n in result.moved:
             _log(f"warning: {n} seems to have moved since {args.rig} was calibrated (recalibrate it)")
         if not result.moved and any(c.moved for c in result.pairs):
             _log("warning: the skeletons disagree with the rig (see the pairs marked moved?)")
-        if not any(c.moved for c in result.pairs):
+        if not any(c.moved or c.clock for c in result.pairs):
             _log(f"rig {args.rig} agrees with the skeletons of {args.take}")
         return 0
     out = calibrate_session_from_skeletons(session, args.take, rig, icp=args.icp,
