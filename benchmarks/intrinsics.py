@@ -1,6 +1,6 @@
 """Intrinsic calibration: kcapture (robust) against plain OpenCV, and the time for 30 views.
 
-Run: .venv/bin/python benchmarks/intrinsics.py [--seeds 3] [--skip-hd]
+Run: .venv/bin/python benchmarks/intrinsics.py [--seeds 3] [--skip-hd] [--strays SEEDS] [--memory]
 
 1. Accuracy with spoiled views. Per seed, 27 simulated 16-bit IR views (512 x 424, with the simulator's
    empty and partial views) plus 3 spoiled ones: the board moved while the image was read out (rolling
@@ -9,6 +9,12 @@ Run: .venv/bin/python benchmarks/intrinsics.py [--seeds 3] [--skip-hd]
    6 corners, no rejection. Both read the images with kcapture's load_gray, so the comparison isolates the
    robust rejection. Prints the focal-length errors against the truth and their ratio.
 2. Speed: detection plus calibration of 30 views at 512 x 424 and at 1920 x 1080, both pipelines.
+3. --strays S: over S seeds, 30 good simulated views plus 3 tilted (>= 20 deg) views of a camera with a
+   3, 6 and 10 % longer focal length: strays rejected, good views rejected by influence, and the fx
+   error of kcapture and of plain OpenCV on the same detections.
+4. --memory: peak resident memory and time of OpenCV's calibrateCameraExtended against kcapture's
+   linear-memory fit (kcapture.calibration.zhang) on 100 to 800 synthetic views, each in a fresh
+   subprocess (ru_maxrss), and the ratio of the two at each size.
 """
 
 from __future__ import annotations
@@ -137,13 +143,130 @@ def speed(skip_hd: bool) -> None:
         print(f"{w:>5}x{h:<4} {t_plain:7.2f} {t_k:9.2f} {t_k / t_plain:6.2f}")
 
 
+def _detect(images: dict) -> dict:
+    from kcapture.calibration.detection import BoardNotFound, detect_board, normalize_contrast
+
+    out = {}
+    for name, img in images.items():
+        try:
+            out[name] = detect_board(normalize_contrast(img), BOARD)
+        except BoardNotFound as e:
+            out[name] = e.reason
+    return out
+
+
+def strays(seeds: int) -> None:
+    from kcapture.transforms import rotation_angle_deg
+
+    print("\n3. 30 good views + 3 tilted views of a camera with a longer focal length (512 x 424)")
+    print(f"{'seed':>4} {'longer':>6} {'strays rejected':>16} {'good rejected':>14} {'kcapture fx %':>14} "
+          f"{'plain fx %':>11}")
+    worst = {}
+    for seed in range(seeds):
+        rng = np.random.default_rng(seed)
+        poses = [T for T in sample_intrinsic_views(BOARD, IR, 40, rng) if T is not None][:30]
+        good = _detect({f"g{i:02d}": render_board_image(BOARD, IR, T, rng, supersample=2)
+                        for i, T in enumerate(poses)})
+        for pct in (3, 6, 10):
+            other = IR.with_(fx=IR.fx * (1 + pct / 100), fy=IR.fy * (1 + pct / 100))
+            r2 = np.random.default_rng(1000 * seed + pct)
+            tilted = []
+            while len(tilted) < 3:
+                tilted += [T for T in sample_intrinsic_views(BOARD, other, 9, r2)
+                           if T is not None and rotation_angle_deg(T[:3, :3]) >= 20][:3 - len(tilted)]
+            views = {**good, **_detect({f"s{i}": render_board_image(BOARD, other, T, r2, supersample=2)
+                                        for i, T in enumerate(tilted)})}
+            result = calibrate(views, IR.image_size, BOARD)
+            dets = [v for v in views.values() if not isinstance(v, str)]
+            _, K, _, _, _ = cv2.calibrateCamera([d.object_points.astype(np.float32) for d in dets],
+                                                [d.image_points.astype(np.float32) for d in dets],
+                                                IR.image_size, None, None)
+            n_s = sum(n.startswith("s") for n in result.views_rejected)
+            n_g = sum(n.startswith("g") and r.startswith("influence")
+                      for n, r in result.views_rejected.items())
+            e_k, e_p = 100 * (result.intrinsics.fx / IR.fx - 1), 100 * (K[0, 0] / IR.fx - 1)
+            w = worst.setdefault(pct, [3, 0, 0.0, 0.0])
+            worst[pct] = [min(w[0], n_s), max(w[1], n_g), max(w[2], abs(e_k)), max(w[3], abs(e_p))]
+            print(f"{seed:>4} {pct:>5}% {n_s:>14}/3 {n_g:>14} {e_k:14.3f} {e_p:11.3f}", flush=True)
+    for pct, (n_s, n_g, e_k, e_p) in worst.items():
+        print(f"worst over {seeds} seeds, {pct} %: fewest strays rejected {n_s}/3, most good views rejected "
+              f"{n_g}, largest |fx error| kcapture {e_k:.3f} %, plain OpenCV {e_p:.3f} %")
+
+
+_MEMORY_CHILD = """
+import resource, sys, time
+import numpy as np
+sys.path.insert(0, {root!r})
+from benchmarks.intrinsics import synthetic_detections
+n, which = int(sys.argv[1]), sys.argv[2]
+obj, img = synthetic_detections(n)
+t0 = time.perf_counter()
+if which == "opencv":
+    import cv2
+    cv2.calibrateCameraExtended([o.astype(np.float32) for o in obj], [i.astype(np.float32) for i in img],
+                                (512, 424), np.eye(3), None,
+                                criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12))
+else:
+    from kcapture.calibration.zhang import fit
+    fit(obj, img, (512, 424), "plumb_bob")
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, time.perf_counter() - t0)
+"""
+
+
+def synthetic_detections(n: int, seed: int = 0):
+    """n views of exact projected corners plus 0.1 px noise: (object points, image points) lists."""
+    from kcapture.formats.camera import project
+    from kcapture.transforms import apply
+
+    rng = np.random.default_rng(seed)
+    obj = BOARD.corner_points()
+    objs, imgs = [], []
+    while len(objs) < n:
+        for T in sample_intrinsic_views(BOARD, IR, 100, rng):
+            if T is None or len(objs) == n:
+                continue
+            img = project(IR, apply(T, obj)) + rng.normal(0, 0.1, (len(obj), 2))
+            ok = np.all((img >= 0) & (img <= np.array(IR.image_size) - 1), axis=1)
+            objs.append(obj[ok])
+            imgs.append(img[ok])
+    return objs, imgs
+
+
+def memory() -> None:
+    import subprocess
+
+    root = str(Path(__file__).resolve().parents[1])
+    code = _MEMORY_CHILD.format(root=root)
+    print("\n4. peak memory (MB, ru_maxrss of a fresh process) and time (s) of one calibration")
+    print(f"{'views':>6} {'OpenCV MB':>10} {'s':>7} {'kcapture MB':>12} {'s':>7} {'MB ratio':>9}")
+    for n in (100, 200, 400, 800):
+        row = {}
+        for which in ("opencv", "kcapture"):
+            if which == "opencv" and n > 200:  # quadratic: minutes and over a GB at 800 (issue 21)
+                row[which] = (float("nan"), float("nan"))
+                continue
+            out = subprocess.run([sys.executable, "-c", code, str(n), which], capture_output=True, text=True,
+                                 check=True).stdout.split()
+            row[which] = (float(out[0]), float(out[1]))
+        (mo, to), (mk, tk) = row["opencv"], row["kcapture"]
+        print(f"{n:>6} {mo:10.0f} {to:7.1f} {mk:12.0f} {tk:7.1f} {mo / mk:9.1f}", flush=True)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--skip-hd", action="store_true", help="time 512 x 424 only")
+    parser.add_argument("--strays", type=int, default=0, metavar="SEEDS", help="run part 3 over SEEDS seeds")
+    parser.add_argument("--memory", action="store_true", help="run part 4")
+    parser.add_argument("--only-new", action="store_true", help="parts 3 and 4 only")
     args = parser.parse_args()
-    accuracy(args.seeds)
-    speed(args.skip_hd)
+    if not args.only_new:
+        accuracy(args.seeds)
+        speed(args.skip_hd)
+    if args.strays:
+        strays(args.strays)
+    if args.memory:
+        memory()
     return 0
 
 

@@ -214,7 +214,7 @@ def test_pose_sigma_matches_monte_carlo():
 
 
 def test_correction_limits_from_marker_sigma():
-    from kcapture.calibration.registration import (
+    from kcapture.calibration.icp_stage import (
         MAX_CORRECTION_DEG,
         MAX_CORRECTION_M,
         SIGMA_LIMIT,

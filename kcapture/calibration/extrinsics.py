@@ -3,8 +3,10 @@ by depth ICP between the sensors (`kcapture.calibration.registration`).
 
 Marker stage: ChArUco corners in `extrinsics/ir.png` -> PnP (IPPE and SQPnP starts, Levenberg-Marquardt
 refinement, with the distortion) -> `T_cv_from_board` -> `T_board_from_sensor` through `T_cv_from_sensor`.
-The world is the main sensor's camera space (the paper's `A_n = K_0 K_n^-1`) or the board frame.
-All transforms (4, 4) float64, metres. The ICP stage itself is `kcapture.calibration.registration.icp_stage`;
+The world is the main sensor's camera space (the paper's `A_n = K_0 K_n^-1`), the board frame, or the
+floor frame (`kcapture.calibration.floor`: floor at y = 0, +Y up). Before the marker pose is trusted,
+IR and depth must agree (`agree_ir_depth`): a mirrored or shifted depth image is refused by name.
+All transforms (4, 4) float64, metres. The ICP stage itself is `kcapture.calibration.icp_stage`;
 `calibrate_session` runs both on a session folder.
 """
 
@@ -35,6 +37,9 @@ PLANE_SIGMA_PX: Final = 0.5  # corner noise assumed when weighing image against 
 PLANE_SIGMA_M: Final = 0.003  # depth noise of the board plane at a few metres
 PLANE_MAX_EXTRA_PX: Final = 0.5  # the depth-plane refinement is kept if the reprojection grows less
 PLANE_MIN_POINTS: Final = 200
+PLANE_BAND_M: Final = 0.05  # depth points this close to the marker pose's plane are the board's
+PLANE_MAX_POINTS: Final = 3000  # a random subset: the plane has 3 degrees of freedom, more adds only time
+PLANE_HUBER_SIGMAS: Final = 3.0  # residuals are in sigmas; Huber's loss turns linear beyond 3 sigma
 
 
 @dataclass(frozen=True)
@@ -125,7 +130,7 @@ def board_plane_points(board: Board, intr: Intrinsics, T_cv_from_board: np.ndarr
     w, h = board.size_m
     m = inset * board.square_length
     inside = ((local[:, 0] > m) & (local[:, 0] < w - m) & (local[:, 1] > m) & (local[:, 1] < h - m)
-              & (np.abs(local[:, 2]) < 0.05))
+              & (np.abs(local[:, 2]) < PLANE_BAND_M))
     return pts[ok][inside]
 
 
@@ -144,8 +149,8 @@ def refine_with_depth_plane(pose: MarkerPose, object_points: np.ndarray, image_p
     if len(plane_pts) < PLANE_MIN_POINTS:
         return replace(pose, plane_note=f"depth plane not used: {len(plane_pts)} board points in depth")
     rng = np.random.default_rng(0)
-    if len(plane_pts) > 3000:
-        plane_pts = plane_pts[rng.choice(len(plane_pts), 3000, replace=False)]
+    if len(plane_pts) > PLANE_MAX_POINTS:
+        plane_pts = plane_pts[rng.choice(len(plane_pts), PLANE_MAX_POINTS, replace=False)]
     obj = np.ascontiguousarray(object_points, np.float64).reshape(-1, 3)
     img = np.ascontiguousarray(image_points, np.float64).reshape(-1, 2)
 
@@ -159,7 +164,7 @@ def refine_with_depth_plane(pose: MarkerPose, object_points: np.ndarray, image_p
                                plane_residual(T) / PLANE_SIGMA_M])
 
     x0 = np.concatenate([rvec_from_rotation(pose.T_cv_from_board[:3, :3]), pose.T_cv_from_board[:3, 3]])
-    sol = least_squares(residuals, x0, loss="huber", f_scale=3.0)
+    sol = least_squares(residuals, x0, loss="huber", f_scale=PLANE_HUBER_SIGMAS)
     T = transform_from_rvec(sol.x[:3], sol.x[3:])
     rms = _rms_px(obj, img, intr, T)
     before = float(np.sqrt(np.mean(plane_residual(pose.T_cv_from_board) ** 2)))
@@ -181,7 +186,20 @@ def _stretch(image: np.ndarray, high_percentile: float) -> np.ndarray:
 
 def _detect_lenient(gray: np.ndarray, board: Board):
     """ChArUco corners interpolated from a single adjacent marker too (OpenCV's minMarkers = 1): on a
-    board far and foreshortened, often only one row of markers next to a corner decodes."""
+    board far and foreshortened, often only one row of markers next to a corner decodes. Tries the
+    same images as `detect_board` (inverted, mirrored) and returns the first with enough corners."""
+    from kcapture.calibration.detection import variants_to_try
+
+    for variant in variants_to_try(board):
+        image = 255 - gray if "inverted" in variant else gray
+        det = _detect_lenient_once(np.ascontiguousarray(image[:, ::-1] if "mirrored" in variant else image),
+                                   board)
+        if det is not None:
+            return replace(det, mirrored="mirrored" in variant, inverted="inverted" in variant)
+    return None
+
+
+def _detect_lenient_once(gray: np.ndarray, board: Board):
     import cv2
 
     from kcapture.calibration.detection import MIN_CORNERS, Detection
@@ -240,6 +258,9 @@ def read_depth(path, intr: Intrinsics) -> np.ndarray:
     return depth_mm_to_m(read_depth_png(path, intr.image_size))
 
 
+WORLDS: Final = ("main", "board", "floor")
+
+
 def world_poses(board_from_sensor: dict[str, np.ndarray], world: str, main: str) -> dict[str, np.ndarray]:
     """`T_world_from_sensor` per sensor from `T_board_from_sensor`; world is "board" or the main sensor."""
     if world == "board":
@@ -260,7 +281,8 @@ class ExtrinsicsOutcome:
     rig: object  # kcapture.formats.rig.Rig
     markers: dict[str, MarkerPose]
     T_start: dict[str, np.ndarray]
-    icp: object | None  # kcapture.calibration.registration.IcpStageResult
+    icp: object | None  # kcapture.calibration.icp_stage.IcpStageResult
+    floor: object | None = None  # kcapture.calibration.floor.FloorPlane with --world floor
 
 
 def find_intrinsics(name: str, session_root: Path, folder: Path | None) -> Path:
@@ -304,18 +326,23 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
             intr[n] = read_intrinsics(path)
         except FormatError as e:
             raise FormatError(f"{n}: {e}") from e
+    if world not in WORLDS:
+        raise ValueError(f"world: expected one of {', '.join(WORLDS)}, got {world!r}")
     markers: dict[str, MarkerPose] = {}
     depth: dict[str, np.ndarray] = {}
     for n in names:
         ext = session.extrinsics_dir(n)
         files = depth_files(ext)
+        frames = []
         if files:
             try:
-                depth[n] = icp_mod.average_depth([read_depth(f, intr[n]) for f in files])
+                frames = [read_depth(f, intr[n]) for f in files]
             except FormatError as e:
                 raise FormatError(f"{n}: {e}") from e
-        elif icp:
-            raise FormatError(f"{n}: {ext / 'depth.png'}: file not found (needed by --icp)")
+            depth[n] = icp_mod.average_depth(frames)
+        elif icp or world == "floor":
+            raise FormatError(f"{n}: {ext / 'depth.png'}: file not found (needed by "
+                              f"{'--icp' if icp else '--world floor'})")
         ir = ext / "ir.png"
         try:
             det = detect_world_board(ir, board)
@@ -327,6 +354,11 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
             continue
         except FormatError as e:
             raise FormatError(f"{n}: {e}") from e
+        if n in depth:
+            det = agree_ir_depth(n, ir, det, depth[n], dict(zip(files, frames)), intr[n], log)
+        elif det.mirrored:
+            log(f"{n}: board found in the mirrored {ir.name} and no depth to tell a mirrored image from a "
+                "board seen from behind: taken as a mirrored image")
         T, rms = solve_board_pose(det.object_points, det.image_points, intr[n])
         sigma_deg, sigma_m = pose_sigma(det.object_points, det.image_points, intr[n], T, rms)
         pose = MarkerPose(T, rms, det.n_corners, sigma_deg=sigma_deg, sigma_m=sigma_m)
@@ -334,18 +366,21 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
             pose = refine_with_depth_plane(pose, det.object_points, det.image_points, intr[n], board,
                                            depth[n])
         markers[n] = pose
-        log(f"{n}: {det.n_corners} corners{' (mirrored image)' if det.mirrored else ''}, reprojection "
-            f"{pose.reprojection_px:.2f} px; {pose.plane_note}")
-    T_start = world_poses({n: m.T_board_from_sensor for n, m in markers.items()}, world, session.main)
+        variant = f" ({det.variant} image)" if det.variant != "normal" else ""
+        log(f"{n}: {det.n_corners} corners{variant}, reprojection {pose.reprojection_px:.2f} px; "
+            f"{pose.plane_note}")
+    T_start = world_poses({n: m.T_board_from_sensor for n, m in markers.items()},
+                          "board" if world == "board" else "main", session.main)
     start_kind = {n: "marker" for n in T_start}
     for n in names:
         if n not in T_start:  # a coarse pose is given in the main sensor's frame (the paper's world)
             coarse = check_transform(session.sensor(n).coarse_T_world_from_sensor, f"{n}: coarse pose")
-            if world == "board" and session.main in T_start:
+            if world == "board" and session.main in T_start:  # ("floor" is levelled at the end)
                 coarse = T_start[session.main] @ coarse
             T_start[n], start_kind[n] = coarse, "coarse"
     stage = None
-    if icp or "coarse" in start_kind.values():
+    clouds = {}
+    if icp or "coarse" in start_kind.values() or world == "floor":
         for n in names:
             if n not in depth:
                 raise FormatError(f"{n}: {session.extrinsics_dir(n) / 'depth.png'}: file not found "
@@ -353,23 +388,98 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
         clouds = {n: icp_mod.depth_to_cloud(intr[n], depth[n]) for n in names}
         for n, c in clouds.items():
             log(f"{n}: depth cloud of {len(c)} points")
+    if icp or "coarse" in start_kind.values():
+        from kcapture.calibration.icp_stage import icp_stage
+
         sigma = {n: (m.sigma_deg, m.sigma_m) for n, m in markers.items()}
-        stage = icp_mod.icp_stage(clouds, T_start, start_kind, session.main, voxel_m, log, sigma)
+        stage = icp_stage(clouds, T_start, start_kind, session.main, voxel_m, log, sigma)
         for r in stage.sensors.values():
             if r.warning:
                 log(f"warning: {r.warning}")
+    T_final = {n: stage.sensors[n].T_final if stage else T_start[n] for n in names}
+    floor = None
+    if world == "floor":
+        T_floor_from_main, floor = level_with_floor(clouds, T_final, session.main, log)
+        T_final = {n: T_floor_from_main @ T for n, T in T_final.items()}
+        T_start = {n: T_floor_from_main @ T for n, T in T_start.items()}
     sensors = {}
     for s in session.sensors:
         r = stage.sensors[s.id] if stage else None
         rel = os.path.relpath(intr_paths[s.id].resolve(), Path(rig_path).resolve().parent)
         sensors[s.id] = SensorCalib(
-            s.id, s.sensor_id, r.T_final if r else T_start[s.id], intrinsics=rel,
+            s.id, s.sensor_id, T_final[s.id], intrinsics=rel,
             source=r.source if r else "marker", icp=r.icp if r and s.id != session.main else None,
             reprojection_px=markers[s.id].reprojection_px if s.id in markers else None)
-    rig = Rig(session.main if world == "main" else "board", sensors)
-    return ExtrinsicsOutcome(rig, markers, T_start, stage)
+    rig = Rig(session.main if world == "main" else world, sensors)
+    return ExtrinsicsOutcome(rig, markers, T_start, stage, floor)
+
+
+def level_with_floor(clouds: dict[str, np.ndarray], T_world_from_sensor: dict[str, np.ndarray], main: str,
+                     log: Callable[[str], None] = lambda s: None):
+    """(T_floor_from_world (4, 4), FloorPlane) from the sensors' depth clouds (`--world floor`)."""
+    from kcapture.calibration.floor import floor_frame
+
+    T, plane = floor_frame(clouds, T_world_from_sensor, main)
+    heights = ", ".join(f"{n} {h:.2f} m" for n, h in plane.heights_m.items())
+    log(f"floor: {plane.inliers} depth points within 1 cm of the plane (RMS {plane.rms_m * 1000:.1f} mm); "
+        f"sensor heights {heights}")
+    return T, plane
+
+
+def _board_mask(det, shape: tuple[int, int], grow: float = 1.6) -> np.ndarray:
+    """(h, w) bool: the board's area around its detected corners (their hull grown about its centre)."""
+    import cv2
+
+    pts = det.image_points
+    centre = pts.mean(axis=0)
+    hull = cv2.convexHull(((pts - centre) * grow + centre).astype(np.int32))
+    mask = np.zeros(shape, np.uint8)
+    cv2.fillConvexPoly(mask, hull, 1)
+    return mask.astype(bool)
+
+
+def agree_ir_depth(name: str, ir_path: Path, det, depth_m: np.ndarray, frames: dict, intr: Intrinsics,
+                   log: Callable[[str], None] = lambda s: None):
+    """Check that a sensor's IR and depth agree (`kcapture.calibration.ir_depth`) and settle what a
+    mirrored board detection means; returns the detection to use (its corners in the pixels of the
+    image that agrees with the depth).
+
+    A board found only in the mirrored IR is a mirrored IR image when the IR flipped back agrees with the
+    depth (or nothing tells), else a board seen from behind (`Detection.seen_from_behind`). A depth image
+    that is mirrored or shifted against the IR is refused: CalibrationError naming the file (each of
+    `frames`, {path: (h, w) metres}, is checked).
+    """
+    from kcapture.calibration.detection import read_image
+    from kcapture.calibration.ir_depth import check_ir_depth, ir_mirrored
+
+    ir = read_image(ir_path)
+    if ir.ndim == 3:
+        ir = ir.mean(axis=2)
+    mask = _board_mask(det, ir.shape)
+    if det.mirrored:
+        mirrored_ir = ir_mirrored(ir, depth_m, intr, mask[:, ::-1])
+        if mirrored_ir is False:
+            log(f"{name}: {ir_path.name}: the board is seen from behind (mirrored print, the IR agrees with "
+                "the depth as stored): its back face is used")
+            det = det.seen_from_behind(ir.shape[1])
+            mask = _board_mask(det, ir.shape)
+        else:
+            log(f"{name}: {ir_path.name} is mirrored left to right (the board decodes only flipped"
+                + (", and the IR flipped back agrees with the depth" if mirrored_ir else "")
+                + "): its corners are used un-mirrored; store IR images un-mirrored (formats.md)")
+            ir = ir[:, ::-1]
+    verdicts = {path: check_ir_depth(ir, d, intr, mask) for path, d in frames.items()}
+    bad = {path: v for path, v in verdicts.items() if v.kind in ("mirrored", "shifted")}
+    if bad:
+        path, verdict = next(iter(bad.items()))
+        others = f" (and {', '.join(p.name for p in list(bad)[1:])})" if len(bad) > 1 else ""
+        raise CalibrationError(f"{name}: {path}{others}: depth refused, {verdict.describe()}; store depth "
+                               "un-mirrored and aligned pixel for pixel with ir.png (formats.md section 6)")
+    verdict = next(iter(verdicts.values()))
+    log(f"{name}: IR and depth agree ({verdict.describe()})")
+    return det
 
 
 __all__ = ["calibrate_session", "ExtrinsicsOutcome", "find_intrinsics", "depth_files", "MarkerPose",
            "solve_board_pose", "detect_world_board", "read_depth", "refine_with_depth_plane",
-           "board_plane_points", "world_poses", "pose_sigma"]
+           "board_plane_points", "world_poses", "pose_sigma", "agree_ir_depth", "level_with_floor", "WORLDS"]

@@ -92,13 +92,14 @@ def coverage_cells(points: Sequence[np.ndarray], image_size: tuple[int, int],
 
 def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], board: Board,
               model: str = "plumb_bob", camera_name: str = "camera", min_views: int = 10,
-              fix_aspect_ratio: bool = False) -> IntrinsicsResult:
+              fix_aspect_ratio: bool = False, influence: bool = True) -> IntrinsicsResult:
     """Zhang calibration from per-view detections, dropping outlier views one at a time.
 
     views : {name: Detection, or the reason the view has no usable board}, in input order.
     After each fit the worst view is dropped while its RMS exceeds max(3 x median, median + 0.2 px),
     or else while its focal length, fitted with the other views' intrinsics, is more than max(4, 4 x
-    the median) of its standard deviations off (its influence), and at least `min_views` remain. Raises
+    the median) of its standard deviations off (its influence; `influence=False` leaves this rule out),
+    and at least `min_views` remain. Raises
     CalibrationError with counts when fewer than `min_views` views have a usable board.
     """
     import cv2
@@ -132,7 +133,7 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
         reason = None
         if per_view[worst] > threshold:
             reason = f"outlier: {per_view[worst]:.2f} px > {threshold:.2f} px"
-        elif len(kept) > 3:
+        elif influence and len(kept) > 3:
             z = f.focal_z
             limit = max(INFLUENCE_MIN_SIGMA, INFLUENCE_FACTOR * float(np.median(z)))
             worst = int(np.argmax(z))

@@ -18,8 +18,10 @@ def register(sub) -> None:
                    help="folder of <sensor>.yaml intrinsics (default: the session's calibration/, "
                         "else ./calibration/)")
     p.add_argument("--icp", action="store_true", help="refine the marker poses by depth ICP")
-    p.add_argument("--world", choices=("main", "board"), default="main",
-                   help="world frame: the main sensor's camera space (the paper) or the board")
+    p.add_argument("--world", choices=("main", "board", "floor"), default="main",
+                   help="world frame: the main sensor's camera space (the paper), the board, or the floor "
+                        "(RANSAC floor plane in the depth: floor at y = 0, +Y up, origin under the main "
+                        "sensor, +Z along its view)")
     p.add_argument("--out", type=Path, default=Path("calibration/rig.yaml"), help="rig file to write")
     p.add_argument("--voxel", type=float, default=None,
                    help="coarsest ICP voxel size in metres (scales v, v/2, v/4; default 0.08)")

@@ -17,7 +17,14 @@ import open3d as o3d
 from kcapture.formats.board import Board
 from kcapture.formats.camera import Intrinsics, pixel_rays, project
 from kcapture.formats.fileio import atomic_write_bytes
-from kcapture.transforms import T_cv_from_sensor, T_sensor_from_cv, check_transform, invert
+from kcapture.transforms import (
+    T_cv_from_sensor,
+    T_sensor_from_cv,
+    check_transform,
+    invert,
+    make_transform,
+    rotation_from_axis_angle,
+)
 
 DEPTH_MIN_M: Final = 0.5  # Kinect v2 depth range (design.md)
 DEPTH_MAX_M: Final = 4.5
@@ -329,13 +336,15 @@ def write_extrinsic_views(sensor_dir: str | os.PathLike, board: Board, intr: Int
 
 def write_extrinsics_session(root: str | os.PathLike, layout_name: str = "front-back", n_sensors: int = 2,
                              seed: int = 0, board: Board = WORLD_BOARD, board_pose=None,
-                             n_depth: int = 2) -> dict:
+                             n_depth: int = 2, tilt_deg: dict[int, float] | None = None) -> dict:
     """A session with only the extrinsics views (no takes, no intrinsic views) and true intrinsics in
     truth/, for tests and benchmarks of calibrate-extrinsics.
 
     board_pose : optional callable (list of T_room_from_sensor) -> T_room_from_board (default: on the
-    floor, `world_board_pose`). Returns {"world": name -> true T_world_from_sensor (world = k0),
-    "board": name -> true T_board_from_sensor}.
+    floor, `world_board_pose`). tilt_deg : {sensor index: degrees} tilts those sensors further down
+    (about their own x axis) after the layout placed them. Returns {"world": name -> true
+    T_world_from_sensor (world = k0), "board": name -> true T_board_from_sensor, "room": name -> true
+    T_room_from_sensor (the room: floor at y = 0, +Y up)}.
     """
     from kcapture.formats.board import write_board
     from kcapture.formats.camera import write_intrinsics
@@ -345,6 +354,9 @@ def write_extrinsics_session(root: str | os.PathLike, layout_name: str = "front-
     root = Path(root)
     rng = np.random.default_rng(seed)
     poses = layout.sensor_poses(layout_name, n_sensors, rng)
+    for i, deg in (tilt_deg or {}).items():
+        poses[i] = poses[i] @ make_transform(rotation_from_axis_angle(np.array([1.0, 0.0, 0.0]),
+                                                                      np.radians(deg)), np.zeros(3))
     intr = [layout.unit_intrinsics(rng, f"k{i}") for i in range(n_sensors)]
     T_room_from_board = (board_pose or (lambda p: world_board_pose(p, board)))(poses)
     room = raycasting_scene(make_room(rng, board, T_room_from_board, sensors_T_room_from_sensor=poses))
@@ -356,7 +368,8 @@ def write_extrinsics_session(root: str | os.PathLike, layout_name: str = "front-
     sensors = tuple(SessionSensor(f"k{i}", i) for i in range(n_sensors))
     write_session(Session(root, "k0", "board.yaml", sensors, 30.0, "world_board.yaml"))
     return {"world": {f"k{i}": invert(poses[0]) @ poses[i] for i in range(n_sensors)},
-            "board": {f"k{i}": invert(T_room_from_board) @ poses[i] for i in range(n_sensors)}}
+            "board": {f"k{i}": invert(T_room_from_board) @ poses[i] for i in range(n_sensors)},
+            "room": {f"k{i}": poses[i] for i in range(n_sensors)}}
 
 
 __all__ = ["make_room", "write_extrinsics_session", "world_board_pose", "render_depth",

@@ -1,0 +1,353 @@
+"""Calibration that survives real boards and real mistakes (issue 16): inverted and mirrored prints, stray
+views from another camera, videos, IR/depth disagreement, a level floor. Simulated truth and the public
+real sets in ../shared/data (skipped when absent)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kcapture.calibration.detection import BoardNotFound, detect_board, normalize_contrast
+from kcapture.calibration.intrinsics import calibrate, detect_images, find_images
+from kcapture.cli import main
+from kcapture.formats.board import Board, write_board
+from kcapture.formats.camera import Intrinsics, read_intrinsics
+from kcapture.formats.images import read_image
+from kcapture.formats.rig import read_rig
+from kcapture.simulator import scene
+from kcapture.simulator.boards import render_board_image, sample_intrinsic_views
+from kcapture.transforms import invert, rotation_angle_deg, transform_difference
+
+BOARD = Board()
+IR = Intrinsics((512, 424), 366.1, 365.2, 256.3, 207.9, (0.088, -0.262, 0.0004, -0.0002, 0.091), "k0_ir")
+VARIANTS = {
+    "inverted": lambda g: 255 - g,
+    "mirrored": lambda g: np.ascontiguousarray(g[:, ::-1]),
+    "inverted-mirrored": lambda g: np.ascontiguousarray(255 - g[:, ::-1]),
+}
+
+
+def detect_all(grays: dict[str, np.ndarray], board: Board) -> dict:
+    views = {}
+    for name, gray in grays.items():
+        try:
+            views[name] = detect_board(gray, board)
+        except BoardNotFound as e:
+            views[name] = e.reason
+    return views
+
+
+def params(intr: Intrinsics) -> np.ndarray:
+    return np.array([intr.fx, intr.fy, intr.cx, intr.cy])
+
+
+def assert_same_intrinsics(found: Intrinsics, ref: Intrinsics, rel: float = 0.001, mirror_width=None):
+    """fx, fy, cx, cy within `rel` (0.1 %); mirror_width: compare cx with the mirror camera's."""
+    want = params(ref)
+    if mirror_width is not None:
+        want[2] = mirror_width - 1 - want[2]
+    assert np.all(np.abs(params(found) / want - 1) < rel), (params(found), want)
+
+
+# -- inverted and mirrored copies: simulated views ----------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sim_grays():
+    rng = np.random.default_rng(21)
+    poses = sample_intrinsic_views(BOARD, IR, 18, rng)
+    return {f"v{i:02d}.png": normalize_contrast(render_board_image(BOARD, IR, T, rng, supersample=2))
+            for i, T in enumerate(poses)}
+
+
+def test_inverted_and_mirrored_copies_of_simulated_views_give_the_same_intrinsics(sim_grays):
+    original = calibrate(detect_all(sim_grays, BOARD), IR.image_size, BOARD).intrinsics
+    for variant, op in VARIANTS.items():
+        views = detect_all({n: op(g) for n, g in sim_grays.items()}, BOARD)
+        found = [v for v in views.values() if not isinstance(v, str)]
+        assert found and all(v.variant == variant for v in found)
+        assert_same_intrinsics(calibrate(views, IR.image_size, BOARD).intrinsics, original)
+
+
+def test_pinned_inverted_board_tries_only_inverted_images(sim_grays):
+    gray = next(g for n, g in sim_grays.items() if n == "v01.png")
+    pinned = Board(inverted=True)
+    assert detect_board(255 - gray, pinned).variant == "inverted"
+    assert detect_board(np.ascontiguousarray(255 - gray[:, ::-1]), pinned).variant == "inverted-mirrored"
+    with pytest.raises(BoardNotFound):
+        detect_board(gray, pinned)  # a normal print is not looked for
+    with pytest.raises(BoardNotFound):
+        detect_board(255 - gray, Board(inverted=False))
+
+
+def test_inverted_key_round_trips_through_board_yaml(tmp_path):
+    from kcapture.formats.board import read_board
+
+    write_board(tmp_path / "b.yaml", Board(inverted=True))
+    assert read_board(tmp_path / "b.yaml").inverted is True
+    write_board(tmp_path / "c.yaml", Board())
+    assert "inverted" not in (tmp_path / "c.yaml").read_text()
+
+
+def test_seen_from_behind_maps_corners_back_to_the_file_pixels(sim_grays):
+    gray = sim_grays["v01.png"]
+    plain = detect_board(gray, BOARD)
+    flipped = detect_board(np.ascontiguousarray(gray[:, ::-1]), BOARD)
+    assert flipped.mirrored
+    np.testing.assert_allclose(flipped.image_points, plain.image_points, atol=0.05)  # un-mirrored pixels
+    behind = flipped.seen_from_behind(512)
+    np.testing.assert_allclose(behind.image_points[:, 0], 511 - plain.image_points[:, 0], atol=0.05)
+    np.testing.assert_array_equal(behind.object_points, plain.object_points)
+
+
+# -- inverted and mirrored copies: the public real sets ----------------------------------------------------
+
+REAL_SETS = {
+    "charuco_opencv_tutorial": (Board("charuco", 5, 7, 0.04, 0.02, "DICT_6X6_250"), {}, 4),
+    "chessboard_opencv_left": (Board("chessboard", 10, 7, 0.025, 0.0, "", False),
+                               {"fix_aspect_ratio": True}, 10),
+    "chessboard_pose2sim_4cam/int_cam01_img": (Board("chessboard", 5, 8, 0.06, 0.0, "", False), {}, 5),
+}
+
+
+def real_set(shared_data: Path, name: str):
+    from kcapture.calibration.detection import load_gray
+
+    board, kw, min_views = REAL_SETS[name]
+    paths = find_images(shared_data / name)
+    return board, kw, min_views, {p.name: load_gray(p) for p in paths}
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if "chessboard" in n else [])
+                                  for n in REAL_SETS])
+def test_inverted_and_mirrored_copies_of_real_sets(shared_data, name):
+    board, kw, min_views, grays = real_set(shared_data, name)
+    width = next(iter(grays.values())).shape[1]
+    # The detector is on trial here, not the rejection rules: OpenCV's chessboard corners of a mirrored
+    # photo differ from the mirrored corners by up to 0.1 px, which moved left02.jpg's influence from
+    # below to just above its limit (docs/calibration.md).
+    original = calibrate(detect_all(grays, board), (width, next(iter(grays.values())).shape[0]), board,
+                         min_views=min_views, influence=False, **kw)
+    size = original.intrinsics.image_size
+    for variant in ("inverted", "mirrored"):
+        views = detect_all({n: VARIANTS[variant](g) for n, g in grays.items()}, board)
+        found = calibrate(views, size, board, min_views=min_views, influence=False, **kw)
+        assert set(found.views_used) == set(original.views_used), variant
+        # A chessboard is its own mirror image: its mirrored copy is the mirror camera's (cx -> w - 1 - cx).
+        mirror = width if variant == "mirrored" and not board.has_markers else None
+        assert_same_intrinsics(found.intrinsics, original.intrinsics, mirror_width=mirror)
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if "pose2sim" in n else [])
+                                  for n in REAL_SETS])
+def test_influence_rule_rejects_no_good_view_of_the_real_sets(shared_data, name):
+    board, kw, min_views, _ = real_set(shared_data, name)
+    size, views = detect_images(find_images(shared_data / name), board)
+    old = calibrate(views, size, board, min_views=min_views, influence=False, **kw)
+    new = calibrate(views, size, board, min_views=min_views, **kw)
+    assert new.views_used == old.views_used  # none newly rejected (docs/calibration.md lists the sets)
+
+
+# -- stray views from another camera ------------------------------------------------------------------------
+
+def tilted_poses(intr: Intrinsics, n: int, rng: np.random.Generator, min_tilt_deg: float = 20.0) -> list:
+    """n full-board poses tilted at least `min_tilt_deg` (a near-frontal view carries no focal length)."""
+    out = []
+    while len(out) < n:
+        for T in sample_intrinsic_views(BOARD, intr, 3 * n, rng):
+            if T is not None and rotation_angle_deg(T[:3, :3]) >= min_tilt_deg and len(out) < n:
+                out.append(T)
+    return out
+
+
+@pytest.fixture(scope="module")
+def good_views():
+    rng = np.random.default_rng(5)
+    poses = [T for T in sample_intrinsic_views(BOARD, IR, 40, rng) if T is not None][:30]
+    grays = {f"g{i:02d}.png": normalize_contrast(render_board_image(BOARD, IR, T, rng, supersample=2))
+             for i, T in enumerate(poses)}
+    return detect_all(grays, BOARD)
+
+
+@pytest.mark.parametrize("percent", [3, 6, 10])
+def test_stray_views_of_a_longer_focal_length_are_rejected_by_influence(good_views, percent):
+    other = IR.with_(fx=IR.fx * (1 + percent / 100), fy=IR.fy * (1 + percent / 100))
+    rng = np.random.default_rng(100 + percent)
+    strays = {f"stray{i}.png": normalize_contrast(render_board_image(BOARD, other, T, rng, supersample=2))
+              for i, T in enumerate(tilted_poses(other, 3, rng))}
+    views = {**good_views, **detect_all(strays, BOARD)}
+    assert sum(not isinstance(views[n], str) for n in strays) == 3
+    result = calibrate(views, IR.image_size, BOARD)
+    rejected = {n for n in result.views_rejected if n.startswith("stray")}
+    # A stray view's own focal length is known to 1-3 % only (one tilted board), so not every one can be
+    # told from a good view (benchmarks/intrinsics.py --strays: all 3 in 4 of 12 sets; docs/calibration.md);
+    # what holds over every seed measured: fx within 0.3 %, and from 6 % on at least one stray caught.
+    assert len(rejected) >= (1 if percent >= 6 else 0), result.views_rejected
+    assert all(result.views_rejected[n].startswith(("influence", "outlier")) for n in rejected)
+    good_rejected = [n for n, r in result.views_rejected.items()
+                     if n.startswith("g") and r.startswith("influence")]
+    assert len(good_rejected) <= 1, result.views_rejected
+    assert abs(result.intrinsics.fx / IR.fx - 1) < 0.003
+    assert abs(result.intrinsics.fy / IR.fy - 1) < 0.003
+
+
+# -- a video of the board -----------------------------------------------------------------------------------
+
+def test_video_calibrates_like_the_same_frames_as_stills(tmp_path, capsys):
+    import cv2
+
+    rng = np.random.default_rng(9)
+    frames = [normalize_contrast(render_board_image(BOARD, IR, T, rng, supersample=2))
+              for T in sample_intrinsic_views(BOARD, IR, 14, rng)]
+    video = tmp_path / "k0" / "intrinsics.avi"
+    video.parent.mkdir()
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"FFV1"), 30, IR.image_size, isColor=False)
+    assert writer.isOpened()
+    for f in frames:
+        writer.write(f)
+    writer.release()
+    stills = calibrate(detect_all({f"frame_{i:06d}": f for i, f in enumerate(frames)}, BOARD), IR.image_size,
+                       BOARD, min_views=8)
+    board_yaml = tmp_path / "board.yaml"
+    write_board(board_yaml, BOARD)
+    out = tmp_path / "k0.yaml"
+    assert main(["calibrate-intrinsics", "--images", str(video), "--every", "1", "--board", str(board_yaml),
+                 "--out", str(out), "--min-views", "8"]) == 0
+    found = read_intrinsics(out)
+    np.testing.assert_allclose(params(found), params(stills.intrinsics), rtol=1e-6)
+    assert list(found.views_rejected) == list(stills.views_rejected)  # frame indices name the views
+    assert "frame_0000" in capsys.readouterr().out
+    picked = tmp_path / "picked.yaml"
+    assert main(["calibrate-intrinsics", "--images", str(video), "--board", str(board_yaml),
+                 "--out", str(picked), "--min-views", "8"]) == 0
+    assert_same_intrinsics(read_intrinsics(picked), stills.intrinsics, rel=0.005)
+
+
+# -- factory intrinsics beside the views --------------------------------------------------------------------
+
+def test_report_against_factory_intrinsics(tmp_path, capsys, sim_grays):
+    import cv2
+
+    from kcapture.formats.camera import write_intrinsics
+
+    folder = tmp_path / "k0" / "intrinsics"
+    folder.mkdir(parents=True)
+    for name, gray in sim_grays.items():
+        cv2.imwrite(str(folder / name), gray)
+    factory = IR.with_(fx=IR.fx + 3.0, cx=IR.cx - 2.0)
+    write_intrinsics(tmp_path / "k0" / "factory_intrinsics.yaml", factory)
+    board_yaml = tmp_path / "board.yaml"
+    write_board(board_yaml, BOARD)
+    assert main(["calibrate-intrinsics", "--images", str(folder), "--board", str(board_yaml),
+                 "--out", str(tmp_path / "k0.yaml")]) == 0
+    text = capsys.readouterr().out
+    import re
+
+    fx_delta = float(re.search(r"fx 369\.10 \(([-+][0-9.]+) px", text).group(1))
+    cx_delta = float(re.search(r"cx 254\.30 \(([-+][0-9.]+) px", text).group(1))
+    assert abs(fx_delta + 3.0) < 1.0 and abs(cx_delta - 2.0) < 1.0  # Zhang minus factory
+    line = next(t for t in text.splitlines() if "reprojection on the same" in t)
+    zhang, fac = (float(x.split()[0]) for x in line.split("Zhang ")[1].split("factory "))
+    assert zhang < fac  # the wrong focal length fits the views worse
+
+
+# -- extrinsics: mirrored IR, mirrored or shifted depth, the floor -------------------------------------------
+
+def tilted_session(root: Path, layout_name: str, n: int, seed: int, tilt: dict[int, float]) -> dict:
+    """A session whose sensors in `tilt` look that many degrees further down; the world board stays
+    where the untilted layout puts it (tilting down would move it towards that sensor, away from the
+    others' view)."""
+    from kcapture.transforms import make_transform, rotation_from_axis_angle
+
+    def untilted_board(poses):
+        x = np.array([1.0, 0.0, 0.0])
+        level = [T @ make_transform(rotation_from_axis_angle(x, -np.radians(tilt.get(i, 0.0))), np.zeros(3))
+                 for i, T in enumerate(poses)]
+        return scene.world_board_pose(level)
+
+    return scene.write_extrinsics_session(root, layout_name, n, seed, board_pose=untilted_board,
+                                          tilt_deg=tilt)
+
+
+@pytest.fixture(scope="module")
+def front_back(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fb")
+    return root, tilted_session(root, "front-back", 2, 1, {1: 15.0})
+
+
+def calibrate_extrinsics(session: Path, *extra) -> tuple[int, Path]:
+    out = session / "calibration" / "rig.yaml"
+    code = main(["calibrate-extrinsics", "--session", str(session), "--intrinsics", str(session / "truth"),
+                 "--out", str(out), *extra])
+    return code, out
+
+
+def test_mirrored_ir_views_still_calibrate(front_back, tmp_path, capsys):
+    import cv2
+
+    root, truth = front_back
+    session = tmp_path / "s"
+    shutil.copytree(root, session)
+    for k in ("k0", "k1"):
+        ir = session / k / "extrinsics" / "ir.png"
+        cv2.imwrite(str(ir), read_image(ir)[:, ::-1])
+    code, out = calibrate_extrinsics(session)
+    assert code == 0
+    err = capsys.readouterr().err
+    assert "ir.png is mirrored left to right" in err
+    T = read_rig(out).sensors["k1"].T_world_from_sensor
+    deg, m = transform_difference(T, truth["world"]["k1"])
+    assert deg < 1.0 and m < 0.030
+
+
+@pytest.mark.parametrize("kind", ["mirrored", "shifted"])
+def test_mirrored_or_shifted_depth_is_refused_by_name(front_back, tmp_path, capsys, kind):
+    import cv2
+
+    root, _ = front_back
+    session = tmp_path / "s"
+    shutil.copytree(root, session)
+    # k1 looks down at the floor (little structure: a shift is not told there), k0 at the room
+    depth = session / ("k1" if kind == "mirrored" else "k0") / "extrinsics" / "depth.png"
+    img = read_image(depth)
+    cv2.imwrite(str(depth), img[:, ::-1] if kind == "mirrored" else np.roll(img, 16, axis=1))
+    code, _ = calibrate_extrinsics(session)
+    assert code == 1
+    message = capsys.readouterr().err.strip().splitlines()[-1]
+    assert str(depth) in message and "depth refused" in message
+    assert ("mirrored left to right" if kind == "mirrored" else "shifted by +16, +0 px") in message
+
+
+def floor_errors(rig_path: Path, truth_room: dict) -> tuple[float, float]:
+    """(largest |y| in metres of true floor points within 3 m of the room centre, up-axis error in
+    degrees) of the calibrated floor frame, through the main sensor."""
+    T_floor_from_room = read_rig(rig_path).sensors["k0"].T_world_from_sensor @ invert(truth_room["k0"])
+    gx, gz = np.meshgrid(np.linspace(-3, 3, 7), np.linspace(-3, 3, 7))
+    floor_pts = np.stack([gx.ravel(), np.zeros(gx.size), gz.ravel()], axis=1)
+    y = floor_pts @ T_floor_from_room[:3, :3].T[:, 1] + T_floor_from_room[1, 3]
+    up = T_floor_from_room[:3, :3] @ np.array([0.0, 1.0, 0.0])
+    return float(np.abs(y).max()), float(np.degrees(np.arccos(np.clip(up[1], -1, 1))))
+
+
+def test_world_floor_front_back_with_a_sensor_tilted_15_deg(front_back, tmp_path, capsys):
+    root, truth = front_back
+    session = tmp_path / "s"
+    shutil.copytree(root, session)
+    code, out = calibrate_extrinsics(session, "--world", "floor")
+    assert code == 0
+    assert read_rig(out).world == "floor"
+    y, deg = floor_errors(out, truth["room"])
+    assert y < 0.01 and deg < 0.5, (y, deg)
+    assert "floor:" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("layout_name,n,tilt", [("ring", 3, {2: 15.0}), ("arc", 3, {0: 15.0})])
+def test_world_floor_ring_and_arc(tmp_path, layout_name, n, tilt):
+    truth = tilted_session(tmp_path, layout_name, n, 1, tilt)
+    code, out = calibrate_extrinsics(tmp_path, "--world", "floor")
+    assert code == 0
+    y, deg = floor_errors(out, truth["room"])
+    assert y < 0.01 and deg < 0.5, (y, deg)
