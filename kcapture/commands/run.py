@@ -20,6 +20,8 @@ def register(sub) -> None:
                                    "and stream fused frames. Without --rig, a simulated rig sends to "
                                    "the collector on 127.0.0.1.")
     p.add_argument("--rig", help="rig.yaml; without it, an embedded simulated rig")
+    p.add_argument("--studio", metavar="studio.yaml", help="start the body stream of every agent of the "
+                   "studio (with --rig; listens on the studio's server address unless --listen)")
     p.add_argument("--listen", type=host_port, default=None,
                    help=f"HOST:PORT to listen on (default {DEFAULT_HOST}:{DEFAULT_PORT})")
     add_alignment_args(p)
@@ -92,8 +94,17 @@ def run(args: argparse.Namespace) -> int:
         raise UsageError("--record-only needs --record FILE")
     config = AlignerConfig(fps=args.fps, latency_s=args.latency_ms * 1e-3)
     simulated = None
+    studio = None
+    if args.studio and not args.rig:
+        raise UsageError("--studio needs --rig (the calibrated rig of the studio's sensors)")
     if args.rig:
         rig = read_rig(args.rig)
+        if args.studio:
+            from kcapture.studio.live import StudioLink
+
+            studio = StudioLink.connect(args.studio, rig)
+            rig = studio.rig
+            args.listen = args.listen or studio.studio.server
     else:
         from kcapture.live.sender import SimulatedSensors
         from kcapture.simulator import SimConfig
@@ -113,7 +124,12 @@ def run(args: argparse.Namespace) -> int:
               file=sys.stderr)
     fusion = resolve_fusion(args.fusion)
     fuser = make_fuser(fusion, rig)
-    sock = _bind(args.listen, pick_free=simulated is not None)
+    try:
+        sock = _bind(args.listen, pick_free=simulated is not None)
+    except BaseException:
+        if studio is not None:
+            studio.close()
+        raise
     host, port = sock.getsockname()
     print(f"kcapture run: listening on {host}:{port}, fusion {fusion}, latency {args.latency_ms:g} ms",
           file=sys.stderr)
@@ -133,13 +149,16 @@ def run(args: argparse.Namespace) -> int:
             fuser = view.wrap(fuser)
             print(f"kcapture run: live view on {view.address.url}", file=sys.stderr)
         collector = Collector(rig, fuser, sinks, config, clock=time.monotonic,
-                              recorder=recorder, max_frames=0 if args.record_only else args.frames)
+                              recorder=recorder, max_frames=0 if args.record_only else args.frames,
+                              **(studio.collector_options if studio is not None else {}))
         outputs.attach(collector)
         if view is not None:
             view.start(collector)
         status = StatusLine(collector, sys.stderr)
         if simulated is not None:
             simulated.start((host, port), stop, tail_s=config.inactive_after_s + 0.5)
+        if studio is not None:
+            studio.start((studio.studio.server[0], port))  # the server's address, the port bound
         interrupted = _serve_until_ctrl_c(collector, sock, stop, args, status)
         collector.flush()
         status.clear()
@@ -149,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
         stop.set()
         if simulated is not None:
             simulated.join()
+        if studio is not None:
+            studio.close()
         sock.close()
         if view is not None:
             view.close()

@@ -24,7 +24,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from kcapture.formats.protocol import MAX_DATAGRAM, ProtocolError, decode, seq_delta
+from kcapture.formats.protocol import (
+    AUTH_TAG_SIZE,
+    MAX_DATAGRAM,
+    ProtocolError,
+    decode,
+    seq_delta,
+    split_tag,
+    verify_tag,
+)
 from kcapture.formats.rig import Rig
 from kcapture.fusion import Fuser, SensorView
 from kcapture.live.alignment import RESTART_S, Aligner, AlignerConfig, Tick
@@ -166,6 +174,11 @@ class Collector:
     clock: Callable[[], float] | None = None
     recorder: Callable[[int, bytes], None] | None = None
     max_frames: int | None = None  # write no more fused frames than this
+    # Studio checks (kcapture run --studio): with a key, only datagrams with a valid auth tag and a
+    # seq not older than DUP_WINDOW frames count ("auth", "replay"); `agents` maps an agent's
+    # (source IP, source port) to its sensor id, another id from there is refused ("agent").
+    auth_key: bytes | None = None
+    agents: dict[tuple[str, int], int] | None = None
 
     def __post_init__(self):
         self.aligner = Aligner(self.rig, self.config)
@@ -185,13 +198,15 @@ class Collector:
         self.latencies: list[float] = []
         self.processing: list[float] = []
 
-    def feed(self, data: bytes, arrival_us: int, source: str | None = None) -> int:
+    def feed(self, data: bytes, arrival_us: int, source: str | None = None, port: int | None = None) -> int:
         """One datagram that arrived at `arrival_us` (collector clock, microseconds) from address
-        `source` (None: no address check, as offline). Returns the number of fused frames written."""
+        `source` (None: no address check, as offline) and UDP `port`. Returns the number of fused
+        frames written."""
         self.datagrams += 1
         arrival_s = arrival_us * 1e-6
+        body, tag = split_tag(data)
         try:
-            frame = decode(data)
+            frame = decode(body)
         except ProtocolError as e:
             frame, reason = None, e.reason
         sensor = self._by_id.get(frame.sensor_id) if frame is not None else None
@@ -210,11 +225,32 @@ class Collector:
         if sensor is None:
             self.unknown[frame.sensor_id] += 1
             return self._handle(self.aligner.advance(arrival_s))
+        refusal = self._studio_refusal(data, tag, frame, sensor.name, source, port)
+        if refusal is not None:
+            self.dropped[sensor.name][refusal] += 1
+            return self._handle(self.aligner.advance(arrival_s))
         self.received[sensor.name] += 1
         if self._seq[sensor.name].is_duplicate(frame.seq, self._restart_frames, frame.timestamp_us):
             self.dropped[sensor.name]["duplicate"] += 1
             return self._handle(self.aligner.advance(arrival_s))
         return self._handle(self.aligner.push(sensor.name, frame, arrival_s))
+
+    def _studio_refusal(self, data: bytes, tag: bytes | None, frame, name: str, source: str | None,
+                        port: int | None) -> str | None:
+        """Why a decoded datagram of sensor `name` fails the studio checks ("agent", "auth",
+        "replay"), or None (also when the collector has no key and no agents)."""
+        if self.agents and source is not None:
+            expected = self.agents.get((source, port))
+            if expected is not None and expected != frame.sensor_id:
+                return "agent"
+        if self.auth_key is None:
+            return None
+        if tag is None or not verify_tag(data, self.auth_key):
+            return "auth"
+        newest = self._seq[name].newest
+        if newest is not None and seq_delta(frame.seq, newest) < -DUP_WINDOW:
+            return "replay"
+        return None
 
     def poll(self, now_s: float) -> int:
         """Emit the ticks whose deadline has passed by `now_s` (no packet came)."""
@@ -247,7 +283,9 @@ class Collector:
         for name in self.rig.sensors:
             tr = track[name]
             dropped = {"address": self.dropped[name]["address"], "duplicate": self.dropped[name]["duplicate"],
-                       "late": tr.late, "clock": tr.clock_dropped, "implausible": tr.implausible}
+                       "late": tr.late, "clock": tr.clock_dropped, "implausible": tr.implausible,
+                       **{k: self.dropped[name][k] for k in ("auth", "replay", "agent")
+                          if self.dropped[name][k]}}
             sensors[name] = SensorReport(self.received[name], dropped, tr.used, tr.resyncs, tr.active,
                                          tr.clock)
 
@@ -317,16 +355,16 @@ def serve(collector: Collector, sock: socket.socket, stop: threading.Event | Non
     while not stop.is_set():
         try:
             if stamps:
-                data, ancillary, _, addr = sock.recvmsg(MAX_DATAGRAM + 1, 64)
+                data, ancillary, _, addr = sock.recvmsg(MAX_DATAGRAM + AUTH_TAG_SIZE + 1, 64)
                 arrival = now_us()
                 kernel = _kernel_arrival_us(ancillary, offset_ns)
                 if kernel is not None:
                     arrival = min(arrival, kernel)
             else:
-                data, addr = sock.recvfrom(MAX_DATAGRAM + 1)
+                data, addr = sock.recvfrom(MAX_DATAGRAM + AUTH_TAG_SIZE + 1)
                 arrival = now_us()
             floor_us = max(floor_us, arrival)
-            collector.feed(data, floor_us, addr[0])
+            collector.feed(data, floor_us, addr[0], addr[1])
         except TimeoutError:
             now = time.monotonic()
             floor_us = max(floor_us, int(now * 1e6))
