@@ -120,10 +120,10 @@ def browser():
         yield context
 
 
-def start(args: list[str]) -> tuple[subprocess.Popen, str]:
+def start(args: list[str], stdout=subprocess.DEVNULL) -> tuple[subprocess.Popen, str]:
     """A kcapture command serving a view on a free port, and the page's address."""
     proc = subprocess.Popen([sys.executable, "-m", "kcapture.cli", *args], stdin=subprocess.DEVNULL,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=stdout, stderr=subprocess.PIPE, text=True)
     lines = []
     for line in proc.stderr:
         lines.append(line)
@@ -180,9 +180,10 @@ def changed_pixels(a: np.ndarray, b: np.ndarray) -> int:
 def test_live_page_holds_the_fused_json_lines_and_pauses(browser, tmp_path):
     from kcapture.view.browser import dismiss_notifications, open_view
 
-    out = tmp_path / "live.jsonl"
-    proc, url = start(["run", "--view", "127.0.0.1:0", "--duration", "40", "--seed", "3",
-                       "--out-jsonl", str(out)])  # stopped by Ctrl-C below, once the page has seen enough
+    out = tmp_path / "live.jsonl"  # the JSON lines on stdout, which the view must leave clean
+    with open(out, "w") as stdout:
+        proc, url = start(["run", "--view", "127.0.0.1:0", "--duration", "40", "--seed", "3"],
+                          stdout=stdout)  # stopped by Ctrl-C below, once the page has seen enough
     try:
         page = open_view(browser, url)
         dismiss_notifications(page)
@@ -191,6 +192,7 @@ def test_live_page_holds_the_fused_json_lines_and_pauses(browser, tmp_path):
         page.get_by_role("button", name="Pause view").dispatch_event("click")
         page.wait_for_function("document.body.innerText.includes('view paused')", timeout=20_000)
         frozen = len(history(page))
+        page.wait_for_timeout(1500)  # the page's lighting settles after its first seconds
         still_a = scene_picture(page)
         page.wait_for_timeout(700)  # the capture goes on meanwhile (checked in the lines below)
         still_b = scene_picture(page)
@@ -220,6 +222,7 @@ def test_live_page_holds_the_fused_json_lines_and_pauses(browser, tmp_path):
     assert sources_shown >= 0.9 * len(shown)  # a sensor view the fusion set aside is still drawn
     assert_not_blank(still_a)
     import cv2
+
 
     button_shot = cv2.imread(str(saved))
     assert saved.name == "kcapture_live_001.png" and button_shot.shape == (720, 1280, 3)

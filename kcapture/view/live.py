@@ -27,7 +27,7 @@ from kcapture.fusion import Fuser, SensorView
 from kcapture.render.scene import estimate_up
 from kcapture.render.skeletons import FLOOR_JOINTS
 from kcapture.view.scene import StudioScene
-from kcapture.view.server import Controls, start_server
+from kcapture.view.server import Controls, start_server, stop_server
 from kcapture.view.state import (
     CollectorHealth,
     SensorHealth,
@@ -176,7 +176,7 @@ class LiveView:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
-        self.server.stop()
+        stop_server(self.server)
 
     # ---- the view thread ----
 

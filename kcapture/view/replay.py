@@ -23,7 +23,7 @@ from kcapture.render.tracks import SensorTrack, bodies_at
 from kcapture.view.calibration import SensorCalibration, outline_segments
 from kcapture.view.live import MAX_RATE_HZ, set_initial_camera, up_from_frames
 from kcapture.view.scene import StudioScene, add_frustum, sensor_pose_cv, wxyz_position
-from kcapture.view.server import Controls, start_server
+from kcapture.view.server import Controls, start_server, stop_server
 from kcapture.view.state import FrameScene, Trails, frame_scene, rgb8
 
 log = logging.getLogger(__name__)
@@ -164,7 +164,7 @@ class SessionReplay:
     def close(self) -> None:
         self._stop.set()
         self._thread.join(timeout=5.0)
-        self.server.stop()
+        stop_server(self.server)
 
     def wait(self) -> None:
         """Serve until Ctrl-C."""

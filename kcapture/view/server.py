@@ -54,6 +54,12 @@ def start_server(host: str, port: int, title: str):
     return server, address
 
 
+def stop_server(server) -> None:
+    """Stop a viser server, its farewell kept off stdout too."""
+    with contextlib.redirect_stdout(sys.stderr):
+        server.stop()
+
+
 def encode_png(image: np.ndarray) -> bytes:
     """An RGB(A) picture (h, w, 3|4) uint8 as PNG bytes."""
     import cv2
@@ -109,5 +115,5 @@ class Controls:
             self.pause_button.label = "Resume view" if paused else "Pause view"
 
 
-__all__ = ["start_server", "ViewAddress", "ViewUnavailable", "Controls", "encode_png", "DEFAULT_VIEW_HOST",
-           "DEFAULT_VIEW_PORT"]
+__all__ = ["start_server", "stop_server", "ViewAddress", "ViewUnavailable", "Controls", "encode_png",
+           "DEFAULT_VIEW_HOST", "DEFAULT_VIEW_PORT"]
