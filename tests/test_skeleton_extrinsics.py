@@ -88,6 +88,23 @@ def test_arc_from_skeletons_then_icp_cli(arc, tmp_path, capsys):
     assert "pose graph" in capsys.readouterr().err
 
 
+def test_arc_from_skeletons_in_the_floor_world(arc, tmp_path):
+    import yaml
+
+    root = arc[0]
+    out = tmp_path / "rig.yaml"
+    assert calibrate(root, out, "--world", "floor") == 0
+    rig = read_rig(out)
+    scene = yaml.safe_load((root / "truth" / "scene.yaml").read_text())
+    assert rig.world == "floor"
+    for name, s in rig.sensors.items():
+        T_room_from_sensor = np.array(scene["sensors"][name]["T_room_from_sensor"])  # room: floor y = 0
+        assert s.T_world_from_sensor[1, 3] == pytest.approx(T_room_from_sensor[1, 3], abs=0.02)
+        up_seen = s.T_world_from_sensor[1, :3]  # the world's +Y in the sensor frame
+        up_true = T_room_from_sensor[1, :3]
+        assert np.degrees(np.arccos(np.clip(up_seen @ up_true, -1, 1))) < 1.0, name
+
+
 def test_back_view_converges_only_with_left_right_mirroring(front_back):
     """The back sensor sees the person from behind all through: its labels are mirrored in every frame."""
     truth = read_rig(front_back / "truth" / "rig.yaml")

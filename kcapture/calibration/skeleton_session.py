@@ -63,9 +63,9 @@ def _depth_clouds(session, names: list[str], intr_paths: dict) -> dict:
         files = depth_files(session.extrinsics_dir(n))
         if not files:
             raise FormatError(f"{n}: {session.extrinsics_dir(n) / 'depth.png'}: file not found "
-                              "(needed by --icp)")
+                              "(needed by --icp and --world floor)")
         if intr_paths.get(n) is None:
-            raise FormatError(f"{n}: no intrinsics file {n}.yaml (needed by --icp)")
+            raise FormatError(f"{n}: no intrinsics file {n}.yaml (needed by --icp and --world floor)")
         intr = read_intrinsics(intr_paths[n])
         try:
             depth = registration.average_depth([read_depth(f, intr) for f in files])
@@ -91,6 +91,7 @@ def _intrinsics_paths(session, names: list[str], folder: Path | None, rig) -> di
 
 
 def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=None, icp: bool = False,
+                                     world: str = "main",
                                      intrinsics_dir: Path | None = None, voxel_m: float | None = None,
                                      rig_path: Path = Path("calibration/rig.yaml"),
                                      options: SkeletonOptions = DEFAULT_OPTIONS,
@@ -100,8 +101,12 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
     rig: an existing Rig whose world (the main sensor's pose and offset), clock offsets (as priors),
     addresses and dmax are kept; without one the world is the session's main sensor. icp: refine by
     depth ICP from the skeleton poses, guarded as for the marker path (a rejected correction keeps
-    the skeleton pose). Raises FormatError or CalibrationError naming the sensor or pair.
+    the skeleton pose). world "floor": the marker path's floor frame (RANSAC floor plane in the
+    depth frames, `extrinsics.level_with_floor`) applied to the skeleton rig. Raises FormatError or
+    CalibrationError naming the sensor or pair.
     """
+    if world not in ("main", "floor"):
+        raise ValueError(f"world: expected main or floor on the skeleton path, got {world!r}")
     from kcapture.formats.rig import Rig, SensorCalib
 
     names = session.sensor_names
@@ -126,15 +131,20 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
     T_skeleton = {n: s.T_world_from_sensor for n, s in fit.sensors.items()}
     intr_paths = _intrinsics_paths(session, names, intrinsics_dir, rig)
     stage = None
+    clouds = _depth_clouds(session, names, intr_paths) if icp or world == "floor" else {}
     if icp:
-        from kcapture.calibration import registration
+        from kcapture.calibration.icp_stage import icp_stage
 
-        clouds = _depth_clouds(session, names, intr_paths)
-        stage = registration.icp_stage(clouds, T_skeleton, {n: "marker" for n in names}, main, voxel_m,
-                                       log_line)
+        stage = icp_stage(clouds, T_skeleton, {n: "marker" for n in names}, main, voxel_m, log_line)
         for r in stage.sensors.values():
             if r.warning:
                 log_line("warning: " + r.warning.replace("marker pose", "skeleton pose"))
+    T_final = {n: stage.sensors[n].T_final if stage else T_skeleton[n] for n in names}
+    if world == "floor":
+        from kcapture.calibration.extrinsics import level_with_floor
+
+        T_floor_from_world = level_with_floor(clouds, T_final, main, log_line)[0]
+        T_final = {n: T_floor_from_world @ T for n, T in T_final.items()}
     sensors = {}
     for s in session.sensors:
         n = s.id
@@ -144,7 +154,7 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
         if intr_paths[n] is not None:
             rel = os.path.relpath(Path(intr_paths[n]).resolve(), Path(rig_path).resolve().parent)
         sf = fit.sensors[n]
-        calib = SensorCalib(n, s.sensor_id, r.T_final if r else sf.T_world_from_sensor, intrinsics=rel,
+        calib = SensorCalib(n, s.sensor_id, T_final[n], intrinsics=rel,
                             time_offset=sf.time_offset, source=src,
                             icp=r.icp if r is not None and r.icp and n != main else None,
                             skeleton={"residual_mm": sf.residual_mm, "frames": sf.frames})
@@ -153,8 +163,8 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
             calib = replace(calib, address=old.address, intrinsics=rel or old.intrinsics,
                             sensor_id=old.sensor_id)
         sensors[n] = calib
-    world = rig.world if rig is not None else main
-    out = Rig(world, sensors, dict(rig.dmax) if rig is not None else {})
+    world_name = "floor" if world == "floor" else rig.world if rig is not None else main
+    out = Rig(world_name, sensors, dict(rig.dmax) if rig is not None else {})
     return SkeletonOutcome(out, fit, T_skeleton, stage)
 
 

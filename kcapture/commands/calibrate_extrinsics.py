@@ -83,8 +83,9 @@ def run_skeletons(args: argparse.Namespace) -> int:
 
     if args.from_skeletons and args.check:
         raise UsageError("--from-skeletons and --check do not go together (check the rig it wrote after)")
-    if args.world != "main":
-        raise UsageError(f"--world {args.world}: the skeleton path's world is the main sensor (or --rig's)")
+    if args.world == "board" or (args.world == "floor" and args.check):
+        raise UsageError(f"--world {args.world} does not go with "
+                         f"{'--check' if args.check else '--from-skeletons (no board)'}")
     session = read_session(args.session)
     rig = read_rig(args.rig) if args.rig else None
     if args.check:
@@ -108,7 +109,7 @@ def run_skeletons(args: argparse.Namespace) -> int:
         if not any(c.moved or c.clock for c in result.pairs):
             _log(f"rig {args.rig} agrees with the skeletons of {args.take}")
         return 0
-    out = calibrate_session_from_skeletons(session, args.take, rig, icp=args.icp,
+    out = calibrate_session_from_skeletons(session, args.take, rig, icp=args.icp, world=args.world,
                                            intrinsics_dir=args.intrinsics, voxel_m=args.voxel,
                                            rig_path=args.out, log_line=_log)
     write_rig(args.out, out.rig)
