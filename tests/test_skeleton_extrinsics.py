@@ -192,6 +192,15 @@ def test_bad_input_one_line(arc, tmp_path, capsys):
     assert not (tmp_path / "rig.yaml").exists()
 
 
+def test_two_people_in_the_calibration_motion_is_a_clear_error(tmp_path, capsys):
+    root = tmp_path / "two"
+    write_simulated_session(root, SimConfig(layout="arc", n_sensors=2, n_people=2, duration=1.0),
+                            images=False, progress=False, calib_duration=3.0)
+    assert main(["calibrate-extrinsics", "--session", str(root), "--from-skeletons",
+                 "--out", str(tmp_path / "rig.yaml")]) == 1
+    assert "several people" in capsys.readouterr().err
+
+
 def test_rig_yaml_skeleton_keys_round_trip(arc, tmp_path):
     truth = arc[2]
     rig = truth.replace_sensor("k1", source="skeleton", skeleton={"residual_mm": 41.5, "frames": 880})

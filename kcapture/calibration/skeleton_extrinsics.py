@@ -149,6 +149,18 @@ def view_from_track(track: Track) -> View:
     return View(track.t[rows], joints, tr, ids, _label_flips(joints, tr), track.arrival[rows])
 
 
+def check_one_person(tracks: dict[str, Track]) -> None:
+    """CalibrationError naming the sensor when most of its frames with a body show several people
+    (the skeleton path pairs one person's joints; frames with several are left out)."""
+    for name, track in tracks.items():
+        bodies = ((track.states == TrackingState.Tracked).sum(-1) >= MIN_SHARED).sum(1)
+        seen = int((bodies >= 1).sum())
+        crowded = int((bodies >= 2).sum())
+        if seen and crowded > 0.5 * seen:
+            raise CalibrationError(f"{name}: {crowded} of {seen} frames show several people; the skeleton "
+                                   "path needs one person in view during the calibration motion")
+
+
 def _lateral_distance(j0, m0, j1, m1) -> np.ndarray:
     both = (m0 & m1)[:, _LATERAL]
     d = np.linalg.norm(j1[:, _LATERAL] - j0[:, _LATERAL], axis=-1)
@@ -581,6 +593,7 @@ def calibrate_from_tracks(tracks: dict[str, Track], main: str, *, T_world_from_m
     if main not in tracks:
         raise ValueError(f"main sensor {main!r} has no track (sensors: {', '.join(tracks)})")
     names = list(tracks)
+    check_one_person(tracks)
     T0 = np.eye(4) if T_world_from_main is None else \
         check_transform(T_world_from_main, "T_world_from_main", 1e-4)
     views = {n: view_from_track(tr) for n, tr in tracks.items()}
@@ -670,6 +683,7 @@ def check_rig(tracks: dict[str, Track], T_world_from_sensor: dict[str, np.ndarra
     disagreement under the rig and the correction a skeleton fit suggests (`moved` when beyond
     options.moved_deg or moved_m). Pairs with too few shared frames are left out."""
     names = [n for n in tracks if n in T_world_from_sensor]
+    check_one_person({n: tracks[n] for n in names})
     views = {n: view_from_track(tracks[n]) for n in names}
     search = replace(options, alternations=1)  # the check's fit needs no last tenth of a millisecond
     out = []
@@ -713,6 +727,7 @@ def moved_sensors(checks: list[PairCheck], names: list[str]) -> list[str]:
     return out
 
 
-__all__ = ["SkeletonOptions", "View", "view_from_track", "Pairing", "pair_views", "invariant_points",
-           "ransac_start", "refine_pair", "PairFit", "fit_pair", "SensorFit", "SkeletonCalibration",
-           "optimise_rig", "calibrate_from_tracks", "PairCheck", "check_rig", "moved_sensors"]
+__all__ = ["SkeletonOptions", "View", "view_from_track", "check_one_person", "Pairing", "pair_views",
+           "invariant_points", "ransac_start", "refine_pair", "PairFit", "fit_pair", "SensorFit",
+           "SkeletonCalibration", "optimise_rig", "calibrate_from_tracks", "PairCheck", "check_rig",
+           "moved_sensors"]
