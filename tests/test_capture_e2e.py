@@ -170,6 +170,37 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
         == 0
     )
     assert _cli("capture", "extrinsics", "--studio", yaml_, "--session", session, "--depth-frames", 2) == 0
+    # The baseline session is simulated while the agents record in real time (CPU-light there).
+    baseline = tmp / "simulated"
+    simulate = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "kcapture",
+            "simulate",
+            "--out",
+            str(baseline),
+            "--layout",
+            "ring",
+            "--sensors",
+            "3",
+            "--seed",
+            str(SEED),
+            "--views",
+            str(VIEWS),
+            "--calib-duration",
+            str(CALIB_S),
+            "--duration",
+            str(TAKE_S),
+            "--motion",
+            "walk,turn",
+            "--quiet",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     assert (
         _cli("capture", "calib-motion", "--studio", yaml_, "--session", session, "--duration", CALIB_S) == 0
     )
@@ -212,30 +243,7 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
         want = truth.sensors[s].time_offset - truth.sensors["k0"].time_offset
         assert abs(got - want) < 0.003, s
 
-    baseline = tmp / "simulated"
-    assert (
-        _cli(
-            "simulate",
-            "--out",
-            baseline,
-            "--layout",
-            "ring",
-            "--sensors",
-            3,
-            "--seed",
-            SEED,
-            "--views",
-            VIEWS,
-            "--calib-duration",
-            CALIB_S,
-            "--duration",
-            TAKE_S,
-            "--motion",
-            "walk,turn",
-            "--quiet",
-        )
-        == 0
-    )
+    assert simulate.wait(600) == 0, simulate.stderr.read()
     simulated = _pipeline(baseline, tmp / "cal_simulated")
     assert studio_run["mpjpe"] < 1.5 * simulated["mpjpe"], (studio_run["mpjpe"], simulated["mpjpe"])
 
