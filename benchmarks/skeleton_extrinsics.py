@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from kcapture.calibration.extrinsics import calibrate_session
-from kcapture.calibration.skeleton_extrinsics import SkeletonOptions, check_rig, fit_pair, moved_sensors
+from kcapture.calibration.skeleton_extrinsics import SkeletonOptions, fit_pair
+from kcapture.calibration.skeleton_rig import check_rig, moved_sensors
 from kcapture.calibration.skeleton_session import calibrate_session_from_skeletons, session_tracks
 from kcapture.errors import KcaptureError
 from kcapture.formats.rig import read_rig

@@ -7,13 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcapture.calibration.skeleton_extrinsics import (
-    SkeletonOptions,
-    calibrate_from_tracks,
-    check_rig,
-    fit_pair,
-    moved_sensors,
-)
+from kcapture.calibration.skeleton_extrinsics import SkeletonOptions, fit_pair
+from kcapture.calibration.skeleton_rig import calibrate_from_tracks, check_rig, moved_sensors
 from kcapture.calibration.skeleton_session import session_tracks
 from kcapture.cli import main
 from kcapture.errors import CalibrationError, FormatError

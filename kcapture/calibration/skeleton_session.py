@@ -11,11 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from kcapture.calibration.skeleton_extrinsics import (
-    DEFAULT_OPTIONS,
+from kcapture.calibration.skeleton_extrinsics import DEFAULT_OPTIONS, SkeletonOptions
+from kcapture.calibration.skeleton_rig import (
     PairCheck,
     SkeletonCalibration,
-    SkeletonOptions,
     calibrate_from_tracks,
     check_rig,
     moved_sensors,
