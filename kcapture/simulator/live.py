@@ -1,8 +1,9 @@
 """The simulated rig in live mode: every sensor's datagrams in the order a server would receive them.
 
 `kcapture.live.sender.SimulatedSensors` sends this stream over UDP in real time. Sequence numbers
-are the sensor's frame numbers (its frame clock), so frames it captured but did not send are gaps
-in seq. `Pause`, `ClockJump` and `Restart` change the stream the way real senders do (`apply_faults`).
+come from the sensor's frame clock (`protocol.seq_from_timestamp`, as the senders on sensor PCs
+derive them), so frames it captured but did not send are gaps in seq. `Pause`, `ClockJump` and
+`Restart` change the stream the way real senders do (`apply_faults`).
 """
 
 from __future__ import annotations
@@ -47,7 +48,8 @@ def live_stream(config: SimConfig, sim_rig: SimRig, duration: float | None = Non
                 events.append((float(take.arrival_world_t[name][n]), i, n, name, frame))
     events.sort(key=lambda e: e[:3])
     for send_t, _, _, name, frame in events:
-        yield send_t, name, frame
+        seq = seq_from_timestamp(frame.timestamp_us, config.fps)  # what a sender on the sensor PC sends
+        yield send_t, name, frame if frame.seq == seq else replace(frame, seq=seq)
 
 
 # ---- what real senders do to their stream (issue 14): variants of one interface ----
