@@ -71,10 +71,11 @@ class _Track:
     overlap: dict = field(default_factory=dict)  # other track id -> consecutive ticks too close
 
 
-def rig_up(T_world_from_sensors: list[np.ndarray]) -> np.ndarray:
-    """The world's up axis (3,) as the mean of the sensors' +Y axes (Kinects stand about level)."""
-    up = np.sum([T[:3, 1] for T in T_world_from_sensors], axis=0)
-    return up / np.linalg.norm(up)
+def rig_up(T_world_from_sensors) -> np.ndarray:
+    """The world's up axis (3,) as the mean of the sensors' +Y axes (Kinects stand about level);
+    T_world_from_sensors (S, 4, 4), an array or a list of (4, 4)."""
+    up = np.asarray(T_world_from_sensors)[:, :3, 1].sum(0)
+    return up / np.sqrt(up @ up)
 
 
 class Associator:

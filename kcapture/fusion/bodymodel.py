@@ -56,9 +56,9 @@ class BoneModel:
         rows = self.table.rows(people)
         L, n = self.table.lengths[rows], self.table.counts[rows]
         ok = trusted[:, _BONES[:, 0]] & trusted[:, _BONES[:, 1]]
-        sample = np.linalg.norm(joints[:, _BONES[:, 1]] - joints[:, _BONES[:, 0]], axis=-1)
-        with np.errstate(invalid="ignore"):
-            off = np.abs(sample - L) > self.outlier_frac * L
+        vec = joints[:, _BONES[:, 1]] - joints[:, _BONES[:, 0]]
+        sample = np.sqrt((vec * vec).sum(-1))
+        off = np.abs(sample - L) > self.outlier_frac * L  # False where L is unknown (NaN)
         ok &= np.isfinite(sample) & ~((n >= WARMUP) & off)
         gain = np.where(n < WARMUP, 1.0 / (n + 1), self.rate)
         L = np.where(ok, np.where(n == 0, sample, L + gain * (sample - L)), L)

@@ -66,8 +66,9 @@ class KalmanBank:
             restart = ~np.isfinite(last) | (t - last > self.params.max_dt_s) | (t < last)
         dt = np.where(restart, 0.0, t - np.where(restart, 0.0, last))[:, None]  # (G, 1)
         p, v, cov, last_seen = tab.p[rows], tab.v[rows], tab.cov[rows], tab.last_seen[rows]
-        p[restart] = np.nan
-        last_seen[restart] = -np.inf
+        if restart.any():
+            p[restart] = np.nan
+            last_seen[restart] = -np.inf
         tab.t[rows] = t
         q = self.q
         p00, p01, p11 = cov[..., 0], cov[..., 1], cov[..., 2]
@@ -85,14 +86,16 @@ class KalmanBank:
         p = np.where(upd[..., None], p + k0[..., None] * innov, p)
         v = np.where(upd[..., None], v + k1[..., None] * innov, v)
         p00, p01, p11 = (1 - k0) * p00, (1 - k0) * p01, p11 - k1 * p01
-        p[new] = z[new]
-        v[new] = 0.0
-        p00, p01 = np.where(new, var, p00), np.where(new, 0.0, p01)
-        p11 = np.where(new, INIT_SPEED_SIGMA**2, p11)
+        if new.any():
+            p[new] = z[new]
+            v[new] = 0.0
+            p00, p01 = np.where(new, var, p00), np.where(new, 0.0, p01)
+            p11 = np.where(new, INIT_SPEED_SIGMA**2, p11)
         last_seen[seen] = t
         lost = t - last_seen > self.params.max_coast_s
-        p[lost] = np.nan
-        v[lost] = 0.0
+        if lost.any():
+            p[lost] = np.nan
+            v[lost] = 0.0
         tab.p[rows], tab.v[rows], tab.last_seen[rows] = p, v, last_seen
         tab.cov[rows] = np.stack([p00, p01, p11], axis=-1)
         return p

@@ -52,8 +52,7 @@ def _skew(u: np.ndarray) -> np.ndarray:
 
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.sqrt((v * v).sum(-1))[..., None]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > MIN_NORM, v / n, np.nan)
+    return np.divide(v, n, out=np.full(v.shape, np.nan), where=n > MIN_NORM)
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -106,6 +105,7 @@ class LeftRight:
         self.table = PersonTable(facing=((3,), np.nan), t=((), np.nan), yaw_rate=((), 0.0),
                                  feet_score=((), 0.0), back=((0,), np.nan))
         self._column: dict[int, int] = {}
+        self._last_columns: tuple = ((), np.zeros(0, np.int64))
 
     def facing(self, person: int) -> np.ndarray | None:
         """The person's facing direction (3,) in the floor plane, or None if unknown."""
@@ -134,12 +134,16 @@ class LeftRight:
 
     def _columns(self, sensor_ids: list[int]) -> np.ndarray:
         """Column of each sensor id in the `back` table, adding columns for new sensors."""
+        key = tuple(sensor_ids)
+        if key == self._last_columns[0]:
+            return self._last_columns[1]
         for sid in sensor_ids:
             if sid not in self._column:
                 self._column[sid] = len(self._column)
         if self.table.back.shape[1] < len(self._column):
             self.table.widen("back", (len(self._column),))
-        return np.array([self._column[sid] for sid in sensor_ids], np.int64)
+        self._last_columns = (key, np.array([self._column[sid] for sid in sensor_ids], np.int64))
+        return self._last_columns[1]
 
     def correct_many(self, people, t: float, sensor_ids: list[int], sensor_pos: np.ndarray,
                      joints: np.ndarray, states: np.ndarray, up: np.ndarray,
@@ -148,7 +152,7 @@ class LeftRight:
         (S, G, 25) the joints with a position if known -> joints, states (swapped copies, or the
         inputs when no view is swapped) and back (S, G) bool."""
         S, G = joints.shape[:2]
-        cols = self._columns(list(sensor_ids))
+        cols = self._columns(sensor_ids)
         tab = self.table
         if present is None:
             present = np.isfinite(joints).all(-1)
@@ -156,8 +160,7 @@ class LeftRight:
         normals, weight = torso_normals(joints, states, up)  # (S, G, 3), (S, G)
         if self.use_feet:  # (a sensor that does not see a person has no joint positions for them)
             feet, n_feet = feet_direction(joints, states, up)
-            with np.errstate(invalid="ignore"):
-                feet_ok = (n_feet > 0) & ((feet * feet).sum(-1) > FEET_MIN_M**2)
+            feet_ok = (feet * feet).sum(-1) > FEET_MIN_M**2  # False where NaN (no foot)
         else:
             feet, n_feet, feet_ok = np.full((G, 3), np.nan), np.zeros(G, np.int64), np.zeros(G, bool)
         feet_unit = np.where(feet_ok[:, None], _unit(feet), np.nan)
@@ -184,25 +187,28 @@ class LeftRight:
         centre = np.where(present[..., None], joints, 0.0).sum((0, 2)) / np.maximum(n_pts, 1)[:, None]
         geo = _dot(_unit(planar(sensor_pos[:, None] - centre[None], up)), facing[None])  # (S, G)
         h = self.hysteresis
+        decided = tab.back[a_rows][:, cols]  # (A, S), NaN unknown
         last = np.full((S, G), np.nan)
-        last[:, active] = tab.back[a_rows][:, cols].T
-        with np.errstate(invalid="ignore"):
-            fallback = np.where(np.isnan(last), geo < 0, last > 0.5)
-            back = np.where(np.abs(dots) > h, dots < 0, np.where(np.isfinite(geo), geo < 0, fallback))
+        last[:, active] = decided.T
+        fallback = np.where(np.isnan(last), geo < 0, last > 0.5)
+        back = np.where(np.abs(dots) > h, dots < 0, np.where(np.isfinite(geo), geo < 0, fallback))
         back &= seen & active[None]
-        decided = tab.back[a_rows][:, cols]  # (A, S)
         tab.back[a_rows[:, None], cols[None]] = np.where(seen[:, active].T, back[:, active].T, decided)
         # the feet flip a facing that persistently points backwards
-        agree = np.where(feet_ok, _dot(facing, np.nan_to_num(feet_unit)), 0.0)
-        score = np.where(feet_ok[active], FEET_DECAY * tab.feet_score[a_rows] - agree[active],
-                         tab.feet_score[a_rows])
-        flip = score > FEET_FLIP_SCORE
-        tab.facing[a_rows] = np.where(flip[:, None], -facing[active], facing[active])
-        tab.back[a_rows[flip]] = 1.0 - tab.back[a_rows[flip]]  # NaN (unknown) stays NaN
-        tab.feet_score[a_rows] = np.where(flip, 0.0, score)
+        facing = facing[active]
+        if feet_ok.any():
+            agree = _dot(facing, np.where(feet_ok[:, None], feet_unit, 0.0)[active])
+            score = np.where(feet_ok[active], FEET_DECAY * tab.feet_score[a_rows] - agree,
+                             tab.feet_score[a_rows])
+            flip = score > FEET_FLIP_SCORE
+            facing = np.where(flip[:, None], -facing, facing)
+            tab.back[a_rows[flip]] = 1.0 - tab.back[a_rows[flip]]  # NaN (unknown) stays NaN
+            tab.feet_score[a_rows] = np.where(flip, 0.0, score)
+        tab.facing[a_rows] = facing
         if back.any():
-            joints = np.where(back[..., None, None], joints[:, :, MIRROR_INDEX], joints)
-            states = np.where(back[..., None], states[:, :, MIRROR_INDEX], states)
+            joints, states = joints.copy(), states.copy()
+            joints[back] = joints[back][:, MIRROR_INDEX]
+            states[back] = states[back][:, MIRROR_INDEX]
         return joints, states, back
 
     @staticmethod
@@ -230,11 +236,11 @@ def _update_facing(facing: np.ndarray, dt: np.ndarray, yaw_rate: np.ndarray, nor
     ok = np.isfinite(normals).all(-1) & (weight > 0)
     signs = np.where(_dot(normals, predicted[None]) >= 0, 1.0, -1.0)
     total = np.where(ok[..., None], normals * (signs * weight)[..., None], 0.0).sum(0)
-    has_feet = np.isfinite(feet).all(-1)
-    total = total + np.where(has_feet[:, None], feet_weight[:, None] * np.nan_to_num(feet), 0.0)
+    has_feet = np.isfinite(feet).all(-1)[:, None]
+    total = total + np.where(has_feet, feet_weight[:, None] * np.where(has_feet, feet, 0.0), 0.0)
     measured = _unit(total)
     has = np.isfinite(measured).all(-1)
-    new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * np.nan_to_num(measured))
+    new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * np.where(has[:, None], measured, 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
         turn = np.arctan2(_dot(facing, new @ _skew(up)), _dot(facing, new)) / dt  # (f x n) . up
     rate = np.clip((1 - YAW_RATE_GAIN) * yaw_rate + YAW_RATE_GAIN * turn, -MAX_YAW_RATE, MAX_YAW_RATE)

@@ -279,7 +279,7 @@ class RobustFuser:
         joints, states, _ = dense(views, groups)
         T_world = np.stack([v.T_world_from_sensor for v in views])
         return Tick(t, groups, views, [g.id for g in groups], joints, states, np.isfinite(joints).all(-1),
-                    np.zeros(joints.shape[:2], bool), T_world, rig_up(list(T_world)))
+                    np.zeros(joints.shape[:2], bool), T_world, rig_up(T_world))
 
     def _correct_leftright(self, tick: Tick) -> None:
         """Swap the labels of the back views (in place on tick.joints, states, back)."""
@@ -287,7 +287,8 @@ class RobustFuser:
             tick.ids, tick.t, [v.sensor_id for v in tick.views], tick.sensor_pos, tick.joints,
             tick.states, tick.up, tick.present)
         if tick.back.any():
-            tick.present = np.where(tick.back[..., None], tick.present[:, :, MIRROR_INDEX], tick.present)
+            tick.present = tick.present.copy()
+            tick.present[tick.back] = tick.present[tick.back][:, MIRROR_INDEX]
 
     def _predict(self, tick: Tick) -> np.ndarray:
         """(G, 25, 3) the filter's prediction at tick.t, NaN where none."""
@@ -306,13 +307,14 @@ class RobustFuser:
         sensor_pos = tick.sensor_pos
         offset = joints - sensor_pos[:, None, None, :]  # (S, G, 25, 3) sensor to joint, world
         if o.weight_distance:
-            d2 = np.nan_to_num(np.einsum("sgjk,sgjk->sgj", offset, offset))
+            d2 = np.einsum("sgjk,sgjk->sgj", offset, offset)  # NaN only where w is 0, and kept 0
             w = w / (1.0 + d2 / o.distance_ref_m**2) ** 2
         if o.weight_angle or o.leftright:
             centre = np.stack([g.centre for g in tick.groups])  # (G, 3)
             to_sensor = planar(sensor_pos[:, None, :] - centre[None], tick.up)
             to_sensor /= np.linalg.norm(to_sensor, axis=-1, keepdims=True)
-            cos = np.abs(np.nan_to_num(np.einsum("sgk,sgk->sg", to_sensor, self._facing(tick)), nan=1.0))
+            cos = np.abs(np.einsum("sgk,sgk->sg", to_sensor, self._facing(tick)))
+            cos[np.isnan(cos)] = 1.0
             factor = np.where(tick.back, o.back_weight, 1.0)
             if o.weight_angle:
                 factor = factor * (o.angle_floor + (1.0 - o.angle_floor) * cos)
