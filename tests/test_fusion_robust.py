@@ -412,3 +412,59 @@ def test_bones_stay_near_truth_through_the_live_path():
     assert len(fused) > 250
     assert np.nanpercentile(dev, 99) < 0.08
     assert np.nanmax(dev) < 0.35
+
+
+def test_person_table_reuses_rows_and_grows_keeping_values():
+    from kcapture.fusion.people import INITIAL_ROWS, PersonTable
+
+    table = PersonTable(value=((3,), np.nan), count=((), 0.0))
+    ids = list(range(100, 100 + INITIAL_ROWS + 3))  # more people than the first allocation
+    rows = table.rows(ids)
+    assert len(set(rows.tolist())) == len(ids) and table.capacity >= len(ids)
+    table.value[rows] = np.arange(len(ids))[:, None]
+    table.count[rows] = 1.0
+    np.testing.assert_array_equal(table.value[table.find(ids)][:, 0], np.arange(len(ids)))
+    table.forget(set(ids[1:]))  # the first person leaves, a newcomer gets a row with fresh values
+    assert table.find([ids[0]]).tolist() == [-1]
+    new = table.rows([7])[0]
+    assert np.isnan(table.value[new]).all() and table.count[new] == 0.0
+    assert table.find(ids[1:]).tolist() == rows[1:].tolist()  # the others kept their rows
+
+
+def test_vectorised_parts_match_one_person_at_a_time():
+    """The left/right correction, Kalman bank and bone model over G people at once give what
+    separate instances give for each person alone."""
+    from kcapture.fusion.filters import KalmanBank
+    from kcapture.fusion.leftright import LeftRight
+
+    rig = front_back_rig(3)
+    rng = np.random.default_rng(11)
+    sensor_pos = np.stack([s.T_world_from_sensor[:3, 3] for s in rig.sensors.values()])
+    up = np.array([0.0, 1.0, 0.0])
+    G = 3
+    together, alone = LeftRight(), [LeftRight() for _ in range(G)]
+    bank, singles = KalmanBank(N_JOINTS, KalmanParams()), [JointKalman(N_JOINTS) for _ in range(G)]
+    bones, single_bones = BoneModel(), [BoneModel() for _ in range(G)]
+    for k in range(40):
+        t = k / 30
+        bodies = [place(standing_body(), 1.2 * g - 1.2, 3.0, 0.6 * g + 0.15 * k) for g in range(G)]
+        views = [observe(rig, b, t, rng, 0.01, lost=0.1) for b in bodies]  # [person][sensor]
+        joints = np.stack([[v.joints[0] for v in per] for per in views], 1)  # (S, G, 25, 3)
+        states = np.stack([[v.states[0] for v in per] for per in views], 1)
+        j_all, s_all, b_all = together.correct_many([1, 2, 3], t, [0, 1, 2], sensor_pos, joints, states, up)
+        for g in range(G):
+            j, s, b = alone[g].correct(g + 1, t, [0, 1, 2], sensor_pos, joints[:, g], states[:, g], up)
+            np.testing.assert_array_equal(b, b_all[:, g])
+            np.testing.assert_allclose(j, j_all[:, g], atol=1e-12, equal_nan=True)
+        z = np.nanmean(j_all, axis=0)
+        var = np.full((G, N_JOINTS), 1e-4)
+        filtered = bank.update([1, 2, 3], t, z, var)
+        trusted = np.isfinite(filtered).all(-1)
+        bones.observe_many([1, 2, 3], filtered, trusted)
+        enforced = bones.enforce_many([1, 2, 3], filtered, np.full((G, N_JOINTS), 0.5))
+        for g in range(G):
+            np.testing.assert_allclose(singles[g].update(t, z[g], var[g]), filtered[g], atol=1e-12,
+                                       equal_nan=True)
+            single_bones[g].observe(1, filtered[g], trusted[g])
+            np.testing.assert_allclose(single_bones[g].enforce(1, filtered[g], np.full(N_JOINTS, 0.5)),
+                                       enforced[g], atol=1e-12, equal_nan=True)
