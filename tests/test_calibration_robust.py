@@ -44,11 +44,9 @@ def params(intr: Intrinsics) -> np.ndarray:
     return np.array([intr.fx, intr.fy, intr.cx, intr.cy])
 
 
-def assert_same_intrinsics(found: Intrinsics, ref: Intrinsics, rel: float = 0.001, mirror_width=None):
-    """fx, fy, cx, cy within `rel` (0.1 %); mirror_width: compare cx with the mirror camera's."""
+def assert_same_intrinsics(found: Intrinsics, ref: Intrinsics, rel: float = 0.001):
+    """fx, fy, cx, cy within `rel` (0.1 %)."""
     want = params(ref)
-    if mirror_width is not None:
-        want[2] = mirror_width - 1 - want[2]
     assert np.all(np.abs(params(found) / want - 1) < rel), (params(found), want)
 
 
@@ -125,19 +123,19 @@ def real_set(shared_data: Path, name: str):
 def test_inverted_and_mirrored_copies_of_real_sets(shared_data, name):
     board, kw, min_views, grays = real_set(shared_data, name)
     width = next(iter(grays.values())).shape[1]
-    # The detector is on trial here, not the rejection rules: OpenCV's chessboard corners of a mirrored
-    # photo differ from the mirrored corners by up to 0.1 px, which moved left02.jpg's influence from
-    # below to just above its limit (docs/calibration.md).
+    # The detector is on trial here, not the rejection rules (the influence rule has its own test below).
     original = calibrate(detect_all(grays, board), (width, next(iter(grays.values())).shape[0]), board,
                          min_views=min_views, influence=False, **kw)
     size = original.intrinsics.image_size
-    for variant in ("inverted", "mirrored"):
+    # A chessboard is its own mirror image: its mirrored copy is the photo set of a mirror camera, which
+    # no detector can undo, and OpenCV's chessboard corners are not mirror-symmetric (measured in
+    # docs/calibration.md), so only ChArUco sets are held to the mirrored copy.
+    variants = ("inverted", "mirrored") if board.has_markers else ("inverted",)
+    for variant in variants:
         views = detect_all({n: VARIANTS[variant](g) for n, g in grays.items()}, board)
         found = calibrate(views, size, board, min_views=min_views, influence=False, **kw)
         assert set(found.views_used) == set(original.views_used), variant
-        # A chessboard is its own mirror image: its mirrored copy is the mirror camera's (cx -> w - 1 - cx).
-        mirror = width if variant == "mirrored" and not board.has_markers else None
-        assert_same_intrinsics(found.intrinsics, original.intrinsics, mirror_width=mirror)
+        assert_same_intrinsics(found.intrinsics, original.intrinsics)
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if "pose2sim" in n else [])
@@ -181,10 +179,10 @@ def test_stray_views_of_a_longer_focal_length_are_rejected_by_influence(good_vie
     assert sum(not isinstance(views[n], str) for n in strays) == 3
     result = calibrate(views, IR.image_size, BOARD)
     rejected = {n for n in result.views_rejected if n.startswith("stray")}
-    # A stray view's own focal length is known to 1-3 % only (one tilted board), so not every one can be
-    # told from a good view (benchmarks/intrinsics.py --strays: all 3 in 4 of 12 sets; docs/calibration.md);
-    # what holds over every seed measured: fx within 0.3 %, and from 6 % on at least one stray caught.
-    assert len(rejected) >= (1 if percent >= 6 else 0), result.views_rejected
+    # A stray view's own focal length is known to 1-3 % only (one tilted board), so a 3 % stray can hide
+    # among good views; what holds over every seed measured (benchmarks/intrinsics.py --strays,
+    # docs/benchmarks.md): fx within 0.3 %, all 3 strays of 10 % and at least 2 of 6 % rejected.
+    assert len(rejected) >= {3: 0, 6: 2, 10: 3}[percent], result.views_rejected
     assert all(result.views_rejected[n].startswith(("influence", "outlier")) for n in rejected)
     good_rejected = [n for n, r in result.views_rejected.items()
                      if n.startswith("g") and r.startswith("influence")]

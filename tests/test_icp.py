@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from kcapture.calibration import registration as icp
+from kcapture.calibration.icp_stage import WEAK_RATIO
 from kcapture.formats.camera import Intrinsics
 from kcapture.simulator import layout, scene
 from kcapture.transforms import (
@@ -163,4 +164,4 @@ def test_weak_correction_along_a_floor_and_a_wall():
     T_start = make_transform(np.eye(3), np.array([0.3, 0.1, 2.0]))
     for shift, weak in (([0.05, 0, 0], 0.05), ([0, 0.05, 0], 0.0), ([0, 0, 0.05], 0.0)):
         T_icp = make_transform(np.eye(3), np.array(shift)) @ T_start
-        assert icp.weak_correction_m(T_start, T_icp, c, icp.WEAK_RATIO) == pytest.approx(weak, abs=1e-9)
+        assert icp.weak_correction_m(T_start, T_icp, c, WEAK_RATIO) == pytest.approx(weak, abs=1e-9)

@@ -24,7 +24,7 @@ from kcapture.calibration.detection import (
     detect_board,
     load_gray,
 )
-from kcapture.calibration.zhang import calib_flags
+from kcapture.calibration.zhang import calib_flags, focal_offsets
 from kcapture.calibration.zhang import fit as zhang_fit
 from kcapture.errors import CalibrationError, FormatError
 from kcapture.formats.board import Board
@@ -39,6 +39,10 @@ OUTLIER_MARGIN_PX: Final = 0.2  # ... and at least 0.2 px above the median (so s
 # rule misses it; a near-frontal view carries no focal information and is neither caught nor harmful.
 INFLUENCE_MIN_SIGMA: Final = 4.0
 INFLUENCE_FACTOR: Final = 4.0
+# Once views are rejected by influence, a kept view whose focal length is better explained by theirs
+# (their weighted mean) than by the kept views' goes too when the log-likelihood ratio of the two,
+# times 2, exceeds this: odds of e^3 (20 to 1) that it came from the same other camera.
+SAME_CAMERA_LR: Final = 6.0
 # Focal lengths outside 0.1 w .. 20 w (fields of view wider than 157 deg or narrower than 2.9 deg)
 # mean the views did not determine them (all boards nearly parallel to the image plane).
 MIN_FOCAL_WIDTHS: Final = 0.1
@@ -78,6 +82,31 @@ class IntrinsicsResult:
     iterations: int = 1
 
 
+def _same_camera_as_rejected(f, kept: list[str], dets: dict, rejected: dict[str, str]
+                             ) -> tuple[int, str | None]:
+    """The kept view most likely from the same other camera as the views rejected by influence.
+
+    Each of those views' focal offset against the kept views' intrinsics (`f`) gives the other camera's
+    focal length (weighted mean o_g); a kept view with leave-one-out offset o (sigma s) is more likely
+    from that camera when LR = (o^2 - (o - o_g)^2) / s^2 is large. Returns (index in `kept`, reason) of
+    the largest LR above SAME_CAMERA_LR, or (0, None).
+    """
+    group = [n for n, r in rejected.items() if r.startswith("influence")]
+    if not group:
+        return 0, None
+    o, s = focal_offsets([dets[n].object_points for n in group], [dets[n].image_points for n in group],
+                         f.K, f.dist, f.rms)
+    w = 1.0 / s ** 2
+    o_g = float(np.sum(w * o) / np.sum(w))
+    lr = (f.focal_offset ** 2 - (f.focal_offset - o_g) ** 2) / f.focal_sigma ** 2
+    worst = int(np.argmax(lr))
+    if lr[worst] <= SAME_CAMERA_LR:
+        return 0, None
+    return worst, (f"influence: its focal length ({100 * f.focal_offset[worst]:+.1f} % off the other views') "
+                   f"fits that of the views rejected by influence ({100 * o_g:+.1f} %) better "
+                   f"(likelihood ratio {lr[worst]:.1f} > {SAME_CAMERA_LR:g})")
+
+
 def coverage_cells(points: Sequence[np.ndarray], image_size: tuple[int, int],
                    grid: int = COVERAGE_GRID) -> int:
     """Cells of a `grid` x `grid` division of the image that hold at least one of the (N, 2) points."""
@@ -98,8 +127,9 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     views : {name: Detection, or the reason the view has no usable board}, in input order.
     After each fit the worst view is dropped while its RMS exceeds max(3 x median, median + 0.2 px),
     or else while its focal length, fitted with the other views' intrinsics, is more than max(4, 4 x
-    the median) of its standard deviations off (its influence; `influence=False` leaves this rule out),
-    and at least `min_views` remain. Raises
+    the median) of its standard deviations off (its influence), or else while a view's focal length
+    fits that of the views so rejected better than the others' (`_same_camera_as_rejected`), and at
+    least `min_views` remain (`influence=False` leaves both influence rules out). Raises
     CalibrationError with counts when fewer than `min_views` views have a usable board.
     """
     import cv2
@@ -143,6 +173,8 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
                 reason = (f"influence: its focal length is {100 * f.focal_offset[worst]:+.1f} % off the "
                           f"other views' ({z[worst]:.1f} sigma > {limit:.1f}); leaving it out moves "
                           f"{STD_NAMES[k]} by {moved:+.2f} px ({moved_sigma:.1f} sigma)")
+        if reason is None and influence:
+            worst, reason = _same_camera_as_rejected(f, kept, dets, rejected)
         if reason is None:
             break
         if len(kept) <= min_views:

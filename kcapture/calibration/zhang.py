@@ -210,4 +210,25 @@ def fit(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
                     per_view, np.sqrt(np.clip(np.diag(cov), 0.0, None)), influence, focal_offset, focal_sigma)
 
 
-__all__ = ["ZhangFit", "fit", "calib_flags", "CV_MAX_VIEWS"]
+def focal_offsets(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray], K: np.ndarray,
+                  dist: np.ndarray, noise_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """For views not in a fit: the relative focal length (fx, fy scaled together) that fits each view
+    best with intrinsics K (3, 3), dist and its own pose, and its standard deviation for corner noise
+    `noise_px` (or the view's own RMS where larger). Returns (offset (N,), sigma (N,))."""
+    M = np.eye(4 + len(dist))
+    u = np.concatenate([[K[0, 0], K[1, 1]], np.zeros(M.shape[0] - 2)])
+    offsets, sigmas = [], []
+    for o, i in zip(object_points, image_points):
+        o = np.ascontiguousarray(o, np.float64).reshape(-1, 3)
+        i = np.ascontiguousarray(i, np.float64).reshape(-1, 2)
+        rvec, tvec = _pnp(o, i, K, dist)
+        terms = [_view_terms(o, i, K, dist, rvec, tvec, M)]
+        _, _, (S_i,), (g_i,) = _reduced(terms)
+        a = max(float(u @ S_i @ u), 1e-300)
+        rms = float(np.sqrt(terms[0][0] @ terms[0][0] / len(o)))
+        offsets.append(-float(u @ g_i) / a)
+        sigmas.append(max(noise_px, rms) / np.sqrt(a))
+    return np.array(offsets), np.array(sigmas)
+
+
+__all__ = ["ZhangFit", "fit", "focal_offsets", "calib_flags", "CV_MAX_VIEWS"]
