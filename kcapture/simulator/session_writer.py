@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 
 
 class _Progress:
-    """A progress bar on stderr (one line per step when stderr is not a terminal)."""
+    """A progress bar on a terminal's stderr; otherwise one `logging` line per step."""
 
     def __init__(self, total: int, enabled: bool):
         self.total, self.done, self.enabled = total, 0, enabled
@@ -50,12 +50,12 @@ class _Progress:
         width = 24
         filled = int(width * self.done / self.total)
         line = f"simulate [{'#' * filled}{'.' * (width - filled)}] {self.done}/{self.total} {what}"
-        if self.tty:
+        if self.tty:  # a bar redrawn in place on a terminal
             end = "\n" if self.done == self.total else ""
             sys.stderr.write("\r" + line.ljust(78) + end)
+            sys.stderr.flush()
         else:
-            sys.stderr.write(line + "\n")
-        sys.stderr.flush()
+            log.info("%s", line)
 
 
 def check_target(out_dir: str | os.PathLike, force: bool) -> Path:
