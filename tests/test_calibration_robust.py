@@ -330,15 +330,28 @@ def floor_errors(rig_path: Path, truth_room: dict) -> tuple[float, float]:
 
 
 def test_world_floor_front_back_with_a_sensor_tilted_15_deg(front_back, tmp_path, capsys):
+    import yaml
+
+    from kcapture.transforms import rotation_from_axis_angle
+
     root, truth = front_back
     session = tmp_path / "s"
     shutil.copytree(root, session)
+    # the devices' own floor planes (Kinect FloorClipPlane, sensor frame): k0's true, k1's 5 deg off
+    for k, off_deg in (("k0", 0.0), ("k1", 5.0)):
+        T = truth["room"][k]
+        up = rotation_from_axis_angle(np.array([1.0, 0, 0]), np.radians(off_deg)) @ np.array([0.0, 1, 0])
+        plane = [*(T[:3, :3].T @ up).tolist(), float(up @ T[:3, 3])]
+        text = yaml.safe_dump({"floor_clip_plane": plane})
+        (session / k / "extrinsics" / "floor_plane.yaml").write_text(text)
     code, out = calibrate_extrinsics(session, "--world", "floor")
     assert code == 0
     assert read_rig(out).world == "floor"
     y, deg = floor_errors(out, truth["room"])
     assert y < 0.01 and deg < 0.5, (y, deg)
-    assert "floor:" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "floor: k0's device floor plane agrees" in err
+    assert "floor: k1's device floor plane warning: disagrees (5." in err
 
 
 @pytest.mark.slow

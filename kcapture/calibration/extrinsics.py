@@ -399,7 +399,11 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
     T_final = {n: stage.sensors[n].T_final if stage else T_start[n] for n in names}
     floor = None
     if world == "floor":
-        T_floor_from_main, floor = level_with_floor(clouds, T_final, session.main, log)
+        from kcapture.calibration.floor import DEVICE_FLOOR_FILE, level_with_floor, read_device_floor
+
+        planes = {n: read_device_floor(session.extrinsics_dir(n) / DEVICE_FLOOR_FILE) for n in names
+                  if (session.extrinsics_dir(n) / DEVICE_FLOOR_FILE).is_file()}
+        T_floor_from_main, floor = level_with_floor(clouds, T_final, session.main, log, planes)
         T_final = {n: T_floor_from_main @ T for n, T in T_final.items()}
         T_start = {n: T_floor_from_main @ T for n, T in T_start.items()}
     sensors = {}
@@ -412,18 +416,6 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
             reprojection_px=markers[s.id].reprojection_px if s.id in markers else None)
     rig = Rig(session.main if world == "main" else world, sensors)
     return ExtrinsicsOutcome(rig, markers, T_start, stage, floor)
-
-
-def level_with_floor(clouds: dict[str, np.ndarray], T_world_from_sensor: dict[str, np.ndarray], main: str,
-                     log: Callable[[str], None] = lambda s: None):
-    """(T_floor_from_world (4, 4), FloorPlane) from the sensors' depth clouds (`--world floor`)."""
-    from kcapture.calibration.floor import floor_frame
-
-    T, plane = floor_frame(clouds, T_world_from_sensor, main)
-    heights = ", ".join(f"{n} {h:.2f} m" for n, h in plane.heights_m.items())
-    log(f"floor: {plane.inliers} depth points within 1 cm of the plane (RMS {plane.rms_m * 1000:.1f} mm); "
-        f"sensor heights {heights}")
-    return T, plane
 
 
 def _board_mask(det, shape: tuple[int, int], grow: float = 1.6) -> np.ndarray:
@@ -482,4 +474,4 @@ def agree_ir_depth(name: str, ir_path: Path, det, depth_m: np.ndarray, frames: d
 
 __all__ = ["calibrate_session", "ExtrinsicsOutcome", "find_intrinsics", "depth_files", "MarkerPose",
            "solve_board_pose", "detect_world_board", "read_depth", "refine_with_depth_plane",
-           "board_plane_points", "world_poses", "pose_sigma", "agree_ir_depth", "level_with_floor", "WORLDS"]
+           "board_plane_points", "world_poses", "pose_sigma", "agree_ir_depth", "WORLDS"]

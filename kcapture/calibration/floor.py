@@ -6,13 +6,16 @@ floor frame has its origin on the floor under the main sensor, +Y up (out of the
 main sensor's viewing direction projected on the floor, +X = Y x Z (the main sensor's left): the
 Kinect's own axes, levelled. BVH files and robots assume this (floor at y = 0, +Y up).
 
-Points are (N, 3) metres in the world frame; transforms (4, 4) float64.
+Points are (N, 3) metres in the world frame; transforms (4, 4) float64. `level_with_floor` is the stage
+on a session's clouds, cross-checked with each device's own floor plane where the capture saved it
+(`<sensor>/extrinsics/floor_plane.yaml`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Final
 
 import numpy as np
@@ -147,4 +150,44 @@ def floor_from_device(plane_sensor: Sequence[float],
     return n_w, float(-d + n_w @ T_world_from_sensor[:3, 3])
 
 
-__all__ = ["FloorPlane", "fit_floor", "T_floor_from_world", "floor_frame", "floor_from_device"]
+DEVICE_FLOOR_FILE: Final = "floor_plane.yaml"  # optional: the device's floor plane at capture time
+FLOOR_AGREE_DEG: Final = 2.0   # the device's floor plane and the depth's disagree beyond these ...
+FLOOR_AGREE_M: Final = 0.05    # ... (the SDK's plane comes from its body tracker, a few cm and a degree)
+
+
+def read_device_floor(path: Path) -> np.ndarray:
+    """`<sensor>/extrinsics/floor_plane.yaml`: `floor_clip_plane: [a, b, c, d]`, the device's floor in its
+    Kinect sensor frame (a x + b y + c z + d = 0, normal up, metres) as (4,); FormatError naming the file."""
+    from kcapture.formats.fileio import Keys, load_yaml_mapping
+
+    k = Keys(load_yaml_mapping(path), f"{path}:", allowed={"floor_clip_plane"})
+    plane = k.require("floor_clip_plane")
+    if (not isinstance(plane, list) or len(plane) != 4
+            or not all(isinstance(v, (int, float)) and np.isfinite(v) for v in plane)
+            or np.linalg.norm(plane[:3]) < 1e-6):
+        raise k.error("floor_clip_plane", f"expected [a, b, c, d] with a nonzero normal, got {plane!r}")
+    return np.array(plane, dtype=np.float64)
+
+
+def level_with_floor(clouds: dict[str, np.ndarray], T_world_from_sensor: dict[str, np.ndarray], main: str,
+                     log: Callable[[str], None] = lambda s: None, device_planes: dict | None = None):
+    """(T_floor_from_world (4, 4), FloorPlane) from the sensors' depth clouds (`--world floor`), cross-
+    checked with each device's own floor plane where given (name -> (4,) sensor frame): a disagreement
+    beyond FLOOR_AGREE_DEG or FLOOR_AGREE_M is logged as a warning."""
+    T, plane = floor_frame(clouds, T_world_from_sensor, main)
+    heights = ", ".join(f"{n} {h:.2f} m" for n, h in plane.heights_m.items())
+    log(f"floor: {plane.inliers} depth points within 1 cm of the plane (RMS {plane.rms_m * 1000:.1f} mm); "
+        f"sensor heights {heights}")
+    for n, device in (device_planes or {}).items():
+        normal, offset = floor_from_device(device, T_world_from_sensor[n])
+        deg = float(np.degrees(np.arccos(np.clip(normal @ plane.normal, -1.0, 1.0))))
+        height_m = abs(float(plane.distance(T_world_from_sensor[n][:3, 3][None])[0])
+                       - float(normal @ T_world_from_sensor[n][:3, 3] - offset))
+        verdict = "agrees" if deg <= FLOOR_AGREE_DEG and height_m <= FLOOR_AGREE_M else "warning: disagrees"
+        log(f"floor: {n}'s device floor plane {verdict} ({deg:.2f} deg, sensor height "
+            f"{height_m * 1000:.0f} mm apart; limits {FLOOR_AGREE_DEG:g} deg, {FLOOR_AGREE_M * 1000:.0f} mm)")
+    return T, plane
+
+
+__all__ = ["FloorPlane", "fit_floor", "T_floor_from_world", "floor_frame", "floor_from_device",
+           "level_with_floor", "read_device_floor", "DEVICE_FLOOR_FILE"]
