@@ -135,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
           file=sys.stderr)
     sinks, recorder, view = [], None, None
     stop = threading.Event()
+    failed = True  # until the run ends normally: then the outputs get their final names
     try:
         sinks = make_sinks(args)
         outputs = make_outputs(args, rig, fps=args.fps, latency_s=config.latency_s)
@@ -163,7 +164,10 @@ def run(args: argparse.Namespace) -> int:
         collector.flush()
         status.clear()
         print(("kcapture run: interrupted, output flushed\n" if interrupted else "")
-              + collector.stats().report(), file=sys.stderr)
+              + collector.stats().report()
+              + (f"\n  refused datagrams not recorded (over the cap): {collector.refused_not_recorded}"
+                 if collector.refused_not_recorded else ""), file=sys.stderr)
+        failed = False
     finally:
         stop.set()
         if simulated is not None:
@@ -173,11 +177,24 @@ def run(args: argparse.Namespace) -> int:
         sock.close()
         if view is not None:
             view.close()
-        for sink in sinks:
-            sink.close()
-        if recorder is not None:
-            recorder.close()
+        for sink in [*sinks, *([recorder] if recorder is not None else [])]:
+            finish_output(sink, failed)
     return 0
+
+
+def finish_output(sink, failed: bool) -> None:
+    """Close a sink or the recorder: under its final name after a normal end; after a failure its
+    `abort` leaves the partial output under a visible `.part` name. A sink failing to close is a
+    warning, not a second error."""
+    import logging
+
+    try:
+        if failed and hasattr(sink, "abort"):
+            sink.abort()
+        else:
+            sink.close()
+    except Exception as e:
+        logging.getLogger(__name__).warning("closing %s failed: %s", type(sink).__name__, e)
 
 
 def _serve_until_ctrl_c(collector, sock, stop, args, status) -> bool:

@@ -43,6 +43,32 @@ log = logging.getLogger(__name__)
 
 DUP_WINDOW = 1024  # seq numbers remembered per sensor for duplicate detection
 RCVBUF_BYTES = 8 * 1024 * 1024  # asked of the kernel; absorbs bursts while a tick is being fused
+# Per-source counters are bounded: a flood from forged source addresses (or sensor ids) counts the
+# first MAX_COUNTED_KEYS by name and the rest in one "other" bucket; a report line names at most
+# REPORT_KEYS of them.
+MAX_COUNTED_KEYS = 64
+# Refused datagrams (malformed, unknown sensor, duplicate) the recorder keeps, for the diagnosis of
+# a sender; beyond them a flood is counted but not written.
+MAX_RECORDED_REFUSED = 10_000
+REPORT_KEYS = 8
+OTHER_ADDRESSES = "other addresses"
+OTHER_IDS = -1  # the unknown_sensor key of the ids beyond MAX_COUNTED_KEYS
+
+
+def count_capped(counter: Counter, key, other) -> None:
+    """`counter[key] += 1`, or `counter[other] += 1` once the counter holds MAX_COUNTED_KEYS keys."""
+    if key in counter or len(counter) < MAX_COUNTED_KEYS:
+        counter[key] += 1
+    else:
+        counter[other] += 1
+
+
+def _capped_items(items: dict, other, name_other: str) -> str:
+    """`key (count)` for the REPORT_KEYS largest counts, then the rest summed."""
+    named = sorted(((k, v) for k, v in items.items() if k != other), key=lambda kv: (-kv[1], str(kv[0])))
+    rest = sum(v for _, v in named[REPORT_KEYS:]) + items.get(other, 0)
+    text = ", ".join(f"{k} ({v})" for k, v in named[:REPORT_KEYS])
+    return text + f"{', ' if text else ''}{name_other} ({rest})" if rest else text
 
 
 def tick_views(tick: Tick, rig: Rig) -> list[SensorView]:
@@ -98,6 +124,7 @@ class CollectorStats:
     latency_p99_s: float
     processing_p50_s: float  # from the moment a tick was due to its output (beyond the alignment wait)
     processing_p99_s: float
+    failed_sinks: dict[str, str] = field(default_factory=dict)  # sink -> the error that disabled it
 
     @property
     def dropped_total(self) -> int:
@@ -116,11 +143,14 @@ class CollectorStats:
         if self.malformed:
             lines.append("  malformed: " + ", ".join(f"{k} {v}" for k, v in sorted(self.malformed.items())))
         if self.unknown_sensor:
-            lines.append("  unknown sensor ids: " + ", ".join(
-                f"{k} ({v})" for k, v in sorted(self.unknown_sensor.items())))
+            lines.append("  unknown sensor ids: "
+                         + _capped_items(self.unknown_sensor, OTHER_IDS, "other ids"))
         if self.address:
-            lines.append("  outside the address allowlist: " + ", ".join(
-                f"{k} ({v})" for k, v in sorted(self.address.items())))
+            lines.append("  outside the address allowlist: "
+                         + _capped_items(self.address, OTHER_ADDRESSES, OTHER_ADDRESSES))
+        if self.failed_sinks:
+            lines.append("  sinks disabled after an error: " + "; ".join(
+                f"{k}: {v}" for k, v in self.failed_sinks.items()))
         if math.isnan(self.latency_p50_s):
             return "\n".join(lines)
         lines.append(f"  latency p50 {self.latency_p50_s * 1e3:.1f} ms, "
@@ -172,7 +202,7 @@ class Collector:
     sinks: Sequence = ()
     config: AlignerConfig = field(default_factory=AlignerConfig)
     clock: Callable[[], float] | None = None
-    recorder: Callable[[int, bytes], None] | None = None
+    recorder: Callable[[int, bytes], None] | None = None  # every accepted datagram, refused ones capped
     max_frames: int | None = None  # write no more fused frames than this
     # Studio checks (kcapture run --studio): with a key, only datagrams with a valid auth tag and a
     # seq not older than DUP_WINDOW frames count ("auth", "replay"); `agents` maps an agent's
@@ -195,6 +225,9 @@ class Collector:
         self.dropped: dict[str, Counter] = {name: Counter() for name in self.rig.sensors}
         self.ticks_by_reason: Counter = Counter()
         self.fused = 0
+        self._failed_sinks: dict[int, tuple[str, str]] = {}
+        self.refused_recorded = 0
+        self.refused_not_recorded = 0  # refused datagrams left out of the recording (over the cap)
         self.latencies: list[float] = []
         self.processing: list[float] = []
 
@@ -213,26 +246,29 @@ class Collector:
         if source is not None:
             allowed = sensor.address if sensor is not None else self._allowed_any
             if allowed and source not in allowed:
-                self.address[source] += 1
+                count_capped(self.address, source, OTHER_ADDRESSES)
                 if sensor is not None:
                     self.dropped[sensor.name]["address"] += 1
                 return self._handle(self.aligner.advance(arrival_s))
-        if self.recorder is not None:
-            self.recorder(arrival_us, bytes(data))
         if frame is None:
+            self._record(arrival_us, data, refused=True)
             self.malformed[reason] += 1
             return self._handle(self.aligner.advance(arrival_s))
         if sensor is None:
-            self.unknown[frame.sensor_id] += 1
+            self._record(arrival_us, data, refused=True)
+            count_capped(self.unknown, frame.sensor_id, OTHER_IDS)
             return self._handle(self.aligner.advance(arrival_s))
         refusal = self._studio_refusal(data, tag, frame, sensor.name, source, port)
         if refusal is not None:
+            self._record(arrival_us, data, refused=True)
             self.dropped[sensor.name][refusal] += 1
             return self._handle(self.aligner.advance(arrival_s))
         self.received[sensor.name] += 1
         if self._seq[sensor.name].is_duplicate(frame.seq, self._restart_frames, frame.timestamp_us):
+            self._record(arrival_us, data, refused=True)
             self.dropped[sensor.name]["duplicate"] += 1
             return self._handle(self.aligner.advance(arrival_s))
+        self._record(arrival_us, data, refused=False)
         return self._handle(self.aligner.push(sensor.name, frame, arrival_s))
 
     def _studio_refusal(self, data: bytes, tag: bytes | None, frame, name: str, source: str | None,
@@ -252,6 +288,18 @@ class Collector:
             return "replay"
         return None
 
+    def _record(self, arrival_us: int, data: bytes, refused: bool) -> None:
+        """To the recorder: every accepted datagram, and the first MAX_RECORDED_REFUSED refused
+        ones (malformed, unknown sensor, duplicate), so a flood cannot fill the disk."""
+        if self.recorder is None:
+            return
+        if refused:
+            if self.refused_recorded >= MAX_RECORDED_REFUSED:
+                self.refused_not_recorded += 1
+                return
+            self.refused_recorded += 1
+        self.recorder(arrival_us, bytes(data))
+
     def poll(self, now_s: float) -> int:
         """Emit the ticks whose deadline has passed by `now_s` (no packet came)."""
         return self._handle(self.aligner.advance(now_s))
@@ -265,8 +313,7 @@ class Collector:
             ticks = ticks[:max(0, self.max_frames - self.fused)]
         for tick in ticks:
             fused = self.fuser.step(tick.index, tick.t, tick_views(tick, self.rig))
-            for sink in self.sinks:
-                sink.write(fused)
+            self._write(fused)
             self.fused += 1
             self.ticks_by_reason[tick.reason] += 1
             if self.clock is not None and tick.reason in ("complete", "deadline"):
@@ -276,6 +323,24 @@ class Collector:
                     self.latencies.append(out - needed)
                 self.processing.append(out - tick.ready_s)
         return len(ticks)
+
+    def _write(self, fused) -> None:
+        """Every sink gets the frame; one that raises is disabled with a warning, the others go on."""
+        for sink in self.sinks:
+            if id(sink) in self._failed_sinks:
+                continue
+            try:
+                sink.write(fused)
+            except Exception as e:  # a sink's own bug or its network: not a reason to stop capturing
+                name = getattr(sink, "name", None) or type(sink).__name__
+                self._failed_sinks[id(sink)] = (name, f"{type(e).__name__}: {str(e)[:200]}")
+                log.warning("sink %s failed at fused frame %d (%s: %s); it is disabled, the run goes on",
+                            name, fused.frame, type(e).__name__, str(e)[:200])
+
+    @property
+    def failed_sinks(self) -> dict[str, str]:
+        """The sinks disabled after an error: name -> the error."""
+        return dict(self._failed_sinks.values())
 
     def stats(self) -> CollectorStats:
         track = self.aligner.stats()
@@ -295,7 +360,7 @@ class Collector:
         return CollectorStats(self.datagrams, dict(self.malformed), dict(self.unknown), dict(self.address),
                               sensors, self.fused, dict(self.ticks_by_reason),
                               pct(self.latencies, 50), pct(self.latencies, 99),
-                              pct(self.processing, 50), pct(self.processing, 99))
+                              pct(self.processing, 50), pct(self.processing, 99), self.failed_sinks)
 
 
 def now_us() -> int:
