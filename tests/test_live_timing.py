@@ -448,3 +448,21 @@ def test_after_a_pause_of_every_sensor_the_first_tick_waits_for_those_paused_tog
     assert st["k1"].resyncs == 0 and st["k1"].restarts == 0
     after = [t for t in ticks if 114.0 - PERIOD / 2 < t.t < 115.9]
     assert after and all(set(t.frames) == {"k0", "k1"} for t in after)
+
+
+def test_a_sensor_mapped_a_little_late_does_not_make_the_main_frames_late():
+    """k1's time_offset 80 ms too large (within the 3-frame tolerance, so kept): its arrival lag looks
+    80 ms short, which must not bring the ticks' deadlines before the main frames arrive."""
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=3.0, seed=37)
+    sensors = dict(rig.sensors)
+    sensors["k1"] = replace(sensors["k1"], time_offset=sensors["k1"].time_offset + 0.080)
+    items = sorted((a, n, f) for n, fs in streams.items() for a, f, _ in fs)
+    al = Aligner(Rig(rig.world, sensors), AlignerConfig())
+    ticks = []
+    for a, n, f in items:
+        ticks += al.push(n, f, a)
+    ticks += al.flush()
+    st = al.stats()
+    assert st["k0"].late == 0 and st["k1"].clock.reestimates == 0
+    assert sum("k0" in t.frames for t in ticks) == len(streams["k0"])

@@ -410,9 +410,15 @@ class Aligner:
         while tr.lag and tr.lag[-1][1] >= lag:
             tr.lag.pop()
         tr.lag.append((arrival_s, lag))
-        # Each sensor's window minimum is refreshed when it sends; the estimate is the least of them.
+        # Each sensor's window minimum is refreshed when it sends. The estimate is the main sensor's
+        # while it sends (ticks are its frames: a sensor mapped a little early, within the clock
+        # tolerance, must not bring the deadlines before the main frames arrive), else the least.
         self._lag_mins[tr.name] = tr.lag_min(tr.last_arrival, self.config.lag_window_s)
-        self._lag_est = min(self._lag_mins.values())
+        main = self._tracks[self.main]
+        if self.main in self._lag_mins and self._active(main, tr.last_arrival):
+            self._lag_est = self._lag_mins[self.main]
+        else:
+            self._lag_est = min(self._lag_mins.values())
         if self._last_emitted is not None and t < self._last_emitted - EPS_S:
             tr.late += 1
             return
