@@ -362,3 +362,23 @@ def test_world_floor_ring_and_arc(tmp_path, layout_name, n, tilt):
     assert code == 0
     y, deg = floor_errors(out, truth["room"])
     assert y < 0.01 and deg < 0.5, (y, deg)
+
+
+def test_every_icp_guard_names_its_test_with_numbers():
+    from kcapture.calibration.icp_stage import guard
+    from kcapture.calibration.registration import IcpResult
+
+    def result(fitness=0.8, rmse=0.004, initial_fitness=0.7, initial_rmse=0.005):
+        return IcpResult(np.eye(4), fitness, rmse, np.eye(6), initial_fitness, initial_rmse)
+
+    assert guard(result(), (0.1, 0.002), (1.0, 0.03)) is None
+    assert guard(result(fitness=0.21), (0, 0), None) == "overlap test failed: ICP fitness 0.21 < 0.3"
+    worse = guard(result(fitness=0.6, rmse=0.0052, initial_fitness=0.62, initial_rmse=0.0041), (0, 0), None)
+    assert worse.startswith("RMSE test failed: inlier RMSE got worse, 4.1 -> 5.2 mm")
+    assert "0.62 -> 0.60" in worse
+    moved = guard(result(), (3.2, 0.045), (1.2, 0.06))
+    assert moved.startswith("correction test failed (rotation): ICP moved the marker pose by 3.20 deg and "
+                            "45 mm, limits 1.20 deg and 60 mm")
+    weak = guard(result(), (0.1, 0.01), (1.0, 0.1), weak_m=0.046)
+    assert weak == ("weak-direction test failed: ICP moved 46 mm along directions the depth barely "
+                    "constrains (limit 20 mm)")

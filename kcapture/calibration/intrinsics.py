@@ -196,6 +196,10 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
         warnings.append(f"corners cover only {cells} of {COVERAGE_GRID * COVERAGE_GRID} cells of a "
                         f"{COVERAGE_GRID}x{COVERAGE_GRID} grid (want {COVERAGE_MIN_CELLS}): add views "
                         "with the board near the image edges and corners")
+    inverted = [n for n in kept if dets[n].inverted]
+    if inverted and board.inverted is None:
+        warnings.append(f"{len(inverted)} views were found only in the inverted image (e.g. {inverted[0]}): "
+                        "an inverted print; 'inverted: true' in board.yaml skips the normal attempt")
     mirrored = [n for n in kept if dets[n].mirrored]
     if mirrored:
         warnings.append(f"{len(mirrored)} views are mirrored left to right (e.g. {mirrored[0]}); their "
