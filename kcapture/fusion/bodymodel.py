@@ -29,6 +29,7 @@ _PARENT_OF: Final = np.eye(N_JOINTS)[_BONES[:, 0]]
 _CHILD_OF: Final = np.eye(N_JOINTS)[_BONES[:, 1]]
 _SPREAD: Final = np.concatenate([_PARENT_OF, _CHILD_OF]).T  # (25, 48): bone shares to joints
 _TOUCH: Final = _PARENT_OF + _CHILD_OF  # (24, 25) the two joints of each bone
+_ALONG: Final = _CHILD_OF - _PARENT_OF  # (24, 25) each bone's vector from its joints
 MIN_TOTAL_MOBILITY: Final = 1e-9  # keeps the share of two fixed joints (mobility 0) finite
 MIN_LENGTH_M: Final = 1e-6  # a bone shorter than this has no direction to correct along
 
@@ -93,14 +94,17 @@ class BoneModel:
         strength = np.maximum(m_p, m_c)
         # per bone, its correction's share at the parent (+) and at the child (-): (G, 48)
         share = np.concatenate([strength * m_p / total, -strength * m_c / total], axis=1)[..., None]
-        out = joints.copy()
+        finite = np.isfinite(joints).all(-1)  # (G, 25); enforcing keeps a joint finite or missing
+        ready &= finite[:, _BONES[:, 0]] & finite[:, _BONES[:, 1]]
+        target = np.where(ready, L, 0.0)
+        out = np.where(finite[..., None], joints, 0.0)
         for _ in range(ITERATIONS):
-            vec = out[:, _BONES[:, 1]] - out[:, _BONES[:, 0]]
+            vec = _ALONG @ out  # (G, 24, 3) child - parent
             length = np.sqrt((vec * vec).sum(-1))
-            ok = ready & np.isfinite(length) & (length > MIN_LENGTH_M)
-            stretch = np.where(ok, (length - np.where(ok, L, 0.0)) / np.where(ok, length, 1.0), 0.0)
-            step = np.where(ok[..., None], vec, 0.0) * stretch[..., None]  # (G, 24, 3) along the bone
+            ok = ready & (length > MIN_LENGTH_M)
+            stretch = np.where(ok, (length - target) / np.where(ok, length, 1.0), 0.0)
+            step = vec * stretch[..., None]  # (G, 24, 3) the length error along the bone, 0 if not enforced
             delta = _SPREAD @ (np.concatenate([step, step], axis=1) * share)  # (G, 25, 3)
             counts = ok.astype(np.float64) @ _TOUCH  # (G, 25) bones enforced at each joint
             out = out + delta / np.maximum(counts, 1)[..., None]
-        return out
+        return np.where(finite[..., None], out, np.nan)

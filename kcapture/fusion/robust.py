@@ -312,7 +312,7 @@ class RobustFuser:
         if o.weight_angle or o.leftright:
             centre = np.stack([g.centre for g in tick.groups])  # (G, 3)
             to_sensor = planar(sensor_pos[:, None, :] - centre[None], tick.up)
-            to_sensor /= np.linalg.norm(to_sensor, axis=-1, keepdims=True)
+            to_sensor /= np.sqrt((to_sensor * to_sensor).sum(-1))[..., None]
             cos = np.abs(np.einsum("sgk,sgk->sg", to_sensor, self._facing(tick)))
             cos[np.isnan(cos)] = 1.0
             factor = np.where(tick.back, o.back_weight, 1.0)
