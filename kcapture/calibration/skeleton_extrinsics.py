@@ -227,7 +227,7 @@ def invariant_points(joints: np.ndarray, tracked: np.ndarray):
     return points, ok, sigma
 
 
-def _msac_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray, T: np.ndarray, threshold_m: float,
+def msac_fit(src: np.ndarray, dst: np.ndarray, w: np.ndarray, T: np.ndarray, threshold_m: float,
               rounds: int = 3) -> tuple[np.ndarray, float]:
     """Refit T_dst_from_src on the points within threshold of the current T, `rounds` times; returns
     (T, MSAC cost = mean of min(d^2, threshold^2) over all points)."""
@@ -272,7 +272,7 @@ def ransac_start(p: Pairing, options: SkeletonOptions, rng: np.random.Generator)
             best, best_score = T, score
     if best is None:
         raise CalibrationError("every RANSAC sample of label-free points was degenerate")
-    return _msac_fit(pb[ok], pa[ok], w[ok], best, options.inlier_m)[0]
+    return msac_fit(pb[ok], pa[ok], w[ok], best, options.inlier_m)[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -393,7 +393,7 @@ def _search_offset(a: View, b: View, prior: float, T: np.ndarray, options: Skele
         pa, pb, ok, w = _invariant_pairs(p)
         if ok.sum() < 3 * options.min_frames // step:
             return np.inf
-        return _msac_fit(pb[ok], pa[ok], w[ok], T, options.inlier_m, rounds=2)[1]
+        return msac_fit(pb[ok], pa[ok], w[ok], T, options.inlier_m, rounds=2)[1]
 
     k = int(round(options.f_max_s * options.fps))
     grid = prior + np.arange(-k, k + 1) * period
