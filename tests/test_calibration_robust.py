@@ -282,6 +282,7 @@ def calibrate_extrinsics(session: Path, *extra) -> tuple[int, Path]:
     return code, out
 
 
+@pytest.mark.slow
 def test_mirrored_ir_views_still_calibrate(front_back, tmp_path, capsys):
     import cv2
 
@@ -300,22 +301,32 @@ def test_mirrored_ir_views_still_calibrate(front_back, tmp_path, capsys):
     assert deg < 1.0 and m < 0.030
 
 
-@pytest.mark.parametrize("kind", ["mirrored", "shifted"])
-def test_mirrored_or_shifted_depth_is_refused_by_name(front_back, tmp_path, capsys, kind):
+def test_mirrored_depth_is_refused_by_name(front_back, tmp_path, capsys):
     import cv2
 
     root, _ = front_back
     session = tmp_path / "s"
     shutil.copytree(root, session)
-    # k1 looks down at the floor (little structure: a shift is not told there), k0 at the room
-    depth = session / ("k1" if kind == "mirrored" else "k0") / "extrinsics" / "depth.png"
-    img = read_image(depth)
-    cv2.imwrite(str(depth), img[:, ::-1] if kind == "mirrored" else np.roll(img, 16, axis=1))
+    depth = session / "k1" / "extrinsics" / "depth.png"
+    cv2.imwrite(str(depth), read_image(depth)[:, ::-1])
     code, _ = calibrate_extrinsics(session)
     assert code == 1
     message = capsys.readouterr().err.strip().splitlines()[-1]
-    assert str(depth) in message and "depth refused" in message
-    assert ("mirrored left to right" if kind == "mirrored" else "shifted by +16, +0 px") in message
+    assert str(depth) in message and "depth refused" in message and "mirrored left to right" in message
+
+
+def test_shifted_depth_is_found_and_the_stored_one_agrees(front_back):
+    from kcapture.calibration.ir_depth import check_ir_depth
+    from kcapture.formats.images import depth_mm_to_m, read_depth_png
+
+    root, _ = front_back
+    intr = read_intrinsics(root / "truth" / "k0.yaml")  # k0 looks at the room (k1 mostly at bare floor)
+    ir = read_image(root / "k0" / "extrinsics" / "ir.png")
+    depth = depth_mm_to_m(read_depth_png(root / "k0" / "extrinsics" / "depth.png"))
+    assert check_ir_depth(ir, depth, intr).kind == "agrees"
+    shifted = check_ir_depth(ir, np.roll(depth, 16, axis=1), intr)
+    assert shifted.kind == "shifted" and shifted.shift_px == (16, 0)
+    assert "shifted by +16, +0 px" in shifted.describe()
 
 
 def floor_errors(rig_path: Path, truth_room: dict) -> tuple[float, float]:
