@@ -24,7 +24,7 @@ from kcapture.calibration.detection import (
     detect_board,
     load_gray,
 )
-from kcapture.calibration.zhang import calib_flags, focal_offsets
+from kcapture.calibration.zhang import calib_flags, focal_offsets, pnp
 from kcapture.calibration.zhang import fit as zhang_fit
 from kcapture.errors import CalibrationError, FormatError
 from kcapture.formats.board import Board
@@ -317,8 +317,10 @@ def compare_with_factory(result: IntrinsicsResult, views: dict[str, Detection | 
     for name in result.views_used:
         d = views[name]
         obj, img = d.object_points.astype(np.float64), d.image_points.astype(np.float64)
-        _, rvec, tvec = cv2.solvePnP(obj, img, factory.K, factory.dist_array, flags=cv2.SOLVEPNP_IPPE)
-        rvec, tvec = cv2.solvePnPRefineLM(obj, img, factory.K, factory.dist_array, rvec, tvec)
+        try:
+            rvec, tvec = pnp(obj, img, factory.K, factory.dist_array)
+        except np.linalg.LinAlgError as e:
+            raise CalibrationError(f"{name}: {e} with the factory intrinsics") from e
         proj, _ = cv2.projectPoints(obj, rvec, tvec, factory.K, factory.dist_array)
         sq += float(np.sum((proj.reshape(-1, 2) - img) ** 2))
         n += len(obj)

@@ -155,11 +155,28 @@ def _refine(obj, img, K, dist, rvecs, tvecs, M):
     return K, dist, [x[:3] for x in poses], [x[3:] for x in poses]
 
 
-def _pnp(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray):
+def pnp(obj: np.ndarray, img: np.ndarray, K: np.ndarray, dist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rvec (3,), tvec (3,)) of a planar board view, obj (n, 3) z = 0 metres, img (n, 2) pixels: the
+    best of OpenCV's IPPE and SQPnP solutions (IPPE alone fails on some views), refined by LM."""
     import cv2
 
-    _, rvec, tvec = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_IPPE)
-    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, rvec, tvec)
+    obj = np.ascontiguousarray(obj, np.float64).reshape(-1, 3)
+    img = np.ascontiguousarray(img, np.float64).reshape(-1, 2)
+    best, best_err = None, np.inf
+    for flag in (cv2.SOLVEPNP_IPPE, cv2.SOLVEPNP_SQPNP, cv2.SOLVEPNP_ITERATIVE):
+        try:
+            n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, K, dist, flags=flag)
+        except cv2.error:
+            continue
+        for k in range(n):
+            err = float(np.ravel(errs)[k]) if errs is not None and len(np.ravel(errs)) > k else 0.0
+            if np.ravel(tvecs[k])[2] > 0 and err < best_err:
+                best, best_err = (rvecs[k].reshape(3, 1), tvecs[k].reshape(3, 1)), err
+        if best is not None and flag != cv2.SOLVEPNP_ITERATIVE:
+            break
+    if best is None:
+        raise np.linalg.LinAlgError("no PnP solution with the board in front of the camera")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, dist, best[0].copy(), best[1].copy())
     return rvec.ravel(), tvec.ravel()
 
 
@@ -187,7 +204,7 @@ def fit(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
     if len(subset) == n:
         rvecs, tvecs = [np.ravel(r) for r in rv], [np.ravel(t) for t in tv]
     else:
-        poses = [_pnp(o, i, K, dist) for o, i in zip(obj, img)]
+        poses = [pnp(o, i, K, dist) for o, i in zip(obj, img)]
         K, dist, rvecs, tvecs = _refine(obj, img, K, dist, [p[0] for p in poses], [p[1] for p in poses], M)
     terms = [_view_terms(o, i, K, dist, r, t, M) for o, i, r, t in zip(obj, img, rvecs, tvecs)]
     S, _, S_views, g_views = _reduced(terms)
@@ -221,7 +238,7 @@ def focal_offsets(object_points: Sequence[np.ndarray], image_points: Sequence[np
     for o, i in zip(object_points, image_points):
         o = np.ascontiguousarray(o, np.float64).reshape(-1, 3)
         i = np.ascontiguousarray(i, np.float64).reshape(-1, 2)
-        rvec, tvec = _pnp(o, i, K, dist)
+        rvec, tvec = pnp(o, i, K, dist)
         terms = [_view_terms(o, i, K, dist, rvec, tvec, M)]
         _, _, (S_i,), (g_i,) = _reduced(terms)
         a = max(float(u @ S_i @ u), 1e-300)
@@ -231,4 +248,4 @@ def focal_offsets(object_points: Sequence[np.ndarray], image_points: Sequence[np
     return np.array(offsets), np.array(sigmas)
 
 
-__all__ = ["ZhangFit", "fit", "focal_offsets", "calib_flags", "CV_MAX_VIEWS"]
+__all__ = ["ZhangFit", "fit", "focal_offsets", "pnp", "calib_flags", "CV_MAX_VIEWS"]

@@ -98,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
 def _factory_lines(images: str, result, views) -> str:
     """Zhang against `<sensor>/factory_intrinsics.yaml` when the file is there ("" when not); a file
     that cannot be read or compared is a warning, the calibration stands."""
+    import numpy as np
+
     from kcapture.calibration.intrinsics import compare_with_factory, factory_intrinsics_path, factory_text
     from kcapture.errors import KcaptureError
     from kcapture.formats.camera import read_intrinsics
@@ -107,5 +109,5 @@ def _factory_lines(images: str, result, views) -> str:
         return ""
     try:
         return factory_text(compare_with_factory(result, views, read_intrinsics(path)), str(path))
-    except KcaptureError as e:
+    except (KcaptureError, np.linalg.LinAlgError) as e:
         return f"  warning: {path}: not compared with the factory intrinsics: {e}"
