@@ -186,6 +186,7 @@ def test_live_page_holds_the_fused_json_lines_and_pauses(browser, tmp_path):
                           stdout=stdout)  # stopped by Ctrl-C below, once the page has seen enough
     try:
         page = open_view(browser, url)
+        assert page.evaluate("window.kcaptureScene.connected")
         dismiss_notifications(page)
         page.wait_for_function("window.kcaptureScene.history.length >= 10", timeout=60_000)
         # dispatched clicks: the live panels re-render twice a second under the pointer
@@ -244,6 +245,7 @@ def test_replay_slider_shows_frame_n_with_the_sessions_calibration(browser, smal
                        "--duration", "120"])
     try:
         page = open_view(browser, url)
+        assert page.evaluate("window.kcaptureScene.connected")
         dismiss_notifications(page)
         first = min(lines)
         page.wait_for_function(f"{SHOWN_FRAME_JS} === {first}", timeout=30_000)
@@ -267,12 +269,30 @@ def test_replay_slider_shows_frame_n_with_the_sessions_calibration(browser, smal
         page.wait_for_function(f"JSON.stringify(window.kcaptureScene.nodes['/calib/k1'].position) !== "
                                f"'{json.dumps(rig_pose, separators=(',', ':'))}'", timeout=20_000)
         moved_to = page.evaluate("window.kcaptureScene.nodes['/calib/k1'].position")
+        speed = selects.evaluate_all("inputs => inputs.findIndex(i => i.value === '1x')")
+        selects.nth(speed).dispatch_event("click")  # a quarter of real time: 8 s to the end of the take
+        page.get_by_role("option", name="0.25x").dispatch_event("click")
+        page.wait_for_function(f"document.querySelectorAll('input.mantine-Select-input')[{speed}].value "
+                               f"=== '0.25x'", timeout=20_000)
         page.get_by_role("button", name="Play").dispatch_event("click")
         page.wait_for_function(f"{SHOWN_FRAME_JS} > {target + 10}", timeout=30_000)
+        page.get_by_role("button", name="Pause").dispatch_event("click")
+        page.get_by_role("button", name="Play").wait_for(timeout=30_000)  # the pause went through
+        # the slider as the page shows it has caught up with the last frame played
+        page.wait_for_function(f"+document.querySelector('.mantine-Slider-thumb')"
+                               f".getAttribute('aria-valuenow') === {SHOWN_FRAME_JS}", timeout=30_000)
+        thumb = page.locator(".mantine-Slider-thumb").first  # the slider itself, from the keyboard
+        thumb.focus()
+        thumb.press("End")
+        page.wait_for_function(f"{SHOWN_FRAME_JS} === {max(lines)}", timeout=30_000)
+        thumb.press("ArrowLeft")
+        page.wait_for_function(f"{SHOWN_FRAME_JS} === {max(lines) - 1}", timeout=30_000)
+        last_but_one = history(page)[-1]
     finally:
         proc.terminate()
         proc.wait(timeout=30)
     assert_fused_equal(snapshot, lines[target])
+    assert_fused_equal(last_but_one, lines[max(lines) - 1])
     rig = read_rig(rig_path)
     for track in load_tracks(session, rig, "take"):
         joints, states = bodies_at(track, lines[target]["t"])
