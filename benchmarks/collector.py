@@ -222,6 +222,44 @@ def run_rate(rate: float, receiver: str, seconds: float = 2.0) -> dict:
             "sustained": received == sent and drain < 0.2 and sent / elapsed > 0.95 * rate}
 
 
+def cpu_parts(rate: float = 20000.0, seconds: float = 2.0) -> dict:
+    """CPU per datagram (us, thread time) of the collector's parts, offline on the rate schedule (the
+    datagrams `run_rate` sends, arrivals 1 ms after their send time): `decode` alone, the aligner alone
+    (`Aligner.push` of the decoded frames), the ticks' assembly (`tick_views`, per datagram) and the
+    whole `Collector.feed`; the rest (checks, duplicates, counters, dispatch) is feed minus those."""
+    from kcapture.formats.protocol import decode
+    from kcapture.live.alignment import Aligner
+    from kcapture.live.collector import tick_views
+
+    rig, config = studio_rig(), AlignerConfig(fps=rate / N_SENSORS, latency_s=0.05)
+    schedule = [(round(t * 1e6) + 1000, d) for t, d in rate_schedule(rate, seconds)]
+    n = len(schedule)
+    names = {s.sensor_id: s.name for s in rig.sensors.values()}
+    t0 = time.thread_time()
+    frames = [decode(d) for _, d in schedule]
+    t1 = time.thread_time()
+    aligner, ticks = Aligner(rig, config), []
+    for (a, _), f in zip(schedule, frames):
+        ticks += aligner.push(names[f.sensor_id], f, a * 1e-6)
+    t2 = time.thread_time()
+    for tick in ticks:
+        tick_views(tick, rig)
+    t3 = time.thread_time()
+    collector = Collector(rig, _NullFuser(), [], config)
+    for a, d in schedule:
+        collector.feed(d, a, "127.0.0.1", 5000)
+    t4 = time.thread_time()
+    us = {"decode": (t1 - t0) / n * 1e6, "alignment": (t2 - t1) / n * 1e6, "ticks": (t3 - t2) / n * 1e6,
+          "feed": (t4 - t3) / n * 1e6}
+    us["rest"] = us["feed"] - us["decode"] - us["alignment"] - us["ticks"]
+    return us
+
+
+def _recv_cpu(seconds: float = 2.0, rate: float = 20000.0) -> float:
+    """CPU us per datagram of a bare recvfrom loop on the same datagrams (a sender at `rate`)."""
+    return run_rate(rate, "bare", seconds)["cpu_us"]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=30.0,
@@ -229,13 +267,37 @@ def main(argv=None) -> int:
     p.add_argument("--fusion", default="mean", help="fusion mode for the studio run (default mean)")
     p.add_argument("--rates", default="5000,10000,20000,30000,40000,60000",
                    help="datagram rates to try, comma-separated")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="runs of the rate series and of the per-part CPU measurement (default 3)")
     args = p.parse_args(argv)
     print(f"machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}", flush=True)
 
     if args.duration > 0:
         studio(args)
+    parts(args)
     rates(args)
     return 0
+
+
+def parts(args) -> None:
+    print(f"\n0. CPU per datagram by part (thread time, us; offline feed of the 20,000/s rate schedule, "
+          f"2 s = 40,000 datagrams; the baseline: a bare recvfrom loop on the same datagrams over "
+          f"loopback); {args.repeat} runs, median [min-max]")
+    runs = []
+    for _ in range(args.repeat):
+        r = cpu_parts()
+        r["recvfrom"] = _recv_cpu()
+        runs.append(r)
+
+    def show(k):
+        v = [r[k] for r in runs]
+        return f"{np.median(v):6.1f} [{min(v):.1f}-{max(v):.1f}]"
+
+    for k in ("recvfrom", "decode", "alignment", "ticks", "rest", "feed"):
+        ratio = np.median([r[k] / r["recvfrom"] for r in runs])
+        print(f"   {k:>9} {show(k)} us, {ratio:5.2f}x the bare recvfrom", flush=True)
+    print("   (ticks: tick_views, the world-frame mapping of a tick, per datagram; rest: checks, "
+          "duplicates, counters and dispatch; feed = all of them)")
 
 
 def studio(args) -> None:
@@ -259,19 +321,26 @@ def rates(args) -> None:
     print("\n2. highest sustained datagram rate (6-body datagrams, 10 sensors, 2 s per rate)")
     print(f"   {'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} "
           f"{'CPU us/dgram':>12} sustained")
-    best = {"bare": 0.0, "collector": 0.0}
-    cpu: dict[str, list[float]] = {"bare": [], "collector": []}
-    for rate in (float(r) for r in args.rates.split(",")):
-        for receiver in ("bare", "collector"):
-            r = run_rate(rate, receiver)
-            print(f"   {rate:8.0f} {receiver:>9} {r['sent_rate']:8.0f} {r['dropped']:8d} {r['drain_s']:8.3f} "
-                  f"{r['cpu_us']:12.1f} {'yes' if r['sustained'] else 'no'}", flush=True)
-            if r["sustained"]:
-                best[receiver] = max(best[receiver], rate)
-                cpu[receiver].append(r["cpu_us"])
-    ratio = best["collector"] / best["bare"] if best["bare"] else float("nan")
-    print(f"\n   highest sustained: baseline (bare recvfrom) {best['bare']:.0f}/s, collector "
-          f"{best['collector']:.0f}/s, ratio {ratio:.2f}")
+    ratios = []
+    for run in range(args.repeat):
+        best = {"bare": 0.0, "collector": 0.0}
+        cpu: dict[str, list[float]] = {"bare": [], "collector": []}
+        for rate in (float(r) for r in args.rates.split(",")):
+            for receiver in ("bare", "collector"):
+                r = run_rate(rate, receiver)
+                print(f"   {rate:8.0f} {receiver:>9} {r['sent_rate']:8.0f} {r['dropped']:8d} "
+                      f"{r['drain_s']:8.3f} {r['cpu_us']:12.1f} {'yes' if r['sustained'] else 'no'}",
+                      flush=True)
+                if r["sustained"]:
+                    best[receiver] = max(best[receiver], rate)
+                    cpu[receiver].append(r["cpu_us"])
+        ratio = best["collector"] / best["bare"] if best["bare"] else float("nan")
+        ratios.append(ratio)
+        print(f"   run {run + 1}: highest sustained: baseline (bare recvfrom) {best['bare']:.0f}/s, "
+              f"collector {best['collector']:.0f}/s, ratio {ratio:.2f}; load average "
+              f"{os.getloadavg()[0]:.1f}", flush=True)
+    print(f"\n   sustained-rate ratio collector / bare recvfrom over {args.repeat} runs: "
+          f"{', '.join(f'{r:.2f}' for r in ratios)}")
     if cpu["bare"] and cpu["collector"]:
         b, c = float(np.median(cpu["bare"])), float(np.median(cpu["collector"]))
         print(f"   CPU per datagram (median of the sustained runs): baseline {b:.1f} us, collector "

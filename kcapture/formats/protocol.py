@@ -6,6 +6,7 @@ tracking_id u64, positions f32[25][3] (metres, sender's frame, JointType order),
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -104,10 +105,20 @@ def encode(frame: Frame) -> bytes:
     return header + bodies.tobytes()
 
 
+_ALLOWED_STATES: Final = bytes(range(3))  # deleted by bytes.translate: what is left is a bad state
+_ONES: Final = np.ones(MAX_BODIES * N_JOINTS * 3)
+_new = object.__new__
+
+
 def decode(data: bytes) -> Frame:
-    """Decode one datagram, or raise ProtocolError naming the malformed case."""
-    if len(data) < HEADER_SIZE:
-        raise ProtocolError("bad_length", f"{len(data)} bytes is shorter than the 24-byte header")
+    """Decode one datagram, or raise ProtocolError naming the malformed case.
+
+    The receive path: one `struct` unpack for the header, one `numpy.frombuffer` for the bodies, and
+    a Frame built without the dataclass __init__ (the same fields).
+    """
+    size = len(data)
+    if size < HEADER_SIZE:
+        raise ProtocolError("bad_length", f"{size} bytes is shorter than the 24-byte header")
     magic, version, kind, sensor_id, seq, ts, n, _ = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise ProtocolError("bad_magic", f"magic {magic!r}, expected b'KCAP'")
@@ -118,20 +129,29 @@ def decode(data: bytes) -> Frame:
         raise ProtocolError("bad_kind", f"kind {kind}, expected 1 (body frame) or 2 (heartbeat)")
     if n > MAX_BODIES:
         raise ProtocolError("too_many_bodies", f"body_count {n}, at most {MAX_BODIES}")
-    if kind_ == Kind.HEARTBEAT and n:
+    if kind_ is Kind.HEARTBEAT and n:
         raise ProtocolError("heartbeat_with_bodies", f"heartbeat with body_count {n}")
     expected = HEADER_SIZE + n * BODY_SIZE
-    if len(data) != expected:
-        raise ProtocolError("bad_length", f"{len(data)} bytes, body_count {n} needs {expected}")
-    bodies = np.frombuffer(data, BODY_DTYPE, count=n, offset=HEADER_SIZE)
-    states = bodies["states"].copy()
-    if n and states.max() > 2:
-        raise ProtocolError("bad_state", f"tracking state {int(states.max())}, at most 2")
-    positions = bodies["positions"].astype(np.float64)
-    # The float64 sum of float32 values cannot overflow, so it is finite exactly when all are (fast path).
-    if n and not np.isfinite(positions.sum()):
-        raise ProtocolError("non_finite", "non-finite joint coordinate")
-    return Frame(sensor_id, seq, ts, kind_, bodies["tracking_id"].copy(), positions, states)
+    if size != expected:
+        raise ProtocolError("bad_length", f"{size} bytes, body_count {n} needs {expected}")
+    frame = _new(Frame)
+    if n:
+        bodies = np.frombuffer(data, BODY_DTYPE, count=n, offset=HEADER_SIZE)
+        states = bodies["states"].copy()
+        if states.tobytes().translate(None, _ALLOWED_STATES):
+            raise ProtocolError("bad_state", f"tracking state {int(states.max())}, at most 2")
+        positions = bodies["positions"].astype(np.float64)
+        # The float64 sum of float32 values cannot overflow, so it is finite exactly when all are;
+        # a dot product with ones is that sum at a third of the cost of ndarray.sum on 25-450 values.
+        if not math.isfinite(positions.reshape(-1).dot(_ONES[:n * N_JOINTS * 3])):
+            raise ProtocolError("non_finite", "non-finite joint coordinate")
+        ids = bodies["tracking_id"].copy()
+    else:
+        ids, positions = np.zeros(0, np.uint64), np.zeros((0, N_JOINTS, 3))
+        states = np.zeros((0, N_JOINTS), np.uint8)
+    frame.__dict__.update(sensor_id=sensor_id, seq=seq, timestamp_us=ts, kind=kind_, tracking_ids=ids,
+                          positions=positions, states=states)
+    return frame
 
 
 def heartbeat(sensor_id: int, seq: int, timestamp_us: int) -> Frame:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import socket
 import struct
 import sys
@@ -25,6 +26,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from kcapture.formats.protocol import (
+    AUTH_FLAG,
+    AUTH_FLAG_OFFSET,
     AUTH_TAG_SIZE,
     MAX_DATAGRAM,
     ProtocolError,
@@ -237,39 +240,50 @@ class Collector:
         frames written."""
         self.datagrams += 1
         arrival_s = arrival_us * 1e-6
-        body, tag = split_tag(data)
+        if len(data) > AUTH_FLAG_OFFSET and data[AUTH_FLAG_OFFSET] & AUTH_FLAG:
+            body, tag = split_tag(data)
+        else:  # what split_tag returns for an untagged datagram, without the call
+            body, tag = data, None
         try:
             frame = decode(body)
         except ProtocolError as e:
             frame, reason = None, e.reason
         sensor = self._by_id.get(frame.sensor_id) if frame is not None else None
-        if source is not None:
+        if source is not None and (sensor.address if sensor is not None else self._allowed_any):
             allowed = sensor.address if sensor is not None else self._allowed_any
-            if allowed and source not in allowed:
+            if source not in allowed:
                 count_capped(self.address, source, OTHER_ADDRESSES)
                 if sensor is not None:
                     self.dropped[sensor.name]["address"] += 1
-                return self._handle(self.aligner.advance(arrival_s))
+                return self._advance(arrival_s)
         if frame is None:
             self._record(arrival_us, data, refused=True)
             self.malformed[reason] += 1
-            return self._handle(self.aligner.advance(arrival_s))
+            return self._advance(arrival_s)
         if sensor is None:
             self._record(arrival_us, data, refused=True)
             count_capped(self.unknown, frame.sensor_id, OTHER_IDS)
-            return self._handle(self.aligner.advance(arrival_s))
-        refusal = self._studio_refusal(data, tag, frame, sensor.name, source, port)
-        if refusal is not None:
+            return self._advance(arrival_s)
+        name = sensor.name
+        if self.agents or self.auth_key is not None:
+            refusal = self._studio_refusal(data, tag, frame, name, source, port)
+            if refusal is not None:
+                self._record(arrival_us, data, refused=True)
+                self.dropped[name][refusal] += 1
+                return self._advance(arrival_s)
+        self.received[name] += 1
+        if self._seq[name].is_duplicate(frame.seq, self._restart_frames, frame.timestamp_us):
             self._record(arrival_us, data, refused=True)
-            self.dropped[sensor.name][refusal] += 1
-            return self._handle(self.aligner.advance(arrival_s))
-        self.received[sensor.name] += 1
-        if self._seq[sensor.name].is_duplicate(frame.seq, self._restart_frames, frame.timestamp_us):
-            self._record(arrival_us, data, refused=True)
-            self.dropped[sensor.name]["duplicate"] += 1
-            return self._handle(self.aligner.advance(arrival_s))
-        self._record(arrival_us, data, refused=False)
-        return self._handle(self.aligner.push(sensor.name, frame, arrival_s))
+            self.dropped[name]["duplicate"] += 1
+            return self._advance(arrival_s)
+        if self.recorder is not None:
+            self._record(arrival_us, data, refused=False)
+        ticks = self.aligner.push(name, frame, arrival_s)
+        return self._handle(ticks) if ticks else 0
+
+    def _advance(self, arrival_s: float) -> int:
+        ticks = self.aligner.advance(arrival_s)
+        return self._handle(ticks) if ticks else 0
 
     def _studio_refusal(self, data: bytes, tag: bytes | None, frame, name: str, source: str | None,
                         port: int | None) -> str | None:
@@ -391,14 +405,6 @@ def _enable_kernel_stamps(sock: socket.socket) -> bool:
     return True
 
 
-def _kernel_arrival_us(ancillary, realtime_minus_mono_ns: int) -> int | None:
-    for level, kind, payload in ancillary:
-        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
-            sec, nsec = _TIMESPEC.unpack_from(payload)
-            return (sec * 1_000_000_000 + nsec - realtime_minus_mono_ns) // 1000
-    return None
-
-
 def serve(collector: Collector, sock: socket.socket, stop: threading.Event | None = None,
           frames: int | None = None, duration_s: float | None = None,
           on_status: Callable[[], None] | None = None, status_every_s: float = 0.5,
@@ -412,31 +418,41 @@ def serve(collector: Collector, sock: socket.socket, stop: threading.Event | Non
     Ctrl-C propagates; the caller flushes and closes.
     """
     stop = stop or threading.Event()
-    sock.settimeout(poll_s)
+    # Non-blocking: the socket is drained datagram after datagram without the poll() that a socket
+    # timeout costs before every recv; select() waits only when it is empty.
+    sock.setblocking(False)
     stamps = _enable_kernel_stamps(sock)
     offset_ns = time.time_ns() - time.monotonic_ns()
     start = last_status = time.monotonic()
     floor_us = 0
+    size = MAX_DATAGRAM + AUTH_TAG_SIZE + 1
+    recvmsg, recvfrom, feed, monotonic, monotonic_ns = (sock.recvmsg, sock.recvfrom, collector.feed,
+                                                        time.monotonic, time.monotonic_ns)
+    sol, kind_ns, unpack = socket.SOL_SOCKET, _SO_TIMESTAMPNS, _TIMESPEC.unpack_from
+    stamp_size = _TIMESPEC.size
     while not stop.is_set():
         try:
             if stamps:
-                data, ancillary, _, addr = sock.recvmsg(MAX_DATAGRAM + AUTH_TAG_SIZE + 1, 64)
-                arrival = now_us()
-                kernel = _kernel_arrival_us(ancillary, offset_ns)
-                if kernel is not None:
-                    arrival = min(arrival, kernel)
+                data, ancillary, _, addr = recvmsg(size, 64)
+                arrival = monotonic_ns() // 1000  # now_us()
+                for level, kind, payload in ancillary:  # the kernel's stamp, if any
+                    if level == sol and kind == kind_ns and len(payload) >= stamp_size:
+                        sec, nsec = unpack(payload)
+                        arrival = min(arrival, (sec * 1_000_000_000 + nsec - offset_ns) // 1000)
+                        break
             else:
-                data, addr = sock.recvfrom(MAX_DATAGRAM + AUTH_TAG_SIZE + 1)
-                arrival = now_us()
-            floor_us = max(floor_us, arrival)
-            collector.feed(data, floor_us, addr[0], addr[1])
-        except TimeoutError:
-            now = time.monotonic()
-            floor_us = max(floor_us, int(now * 1e6))
-            collector.poll(floor_us * 1e-6)
+                data, addr = recvfrom(size)
+                arrival = monotonic_ns() // 1000
+            if arrival > floor_us:
+                floor_us = arrival
+            feed(data, floor_us, addr[0], addr[1])
+        except BlockingIOError:
+            if not select.select((sock,), (), (), poll_s)[0]:
+                floor_us = max(floor_us, int(monotonic() * 1e6))
+                collector.poll(floor_us * 1e-6)
         if frames is not None and collector.fused >= frames:
             return
-        now = time.monotonic()
+        now = monotonic()
         if duration_s is not None and now - start >= duration_s:
             return
         if now - last_status >= status_every_s:
