@@ -29,6 +29,7 @@ DEFAULT_PORT: Final = 9751
 LOST_AFTER_S: Final = 1.0  # no message from the server for this long: the connection is lost
 HANDSHAKE_S: Final = 5.0
 QUICK: Final = ("hello", "status", "stream_stop", "ping")  # answered even while a job runs
+BUSY_WAIT_S: Final = 2.0  # a second server waits this long for the first connection to end
 
 
 @dataclass(frozen=True)
@@ -157,7 +158,7 @@ class Agent:
             if self.options.allow and addr[0] not in self.options.allow:
                 self._refuse(conn, "address", addr[0])
                 return
-            if not self._conn_lock.acquire(blocking=False):
+            if not self._conn_lock.acquire(timeout=BUSY_WAIT_S):  # a closing connection lets go soon
                 self._refuse(conn, "busy", f"already controlled from {self.connected}")
                 return
             try:
