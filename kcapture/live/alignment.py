@@ -176,7 +176,6 @@ class Aligner:
         self._count = 0
         self._first_arrival: float | None = None
         self._expected: set[str] = set()  # after a pause of every sensor: those not back yet
-        self._lacking: tuple[float, _Track | None] = (math.nan, None)  # (tick, the sensor it lacked)
         period = self.config.period
         self._tol = self.config.offset_tolerance_frames * period
         self._late_tol = max(self._tol, self.config.late_tolerance_s)
@@ -454,13 +453,15 @@ class Aligner:
             self._materialise(max(main.latest_t, clock))
             if not self._pending:
                 return []
-            # The first tick still lacks the sensor that lacked it last time and its deadline has not
-            # come: the loop below would break at once (the per-datagram case of a studio rig).
-            t, lacking = self._lacking
-            if (lacking is not None and t == self._pending[0] and not self._expected
-                    and not lacking.latest_t >= t - self.config.period / 2 and self._active(lacking, now)
-                    and not now >= t + self._lag_est + self.config.latency_s):
-                return []
+            # The per-datagram case of a studio rig: the first tick still lacks an active sensor and
+            # its deadline has not come, so the loop below would break at once (one early-exit pass).
+            t = self._pending[0]
+            if not self._expected and not now >= t + self._lag_est + self.config.latency_s:
+                floor, inactive_after = t - self.config.period / 2, self.config.inactive_after_s
+                for tr in self._tracks.values():
+                    if (not tr.latest_t >= floor and not tr.dropped and tr.last_arrival is not None
+                            and now <= tr.last_arrival + inactive_after):  # lacking, and as _active()
+                        return []
         inactive_after = self.config.inactive_after_s
         active = [tr for tr in self._tracks.values() if not tr.dropped and tr.last_arrival is not None
                   and now <= tr.last_arrival + inactive_after]  # as _active()
@@ -480,11 +481,7 @@ class Aligner:
             self._expected -= {tr.name for tr in active}
         while self._pending:
             t = self._pending[0]
-            lacking = None
-            if not self._expected:
-                lacking = next((tr for tr in active if not tr.latest_t >= t - half), None)
-                self._lacking = (t, lacking)
-            if not self._expected and lacking is None:
+            if not self._expected and all(tr.latest_t >= t - half for tr in active):
                 ticks.append(self._emit(now, "complete"))
             elif now >= t + self._lag_est + self.config.latency_s:
                 ticks.append(self._emit(t + self._lag_est + self.config.latency_s, "deadline"))
