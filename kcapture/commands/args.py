@@ -40,6 +40,9 @@ MAX_LATENCY_MS: Final = 10_000.0
 
 def add_alignment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fusion", default=None, help="fusion mode (default: robust)")
+    p.add_argument("--rig-correction", action="store_true",
+                   help="correct each sensor's pose online from the skeletons (a rig a few cm off; "
+                        "bounded at 5 deg / 200 mm, reported at the end)")
     p.add_argument("--latency-ms", type=bounded_float(0.0, MAX_LATENCY_MS), default=50.0,
                    help="how long a tick waits for late sensors (default 50)")
     p.add_argument("--fps", type=bounded_float(1.0, MAX_FPS), default=30.0,

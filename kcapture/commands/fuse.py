@@ -66,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
     if out.failed is not None:
         raise KcaptureError(f"{args.out}: {out.failed} (the partial output is left in {args.out}.part)")
     salvaged = "".join(f"\n  salvaged: {cut}" for cut in cuts)
-    print(f"kcapture fuse: {stats.fused} fused frames ({fusion}) -> {args.out}\n{stats.report()}{salvaged}",
-          file=sys.stderr)
+    corrections = f"\n{outputs.report()}" if outputs.report() else ""
+    print(f"kcapture fuse: {stats.fused} fused frames ({fusion}) -> {args.out}\n{stats.report()}{salvaged}"
+          f"{corrections}", file=sys.stderr)
     return 0

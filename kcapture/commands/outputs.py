@@ -1,4 +1,5 @@
-"""The outputs `run` and `fuse` share besides JSON lines: joint rotations, LSL, rerun."""
+"""The stages around the fusion that `run` and `fuse` share: the online rig correction, joint
+rotations, and the outputs besides JSON lines (LSL, rerun)."""
 
 from __future__ import annotations
 
@@ -25,13 +26,23 @@ class Outputs:
     rotations: bool = False
     sinks: list = field(default_factory=list)
     rerun: object = None  # the RerunSink, which also records what each sensor saw
+    rig: object = None  # the rig to correct online (--rig-correction), else None
+    corrected: object = None  # the RigCorrected stage once `wrap` made it
 
     def wrap(self, fuser):
+        if self.rig is not None:
+            from kcapture.fusion.rigcorrection import RigCorrected
+
+            fuser = self.corrected = RigCorrected(fuser, self.rig)
         if self.rotations:
             from kcapture.export.rotations import WithRotations
 
             fuser = WithRotations(fuser)
         return self.rerun.wrap(fuser) if self.rerun is not None else fuser
+
+    def report(self) -> str:
+        """Lines for the final report (the rig correction's), or ''."""
+        return self.corrected.report() if self.corrected is not None else ""
 
     def attach(self, collector) -> None:
         """Give the rerun recording the collector's counters."""
@@ -42,7 +53,7 @@ class Outputs:
 def make_outputs(args, rig, *, fps: float, latency_s: float, replay: bool = False) -> Outputs:
     """The outputs of `add_output_args`' flags for `rig`. A replay (`fuse`) waits a few seconds
     for an LSL inlet before pushing."""
-    out = Outputs(rotations=args.rotations)
+    out = Outputs(rotations=args.rotations, rig=rig if getattr(args, "rig_correction", False) else None)
     if args.out_lsl:
         from kcapture.export.lsl import LslSink
 

@@ -35,10 +35,10 @@ def register(sub) -> None:
                         "as in calibration/robot.yaml)")
     add_output_args(p)
     p.add_argument("--record", metavar="FILE", help="record every datagram received (.kcrec)")
-    p.add_argument("--view", type=host_port, nargs="?", const=("127.0.0.1", 8080), metavar="HOST:PORT",
-                   help="serve a live 3D web view (default 127.0.0.1:8080; 0.0.0.0:PORT for other machines)")
     p.add_argument("--record-only", action="store_true", help="with --record: only record (e.g. a "
                    "calibration motion for calibrate-sync), no fusion and no fused output")
+    p.add_argument("--view", type=host_port, nargs="?", const=("127.0.0.1", 8080), metavar="HOST:PORT",
+                   help="serve a live 3D web view (default 127.0.0.1:8080; 0.0.0.0:PORT for other machines)")
     p.add_argument("--frames", type=int, help="stop after N fused frames")
     p.add_argument("--duration", type=float, help="stop after S seconds")
     sim = p.add_argument_group("embedded simulation (without --rig)")
@@ -164,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
         collector.flush()
         status.clear()
         print(("kcapture run: interrupted, output flushed\n" if interrupted else "")
-              + collector.stats().report()
+              + collector.stats().report() + (f"\n{outputs.report()}" if outputs.report() else "")
               + (f"\n  refused datagrams not recorded (over the cap): {collector.refused_not_recorded}"
                  if collector.refused_not_recorded else ""), file=sys.stderr)
         failed = False

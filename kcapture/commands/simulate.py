@@ -31,10 +31,23 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--loss", type=float, default=0.0, metavar="P",
                    help="probability that a datagram is lost (default 0)")
+    p.add_argument("--rig-error", type=_rig_error, metavar="DEG,MM",
+                   help="also write truth/rig_perturbed.yaml: each non-main sensor off by DEG degrees "
+                        "and MM millimetres in a random (seeded) direction, a realistic calibration")
     p.add_argument("--no-images", action="store_true", help="skip board views and depth frames")
     p.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def _rig_error(text: str) -> tuple[float, float]:
+    try:
+        deg, mm = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DEG,MM such as 2,50, got {text[:40]!r}") from None
+    if not (0 <= deg <= 30 and 0 <= mm <= 1000):
+        raise argparse.ArgumentTypeError(f"expected 0-30 degrees and 0-1000 mm, got {text[:40]}")
+    return deg, mm
 
 
 def run(args: argparse.Namespace) -> int:
@@ -47,6 +60,13 @@ def run(args: argparse.Namespace) -> int:
     session = write_session(args.out, config, images=not args.no_images, progress=not args.quiet,
                             force=args.force, n_views=args.views, calib_duration=args.calib_duration,
                             ir_bits=args.ir_bits)
+    if args.rig_error is not None:
+        from kcapture.formats.rig import read_rig, write_rig
+        from kcapture.simulator.layout import perturbed_rig
+
+        deg, mm = args.rig_error
+        write_rig(session.truth_dir / "rig_perturbed.yaml",
+                  perturbed_rig(read_rig(session.truth_dir / "rig.yaml"), deg, mm * 1e-3, seed=args.seed))
     elapsed = time.perf_counter() - started
     print(f"{session.root}: {len(session.sensors)} sensors ({config.layout}), {config.n_people} people, "
           f"{config.duration:g} s take ({', '.join(config.motions)}), seed {config.seed}, "

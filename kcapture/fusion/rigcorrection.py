@@ -35,7 +35,8 @@ log = logging.getLogger(__name__)
 
 WINDOW_TAUS: Final = 3.0  # pairs older than 3 time constants weigh under 5 %: dropped
 GAUSS_NEWTON_STEPS: Final = 2  # corrections are a few degrees: two steps converge
-MOVED_RATIO: Final = 2.0  # recent residuals this many times the older ones: the sensor has moved
+MOVED_RATIO: Final = 1.8  # recent residuals this many times the older ones, and
+MOVED_BY_M: Final = 0.025  # this much larger (median, metres): the sensor has moved
 
 
 @dataclass(frozen=True)
@@ -136,6 +137,7 @@ class RigCorrected:
         self.corrections = {name: SensorCorrection() for name in rig.sensors if name != self.main}
         self._pairs: dict[str, deque] = {name: deque() for name in self.corrections}
         self._ticks = 0
+        self.history: list[tuple[float, str, np.ndarray]] = []  # (world time, sensor, T) of every refit
 
     def step(self, frame: int, t: float, views: list[SensorView]) -> FusedFrame:
         corrected = [self._corrected(v) for v in views]
@@ -221,6 +223,7 @@ class RigCorrected:
                             o.max_angle_deg, o.max_shift_m * 1e3, angle, shift * 1e3)
             c.T, c.clamped, c.pairs, c.updates = T, clamped, n, c.updates + 1
             c.angle_deg, c.shift_m = correction_size(T)
+            self.history.append((t, name, T))
 
     def _moved(self, name: str, src, dst, age, T) -> bool:
         """Whether the sensor seems to have moved within the last `recent_s`: its recent pairs disagree
@@ -231,7 +234,7 @@ class RigCorrected:
         if recent.sum() < o.min_pairs // 2 or (~recent).sum() < o.min_pairs // 2:
             return False
         now, before = float(np.median(d[recent])), float(np.median(d[~recent]))
-        if now > MOVED_RATIO * before and now > o.inlier_m:
+        if now > MOVED_RATIO * before and now > before + MOVED_BY_M:
             log.warning("%s: its skeletons moved away from the others by about %.0f mm (median, last "
                         "%.1f s): the sensor seems to have moved; its correction restarts", name,
                         now * 1e3, o.recent_s)

@@ -11,6 +11,7 @@ from typing import Final
 import numpy as np
 
 from kcapture.formats.camera import KINECT_DEPTH_FACTORY, KINECT_DEPTH_SIZE, Intrinsics
+from kcapture.formats.rig import Rig
 from kcapture.transforms import look_at, make_transform, rotation_from_axis_angle
 
 LAYOUTS: Final = ("front-back", "ring", "arc")
@@ -72,3 +73,20 @@ def unit_intrinsics(rng: np.random.Generator, camera_name: str) -> Intrinsics:
             rng.normal(0, s["p"]), k3 + rng.normal(0, s["k3"]))
     return Intrinsics(KINECT_DEPTH_SIZE, float(fx), float(fy), float(f0["cx"] + rng.normal(0, s["c"])),
                       float(f0["cy"] + rng.normal(0, s["c"])), tuple(float(v) for v in dist), camera_name)
+
+
+def perturbed_rig(rig: Rig, angle_deg: float, shift_m: float, seed: int = 0) -> Rig:
+    """The rig with every non-main sensor's pose off by `angle_deg` about a random axis (through the
+    sensor) and `shift_m` in a random direction (seeded): a realistic calibration error, in world
+    frame, `T_world_from_sensor' = E @ T_world_from_sensor` with E a rotation about the sensor."""
+    rng = np.random.default_rng(seed)
+    out = rig
+    for name, calib in rig.sensors.items():
+        if name == rig.world:
+            continue
+        axis, shift = rng.normal(size=3), rng.normal(size=3)
+        R = rotation_from_axis_angle(axis / np.linalg.norm(axis), np.radians(angle_deg))
+        centre = calib.T_world_from_sensor[:3, 3]
+        E = make_transform(R, centre - R @ centre + shift_m * shift / np.linalg.norm(shift))
+        out = out.replace_sensor(name, T_world_from_sensor=E @ calib.T_world_from_sensor)
+    return out

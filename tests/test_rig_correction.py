@@ -1,0 +1,152 @@
+"""Online rig correction: a rig a few centimetres off costs little accuracy, the correction recovers the
+error, stays quiet on the true rig, and follows a sensor bumped mid-take."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import yaml
+
+from kcapture.cli import main
+from kcapture.commands.eval import read_truth, truth_path
+from kcapture.evaluation.metrics import evaluate, fused_arrays
+from kcapture.formats.protocol import Kind, decode, encode
+from kcapture.formats.recording import read_recording
+from kcapture.formats.rig import read_rig
+from kcapture.formats.session import read_session
+from kcapture.fusion.rigcorrection import RigCorrected, clamp_correction, correction_size
+from kcapture.live.alignment import AlignerConfig
+from kcapture.live.offline import fuse_records, merge_records
+from kcapture.simulator import SimConfig
+from kcapture.simulator.layout import AIM_POINT, perturbed_rig
+from kcapture.simulator.session_writer import write_simulated_session
+from kcapture.transforms import apply, invert, make_transform, rotation_from_axis_angle
+
+
+@pytest.fixture(scope="module", params=[("front-back", 2, 0), ("ring", 4, 1)], ids=["front-back", "ring4"])
+def session(request, tmp_path_factory):
+    layout, n, seed = request.param
+    root = tmp_path_factory.mktemp(layout)
+    write_simulated_session(root, SimConfig(layout=layout, n_sensors=n, duration=20.0, seed=seed),
+                            images=False, progress=False, force=True)
+    return root
+
+
+def _fuse(root, rig, records=None, corrected=True):
+    s = read_session(root)
+    records = records or list(merge_records({n: s.recording(n, "take") for n in s.sensor_names}))
+    stage = {}
+
+    def wrap(fuser):
+        if not corrected:
+            return fuser
+        stage["rc"] = RigCorrected(fuser, rig)
+        return stage["rc"]
+
+    frames, _ = fuse_records(records, rig, "robust", AlignerConfig(fps=s.fps), wrap_fuser=wrap)
+    report = evaluate("fused", *fused_arrays(frames), *read_truth(truth_path(s, "take")))
+    return report.mpjpe.overall, stage.get("rc")
+
+
+def _person_centre(root) -> np.ndarray:
+    """The capture area's centre (where the people are) in the world frame, (4,) homogeneous."""
+    scene = yaml.safe_load((root / "truth" / "scene.yaml").read_text())
+    return np.append(apply(np.array(scene["T_world_from_room"]), AIM_POINT), 1.0)
+
+
+def _residual(T_correction, T_error, centre) -> tuple[float, float]:
+    """(degrees, metres at the people) left after a correction of a world-frame error T_error."""
+    left = T_correction @ T_error
+    return correction_size(left)[0], float(np.linalg.norm((left @ centre - centre)[:3]))
+
+
+def test_rig_2deg_50mm_off_costs_little_and_the_correction_recovers_it(session):
+    true_rig = read_rig(session / "truth" / "rig.yaml")
+    bad_rig = perturbed_rig(true_rig, 2.0, 0.050, seed=4)
+    reference, _ = _fuse(session, true_rig, corrected=False)
+    uncorrected, _ = _fuse(session, bad_rig, corrected=False)
+    corrected, stage = _fuse(session, bad_rig)
+    assert uncorrected > 1.4 * reference  # the error matters without the correction
+    assert corrected <= 1.3 * reference, (reference, uncorrected, corrected)
+    centre = _person_centre(session)
+    for name, c in stage.corrections.items():
+        T_true = true_rig.sensors[name].T_world_from_sensor
+        T_error = bad_rig.sensors[name].T_world_from_sensor @ invert(T_true)
+        assert correction_size(T_error)[0] == pytest.approx(2.0, abs=1e-6)
+        angle, at_people = _residual(c.T, T_error, centre)
+        assert angle < 0.5 and at_people < 0.010, (name, angle, at_people)
+        assert not c.clamped
+
+
+def test_true_rig_gets_no_correction_beyond_noise(session, caplog):
+    true_rig = read_rig(session / "truth" / "rig.yaml")
+    plain, _ = _fuse(session, true_rig, corrected=False)
+    with caplog.at_level(logging.WARNING, logger="kcapture.fusion.rigcorrection"):
+        corrected, stage = _fuse(session, true_rig)
+    assert not caplog.records, [r.getMessage() for r in caplog.records]  # no false "moved" or "clamped"
+    assert corrected == pytest.approx(plain, rel=0.02)
+    centre = _person_centre(session)
+    for name, c in stage.corrections.items():
+        angle, at_people = _residual(c.T, np.eye(4), centre)
+        assert angle < 0.5 and at_people < 0.010, (name, angle, at_people)
+
+
+def test_a_sensor_bumped_mid_take_is_followed_within_3s(tmp_path, caplog):
+    root = tmp_path / "bump"
+    write_simulated_session(root, SimConfig(layout="front-back", n_sensors=2, duration=28.0, seed=3),
+                            images=False, progress=False)
+    rig = read_rig(root / "truth" / "rig.yaml")
+    s = read_session(root)
+    T = rig.sensors["k1"].T_world_from_sensor
+    centre = _person_centre(root)
+    # k1 is knocked at 20 s into the take: 3 degrees about a tilted axis through it and 50 mm aside.
+    R = rotation_from_axis_angle(np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2]), np.radians(3.0))
+    E = make_transform(R, T[:3, 3] - R @ T[:3, 3] + [0.05, 0.0, 0.0])  # T_world_from_sensor' = E @ T
+    T_sensor_new_from_old = invert(E @ T) @ T
+    records = list(merge_records({n: s.recording(n, "take") for n in s.sensor_names}))
+    t_first = min(decode(d).timestamp_s for _, d in read_recording(s.recording("k1", "take")))
+    bump_t = t_first + 20.0
+    bumped = []
+    for arrival, data in records:
+        f = decode(data)
+        k1_after = f.sensor_id == rig.sensors["k1"].sensor_id and f.timestamp_s >= bump_t
+        if k1_after and f.kind == Kind.BODY_FRAME:
+            data = encode(replace(f, positions=apply(T_sensor_new_from_old, f.positions)))
+        bumped.append((arrival, data))
+    with caplog.at_level(logging.WARNING, logger="kcapture.fusion.rigcorrection"):
+        _, stage = _fuse(root, rig, records=bumped)
+    assert any("k1" in r.getMessage() and "moved" in r.getMessage() for r in caplog.records)
+    T_error = invert(E)  # world-mapped through the old pose, k1's points are off by E^-1
+    world_bump = bump_t + rig.sensors["k1"].time_offset
+    after = [(t, Tc) for t, name, Tc in stage.history if name == "k1" and t >= world_bump + 3.0]
+    assert after, "no correction refit 3 s after the bump"
+    for t, Tc in after:  # where the people are, the bump is undone 3 s after it (Tc ~ E there)
+        _, at_people = _residual(Tc, T_error, centre)
+        assert at_people < 0.015, (t - world_bump, at_people)
+
+
+def test_clamp_bounds_a_correction():
+    T = make_transform(rotation_from_axis_angle(np.array([0.0, 1.0, 0.0]), np.radians(8.0)), [0.3, 0, 0])
+    clamped, was = clamp_correction(T, 5.0, 0.2)
+    assert was and correction_size(clamped) == pytest.approx((5.0, 0.2))
+    same, was = clamp_correction(np.eye(4), 5.0, 0.2)
+    assert not was and np.allclose(same, np.eye(4))
+
+
+def test_simulate_rig_error_writes_a_perturbed_rig_of_that_size(tmp_path):
+    assert main(["simulate", "--out", str(tmp_path), "--layout", "ring", "--sensors", "3", "--duration", "2",
+                 "--calib-duration", "2", "--no-images", "--quiet", "--rig-error", "2,50"]) == 0
+    true_rig = read_rig(tmp_path / "truth" / "rig.yaml")
+    bad_rig = read_rig(tmp_path / "truth" / "rig_perturbed.yaml")
+    for name, calib in true_rig.sensors.items():
+        T_error = bad_rig.sensors[name].T_world_from_sensor @ invert(calib.T_world_from_sensor)
+        if name == true_rig.world:
+            assert np.allclose(T_error, np.eye(4))
+            continue
+        centre = np.append(calib.T_world_from_sensor[:3, 3], 1.0)  # the error rotates about the sensor
+        assert correction_size(T_error)[0] == pytest.approx(2.0, abs=1e-6)
+        assert np.linalg.norm((T_error @ centre - centre)[:3]) == pytest.approx(0.050, abs=1e-9)
+    assert main(["simulate", "--out", str(tmp_path / "x"), "--rig-error", "2"]) == 2
