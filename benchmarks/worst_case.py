@@ -1,10 +1,11 @@
 """Worst-case accuracy of robust fusion: many seeds per layout, the worst seed reported.
 
-Run: .venv/bin/python benchmarks/worst_case.py [--seeds 0-9] [--duration 40] [--layouts front-back,ring,arc]
-     [--details]
+Run: .venv/bin/python benchmarks/worst_case.py [--seeds 0-9] [--duration 40]
+     [--layouts front-back,front-back-pass,ring,arc] [--details]
 
-For each layout (front-back: 2 sensors, 1 person, calib+walk+turn; ring: 4 sensors, 3 people,
-walk+pass+turn; arc: 3 sensors, 2 people, walk+turn+arms) and each seed, a take is simulated and
+For each case (front-back: 2 sensors, 1 person, calib+walk+turn; front-back-pass: 2 sensors, 2
+people passing between them and turning; ring: 4 sensors, 3 people, walk+pass+turn; arc: 3 sensors,
+2 people, walk+turn+arms) and each seed, a take is simulated and
 fused (fusion only: the TRUE rig and nearest-time pairing, as benchmarks/fusion.py does) and
 compared with the truth through kcapture.evaluation.metrics (what `kcapture eval` prints):
 - fused Tracked rate against the sensors' union: a joint of a person counts in the union when at
@@ -12,7 +13,7 @@ compared with the truth through kcapture.evaluation.metrics (what `kcapture eval
   swapped labels are already corrected), at each fused frame (each other sensor's nearest frame);
 - MPJPE against the best single sensor's (each sensor mapped to world with the true rig);
 - left/right swaps, % of judged person-frames.
-Targets on the worst seed of each layout: swaps < 0.5 %, rate >= union - 0.3 points,
+Targets on the worst seed of each case: swaps < 0.5 %, rate >= union - 0.3 points,
 MPJPE <= 0.3 x best single sensor. --details prints where the swaps happen (time, motion, person).
 """
 
@@ -42,9 +43,11 @@ from kcapture.fusion.robust import RobustFuser  # noqa: E402
 from kcapture.simulator import SimConfig, build_rig, simulate_take  # noqa: E402
 from kcapture.skeleton import TrackingState  # noqa: E402
 
-LAYOUTS = {"front-back": (2, 1, ("calib", "walk", "turn")),
-           "ring": (4, 3, ("walk", "pass", "turn")),
-           "arc": (3, 2, ("walk", "turn", "arms"))}
+# case -> (layout, sensors, people, motions)
+LAYOUTS = {"front-back": ("front-back", 2, 1, ("calib", "walk", "turn")),
+           "front-back-pass": ("front-back", 2, 2, ("pass", "turn")),
+           "ring": ("ring", 4, 3, ("walk", "pass", "turn")),
+           "arc": ("arc", 3, 2, ("walk", "turn", "arms"))}
 SWAP_MAX = 0.005  # fraction of judged frames
 RATE_GAP_MAX = 0.003  # 0.3 points below the union
 MPJPE_RATIO_MAX = 0.3  # x the best single sensor
@@ -108,8 +111,8 @@ def swap_moments(take, frames) -> list[tuple[float, int, str, int]]:
 
 
 def run_seed(layout: str, seed: int, duration: float, details: bool) -> SeedResult:
-    n_sensors, n_people, motions = LAYOUTS[layout]
-    config = SimConfig(layout, n_sensors, n_people, motions, duration, seed)
+    sim_layout, n_sensors, n_people, motions = LAYOUTS[layout]
+    config = SimConfig(sim_layout, n_sensors, n_people, motions, duration, seed)
     sim_rig = build_rig(config)
     take = simulate_take(config, sim_rig)
     tick_list = ticks(take, sim_rig)
