@@ -118,7 +118,8 @@ def test_a_sensor_bumped_mid_take_is_followed_within_3s(tmp_path, caplog):
         bumped.append((arrival, data))
     with caplog.at_level(logging.WARNING, logger="kcapture.fusion.rigcorrection"):
         _, stage = _fuse(root, rig, records=bumped)
-    assert any("k1" in r.getMessage() and "moved" in r.getMessage() for r in caplog.records)
+    moved = [r.getMessage() for r in caplog.records if "moved" in r.getMessage()]
+    assert moved and all(m.startswith("k1:") for m in moved)
     T_error = invert(E)  # world-mapped through the old pose, k1's points are off by E^-1
     world_bump = bump_t + rig.sensors["k1"].time_offset
     after = [(t, Tc) for t, name, Tc in stage.history if name == "k1" and t >= world_bump + 3.0]

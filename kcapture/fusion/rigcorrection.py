@@ -35,8 +35,6 @@ log = logging.getLogger(__name__)
 
 WINDOW_TAUS: Final = 3.0  # pairs older than 3 time constants weigh under 5 %: dropped
 GAUSS_NEWTON_STEPS: Final = 2  # corrections are a few degrees: two steps converge
-MOVED_RATIO: Final = 1.8  # recent residuals this many times the older ones, and
-MOVED_BY_M: Final = 0.025  # this much larger (median, metres): the sensor has moved
 
 
 @dataclass(frozen=True)
@@ -47,7 +45,8 @@ class RigCorrectionOptions:
     fused body of the same person (their centres); max_angle_deg, max_shift_m: the bound of a
     correction (beyond: clamped, and a warning); prior_spread_m: the prior that holds a rotation the
     points do not determine (a spread of points smaller than this lets the prior win); recent_s: the
-    pairs that tell whether a sensor has just moved (then the correction restarts from them)."""
+    pairs that tell whether a sensor has just moved, by more than moved_m where the people are (then
+    the correction restarts from them); the bound's shift is the sensor's own displacement."""
 
     window_s: float = 4.0
     update_every: int = 10
@@ -58,6 +57,7 @@ class RigCorrectionOptions:
     max_shift_m: float = 0.2
     prior_spread_m: float = 0.1
     recent_s: float = 1.0
+    moved_m: float = 0.05
 
 
 @dataclass
@@ -73,22 +73,29 @@ class SensorCorrection:
     clamped: bool = False
 
 
-def correction_size(T: np.ndarray) -> tuple[float, float]:
-    """(angle in degrees, shift in metres) of a rigid correction (4, 4)."""
-    return float(np.degrees(Rotation.from_matrix(T[:3, :3]).magnitude())), float(np.linalg.norm(T[:3, 3]))
+def correction_size(T: np.ndarray, at: np.ndarray | None = None) -> tuple[float, float]:
+    """(angle in degrees, shift in metres of the point `at` (3,), default the world origin) of a
+    rigid correction (4, 4). At the sensor's own position the shift is the sensor's displacement."""
+    at = np.zeros(3) if at is None else np.asarray(at, float)
+    return (float(np.degrees(Rotation.from_matrix(T[:3, :3]).magnitude())),
+            float(np.linalg.norm(apply(T, at) - at)))
 
 
-def clamp_correction(T: np.ndarray, max_angle_deg: float, max_shift_m: float) -> tuple[np.ndarray, bool]:
-    """T with its rotation angle and its shift scaled down to the bound; whether it had to be."""
+def clamp_correction(T: np.ndarray, max_angle_deg: float, max_shift_m: float,
+                     at: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
+    """T with its rotation angle and its shift of the point `at` (the sensor) scaled down to the
+    bound; whether it had to be."""
+    at = np.zeros(3) if at is None else np.asarray(at, float)
     rotvec = Rotation.from_matrix(T[:3, :3]).as_rotvec()
-    shift = T[:3, 3]
-    angle, norm = np.degrees(np.linalg.norm(rotvec)), np.linalg.norm(shift)
-    clamped = angle > max_angle_deg or norm > max_shift_m
-    if angle > max_angle_deg:
+    angle = np.degrees(np.linalg.norm(rotvec))
+    clamped = angle > max_angle_deg
+    if clamped:
         rotvec = rotvec * (max_angle_deg / angle)
-    if norm > max_shift_m:
-        shift = shift * (max_shift_m / norm)
-    return make_transform(Rotation.from_rotvec(rotvec).as_matrix(), shift), clamped
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    shift = apply(T, at) - at
+    if np.linalg.norm(shift) > max_shift_m:
+        shift, clamped = shift * (max_shift_m / np.linalg.norm(shift)), True
+    return make_transform(R, at + shift - R @ at), clamped
 
 
 def regularised_fit(src: np.ndarray, dst: np.ndarray, weights: np.ndarray, T_start: np.ndarray,
@@ -135,6 +142,7 @@ class RigCorrected:
         self.options = options or RigCorrectionOptions()
         self.main = rig.world if rig.world in rig.sensors else next(iter(rig.sensors))
         self.corrections = {name: SensorCorrection() for name in rig.sensors if name != self.main}
+        self._position = {name: s.T_world_from_sensor[:3, 3] for name, s in rig.sensors.items()}
         self._pairs: dict[str, deque] = {name: deque() for name in self.corrections}
         self._ticks = 0
         self.history: list[tuple[float, str, np.ndarray]] = []  # (world time, sensor, T) of every refit
@@ -214,30 +222,33 @@ class RigCorrected:
                     pairs.popleft()
                 keep = age <= o.recent_s
                 src, dst, age = src[keep], dst[keep], age[keep]
+            at = self._position[name]
             T, clamped = clamp_correction(regularised_fit(src, dst, np.exp(-age / o.window_s), c.T, o),
-                                          o.max_angle_deg, o.max_shift_m)
+                                          o.max_angle_deg, o.max_shift_m, at)
             if clamped and not c.clamped:
-                angle, shift = correction_size(T)
+                angle, shift = correction_size(T, at)
                 log.warning("%s: its skeletons disagree with the rig by more than %.0f deg / %.0f mm; "
                             "the rig needs recalibrating (correction clamped at %.1f deg, %.0f mm)", name,
                             o.max_angle_deg, o.max_shift_m * 1e3, angle, shift * 1e3)
             c.T, c.clamped, c.pairs, c.updates = T, clamped, n, c.updates + 1
-            c.angle_deg, c.shift_m = correction_size(T)
+            c.angle_deg, c.shift_m = correction_size(T, at)
             self.history.append((t, name, T))
 
     def _moved(self, name: str, src, dst, age, T) -> bool:
-        """Whether the sensor seems to have moved within the last `recent_s`: its recent pairs disagree
-        with the current correction far more than the older ones do. Then the older pairs are dropped."""
+        """Whether the sensor seems to have moved within the last `recent_s`: a fit of its recent
+        pairs alone puts the people more than `moved_m` away from where the current correction does.
+        Then the older pairs are dropped and the correction restarts from the recent ones."""
         o = self.options
-        d = np.linalg.norm(dst - apply(T, src), axis=1)
         recent = age <= o.recent_s
-        if recent.sum() < o.min_pairs // 2 or (~recent).sum() < o.min_pairs // 2:
+        if recent.sum() < o.min_pairs:
             return False
-        now, before = float(np.median(d[recent])), float(np.median(d[~recent]))
-        if now > MOVED_RATIO * before and now > before + MOVED_BY_M:
-            log.warning("%s: its skeletons moved away from the others by about %.0f mm (median, last "
-                        "%.1f s): the sensor seems to have moved; its correction restarts", name,
-                        now * 1e3, o.recent_s)
+        T_recent = regularised_fit(src[recent], dst[recent], np.ones(int(recent.sum())), T, o)
+        people = src[recent].mean(axis=0)
+        moved = float(np.linalg.norm(apply(T_recent, people) - apply(T, people)))
+        if moved > o.moved_m:
+            log.warning("%s: its skeletons moved by about %.0f mm against the others in the last %.1f s: "
+                        "the sensor seems to have moved; its correction restarts", name, moved * 1e3,
+                        o.recent_s)
             return True
         return False
 
