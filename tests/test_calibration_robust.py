@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kcapture.calibration.detection import BoardNotFound, detect_board, normalize_contrast
-from kcapture.calibration.intrinsics import calibrate, detect_images, find_images
+from kcapture.calibration.intrinsics import calibrate, find_images
 from kcapture.cli import main
 from kcapture.formats.board import Board, write_board
 from kcapture.formats.camera import Intrinsics, read_intrinsics
@@ -110,30 +110,35 @@ REAL_SETS = {
 }
 
 
+_REAL_CACHE: dict = {}
+
+
 def real_set(shared_data: Path, name: str):
+    """(board, calibrate kwargs, min_views, {file: gray}, {file: detection or reason}), read and detected
+    once per test session (the chessboard detector takes about a second per photo)."""
     from kcapture.calibration.detection import load_gray
 
-    board, kw, min_views = REAL_SETS[name]
-    paths = find_images(shared_data / name)
-    return board, kw, min_views, {p.name: load_gray(p) for p in paths}
+    if name not in _REAL_CACHE:
+        board, kw, min_views = REAL_SETS[name]
+        grays = {p.name: load_gray(p) for p in find_images(shared_data / name)}
+        _REAL_CACHE[name] = (board, kw, min_views, grays, detect_all(grays, board))
+    return _REAL_CACHE[name]
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if "chessboard" in n else [])
                                   for n in REAL_SETS])
 def test_inverted_and_mirrored_copies_of_real_sets(shared_data, name):
-    board, kw, min_views, grays = real_set(shared_data, name)
-    width = next(iter(grays.values())).shape[1]
+    board, kw, min_views, grays, views = real_set(shared_data, name)
+    h, w = next(iter(grays.values())).shape
     # The detector is on trial here, not the rejection rules (the influence rule has its own test below).
-    original = calibrate(detect_all(grays, board), (width, next(iter(grays.values())).shape[0]), board,
-                         min_views=min_views, influence=False, **kw)
-    size = original.intrinsics.image_size
+    original = calibrate(views, (w, h), board, min_views=min_views, influence=False, **kw)
     # A chessboard is its own mirror image: its mirrored copy is the photo set of a mirror camera, which
     # no detector can undo, and OpenCV's chessboard corners are not mirror-symmetric (measured in
     # docs/calibration.md), so only ChArUco sets are held to the mirrored copy.
     variants = ("inverted", "mirrored") if board.has_markers else ("inverted",)
     for variant in variants:
-        views = detect_all({n: VARIANTS[variant](g) for n, g in grays.items()}, board)
-        found = calibrate(views, size, board, min_views=min_views, influence=False, **kw)
+        copy = detect_all({n: VARIANTS[variant](g) for n, g in grays.items()}, board)
+        found = calibrate(copy, (w, h), board, min_views=min_views, influence=False, **kw)
         assert set(found.views_used) == set(original.views_used), variant
         assert_same_intrinsics(found.intrinsics, original.intrinsics)
 
@@ -141,10 +146,10 @@ def test_inverted_and_mirrored_copies_of_real_sets(shared_data, name):
 @pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if "pose2sim" in n else [])
                                   for n in REAL_SETS])
 def test_influence_rule_rejects_no_good_view_of_the_real_sets(shared_data, name):
-    board, kw, min_views, _ = real_set(shared_data, name)
-    size, views = detect_images(find_images(shared_data / name), board)
-    old = calibrate(views, size, board, min_views=min_views, influence=False, **kw)
-    new = calibrate(views, size, board, min_views=min_views, **kw)
+    board, kw, min_views, grays, views = real_set(shared_data, name)
+    h, w = next(iter(grays.values())).shape
+    old = calibrate(views, (w, h), board, min_views=min_views, influence=False, **kw)
+    new = calibrate(views, (w, h), board, min_views=min_views, **kw)
     assert new.views_used == old.views_used  # none newly rejected (docs/calibration.md lists the sets)
 
 
