@@ -94,10 +94,16 @@ def tick_views(tick: Tick, rig: Rig) -> list[SensorView]:
     views, k = [], 0
     for name, frame, n in zip(names, frames, counts):
         s = rig.sensors[name]
-        views.append(SensorView(s.sensor_id, name, tick.frame_t[name], frame.tracking_ids, joints[k:k + n],
-                                frame.states, s.T_world_from_sensor))
+        view = _new(SensorView)  # SensorView(...) without the frozen dataclass __init__: the same fields
+        view.__dict__.update(sensor_id=s.sensor_id, name=name, t=tick.frame_t[name],
+                             tracking_ids=frame.tracking_ids, joints=joints[k:k + n], states=frame.states,
+                             T_world_from_sensor=s.T_world_from_sensor)
+        views.append(view)
         k += n
     return views
+
+
+_new = object.__new__
 
 
 @dataclass(frozen=True)
