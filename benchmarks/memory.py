@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
 import struct
 import subprocess
@@ -68,7 +69,10 @@ def tile(base: Path, out: Path, repeats: int) -> None:
 
 
 def measure(argv: list[str]) -> tuple[float, float]:
-    """(wall seconds, peak RSS in MB) of one kcapture command in its own process."""
+    """(wall seconds, peak RSS in MB) of one kcapture command in its own process.
+
+    The child's ru_maxrss starts at this process's resident size when it forks (and the mark
+    survives exec), so this process stays small: the tiling runs in a child of its own."""
     started = time.perf_counter()
     proc = subprocess.Popen([*KCAPTURE, *argv], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(proc.pid, 0)
@@ -80,15 +84,68 @@ def measure(argv: list[str]) -> tuple[float, float]:
     return elapsed, usage.ru_maxrss / 1024.0  # ru_maxrss is in KB on Linux
 
 
+def flood(base: Path, n_forged: int, fusion: str) -> None:
+    """The base take through the collector, clean and with `n_forged` datagrams from as many forged
+    source addresses (every sensor allowlisted at 127.0.0.1): memory growth, report size, and
+    whether the fused stream is unchanged."""
+    import dataclasses
+
+    from kcapture.formats.fused import frame_to_json
+    from kcapture.formats.rig import read_rig
+    from kcapture.fusion import make_fuser
+    from kcapture.live.collector import Collector
+    from kcapture.live.sinks import ListSink
+
+    rig = read_rig(base / "truth" / "rig.yaml")
+    rig = dataclasses.replace(rig, sensors={n: dataclasses.replace(s, address=("127.0.0.1",))
+                                            for n, s in rig.sensors.items()})
+    session = read_session(base)
+    records = sorted(r for name in session.sensor_names for r in read_recording(session.recording(name)))
+    per_real = max(1, n_forged // len(records))
+
+    def run(forged: bool):
+        sink = ListSink()
+        c = Collector(rig, make_fuser(fusion, rig), [sink])
+        rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        started = time.perf_counter()
+        n = 0
+        for arrival, data in records:
+            c.feed(data, arrival, "127.0.0.1")
+            if forged:
+                for _ in range(per_real):
+                    c.feed(data, arrival, f"10.{n >> 16 & 255}.{n >> 8 & 255}.{n & 255}")
+                    n += 1
+        c.poll(records[-1][0] * 1e-6 + 5.0)
+        c.flush()
+        elapsed = time.perf_counter() - started
+        grown = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0) / 1024
+        return [frame_to_json(f) for f in sink.frames], c.stats(), n, elapsed, grown
+
+    clean, _, _, clean_s, _ = run(False)
+    flooded, stats, n, flood_s, grown = run(True)
+    print(f"flood: {len(records)} real datagrams + {n} from {n} forged source addresses "
+          f"(allowlist 127.0.0.1), fusion {fusion}")
+    print(f"  fused frames {len(flooded)} (clean run {len(clean)}), identical: {flooded == clean}")
+    print(f"  address counters {len(stats.address)} keys, report {len(stats.report())} characters, "
+          f"peak RSS growth {grown:.1f} MB over the flooded run")
+    print(f"  collector time {flood_s:.1f} s ({1e6 * (flood_s - clean_s) / max(n, 1):.1f} us per forged "
+          f"datagram; clean run {clean_s:.1f} s)")
+
+
 def main() -> None:
+    if sys.argv[1:2] == ["--tile"]:  # the child that writes one tiled session
+        tile(Path(sys.argv[2]), Path(sys.argv[3]), int(sys.argv[4]))
+        return
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", default="1,5,20", help="take lengths in minutes (default 1,5,20)")
     p.add_argument("--fusion", default="mean", help="fusion mode of `fuse` (default mean: fastest)")
     p.add_argument("--base-seconds", type=float, default=60.0, help="length of the simulated take")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--keep", type=Path, help="work in this folder and keep it (default: a temporary one)")
+    p.add_argument("--flood", type=int, default=0, metavar="N",
+                   help="also feed the base take with N datagrams from forged addresses (e.g. 1100000)")
     args = p.parse_args()
-    minutes = [int(m) for m in args.minutes.split(",")]
+    minutes = [int(m) for m in args.minutes.split(",") if m]
     work = args.keep or Path(tempfile.mkdtemp(prefix="kcapture-memory-"))
     work.mkdir(parents=True, exist_ok=True)
     try:
@@ -99,7 +156,8 @@ def main() -> None:
         for m in minutes:
             repeats = max(1, round(m * 60 / args.base_seconds))
             session = work / f"take_{m}min"
-            tile(base, session, repeats)
+            subprocess.run([sys.executable, __file__, "--tile", str(base), str(session), str(repeats)],
+                           check=True)
             fused = session / "fused.jsonl"
             fuse_s, fuse_mb = measure(["fuse", "--session", str(session), "--rig",
                                        str(session / "truth/rig.yaml"), "--fusion", args.fusion,
@@ -109,6 +167,10 @@ def main() -> None:
             rows.append((m, size_mb, fuse_mb, fuse_s / m, eval_mb, eval_s / m))
             if args.keep is None:
                 shutil.rmtree(session)
+        if args.flood:  # last: it grows this process
+            flood(base, args.flood, args.fusion)
+        if not rows:
+            return
         print(f"4 sensors (ring), 3 people, fusion {args.fusion}; each command in its own process")
         print(f"{'minutes':>8}{'kcrec MB':>10}{'fuse RSS MB':>13}{'fuse s/min':>12}{'eval RSS MB':>13}"
               f"{'eval s/min':>12}")
