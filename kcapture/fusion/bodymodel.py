@@ -15,6 +15,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.fusion.arrays import finite_points, squared_norm
 from kcapture.fusion.people import PersonTable
 from kcapture.skeleton import BONES, N_JOINTS
 
@@ -58,7 +59,7 @@ class BoneModel:
         L, n = self.table.lengths[rows], self.table.counts[rows]
         ok = trusted[:, _BONES[:, 0]] & trusted[:, _BONES[:, 1]]
         vec = joints[:, _BONES[:, 1]] - joints[:, _BONES[:, 0]]
-        sample = np.sqrt((vec * vec).sum(-1))
+        sample = np.sqrt(squared_norm(vec))
         off = np.abs(sample - L) > self.outlier_frac * L  # False where L is unknown (NaN)
         ok &= np.isfinite(sample) & ~((n >= WARMUP) & off)
         gain = np.where(n < WARMUP, 1.0 / (n + 1), self.rate)
@@ -94,13 +95,13 @@ class BoneModel:
         strength = np.maximum(m_p, m_c)
         # per bone, its correction's share at the parent (+) and at the child (-): (G, 48)
         share = np.concatenate([strength * m_p / total, -strength * m_c / total], axis=1)[..., None]
-        finite = np.isfinite(joints).all(-1)  # (G, 25); enforcing keeps a joint finite or missing
+        finite = finite_points(joints)  # (G, 25); enforcing keeps a joint finite or missing
         ready &= finite[:, _BONES[:, 0]] & finite[:, _BONES[:, 1]]
         target = np.where(ready, L, 0.0)
         out = np.where(finite[..., None], joints, 0.0)
         for _ in range(ITERATIONS):
             vec = _ALONG @ out  # (G, 24, 3) child - parent
-            length = np.sqrt((vec * vec).sum(-1))
+            length = np.sqrt(squared_norm(vec))
             ok = ready & (length > MIN_LENGTH_M)
             stretch = np.where(ok, (length - target) / np.where(ok, length, 1.0), 0.0)
             step = vec * stretch[..., None]  # (G, 24, 3) the length error along the bone, 0 if not enforced

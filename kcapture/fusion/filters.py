@@ -15,6 +15,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.fusion.arrays import finite_points
 from kcapture.fusion.people import PersonTable
 
 INIT_SPEED_SIGMA: Final = 1.0  # m/s, prior spread of a joint's velocity when it first appears
@@ -76,8 +77,8 @@ class KalmanBank:
         p00 = p00 + 2 * dt * p01 + dt * dt * p11 + q * dt**3 / 3
         p01 = p01 + dt * p11 + q * dt**2 / 2
         p11 = p11 + q * dt
-        seen = np.isfinite(z).all(-1) & np.isfinite(var)
-        known = np.isfinite(p).all(-1)
+        seen = finite_points(z) & np.isfinite(var)
+        known = finite_points(p)
         new = seen & ~known
         upd = seen & known
         s = p00 + np.where(upd, var, 1.0)

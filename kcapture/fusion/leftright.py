@@ -22,6 +22,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.fusion.arrays import finite_points, squared_norm
 from kcapture.fusion.association import planar
 from kcapture.fusion.people import PersonTable
 from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState
@@ -51,7 +52,7 @@ def _skew(u: np.ndarray) -> np.ndarray:
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.sqrt((v * v).sum(-1))[..., None]
+    n = np.sqrt(squared_norm(v))[..., None]
     return np.divide(v, n, out=np.full(v.shape, np.nan), where=n > MIN_NORM)
 
 
@@ -71,7 +72,7 @@ def torso_normals(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
     lateral = torso[..., 0::2, :] - torso[..., 1::2, :]  # (..., 2, 3) shoulders, hips
     st = states[..., _TORSO]
     w = _PAIR_WEIGHT[np.minimum(st[..., 0::2], st[..., 1::2])]  # (..., 2)
-    finite = np.isfinite(lateral).all(-1)
+    finite = finite_points(lateral)
     w = np.where(finite, w, 0.0)
     total = w.sum(-1)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -87,7 +88,7 @@ def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
     feet = joints[..., _FEET_JOINTS, :]
     step = feet[..., 1::2, :] - feet[..., 0::2, :]  # (S, ..., 2, 3) foot - ankle, left and right
     st = states[..., _FEET_JOINTS]
-    ok = (np.minimum(st[..., 0::2], st[..., 1::2]) == TrackingState.Tracked) & np.isfinite(step).all(-1)
+    ok = (np.minimum(st[..., 0::2], st[..., 1::2]) == TrackingState.Tracked) & finite_points(step)
     total = planar(np.where(ok[..., None], step, 0.0).sum((0, -2)), up)
     n = ok.sum((0, -1))
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -35,6 +35,7 @@ from kcapture.formats.camera import Intrinsics
 from kcapture.formats.fused import FusedBody, FusedFrame
 from kcapture.formats.rig import Rig
 from kcapture.fusion import SensorView
+from kcapture.fusion.arrays import finite_points, squared_norm
 from kcapture.fusion.association import Associator, dense, planar, rig_up
 from kcapture.fusion.bodymodel import BoneModel
 from kcapture.fusion.filters import KalmanBank, KalmanParams
@@ -128,7 +129,7 @@ def reject_outliers(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarr
         hi = np.fmax(np.fmax.reduce(joints, axis=0), predicted)  # NaN ignored
         lo = np.fmin(np.fmin.reduce(joints, axis=0), predicted)
         span = hi - lo
-        candidate = (span * span).sum(-1) > (SCREEN_MARGIN * gate_m) ** 2
+        candidate = squared_norm(span) > (SCREEN_MARGIN * gate_m) ** 2
     if not candidate.any():
         return weights
     g, j = np.nonzero(candidate)
@@ -261,7 +262,7 @@ class RobustFuser:
         out = m.joints
         if o.filter:
             out = self._hold_unseen(tick, self._filter(tick, m), m.total <= 0)
-        state = np.where(np.isfinite(out).all(-1), np.maximum(m.state, TrackingState.Inferred),
+        state = np.where(finite_points(out), np.maximum(m.state, TrackingState.Inferred),
                          TrackingState.NotTracked)
         if o.bodymodel:
             out = self._body_model(tick, out, state, m.n_tracked)
@@ -278,7 +279,7 @@ class RobustFuser:
             return None
         joints, states, _ = dense(views, groups)
         T_world = np.stack([v.T_world_from_sensor for v in views])
-        return Tick(t, groups, views, [g.id for g in groups], joints, states, np.isfinite(joints).all(-1),
+        return Tick(t, groups, views, [g.id for g in groups], joints, states, finite_points(joints),
                     np.zeros(joints.shape[:2], bool), T_world, rig_up(T_world))
 
     def _correct_leftright(self, tick: Tick) -> None:
@@ -390,9 +391,9 @@ class RobustFuser:
         rows = self._offsets.rows(tick.ids)
         offsets = self._offsets.offset[rows]  # (G, 25, 3)
         out = joints.copy()
-        finite = np.isfinite(out).all(-1)  # holding keeps a joint finite or not
+        finite = finite_points(out)  # holding keeps a joint finite or not
         if (unseen[:, 1:] & finite[:, 1:]).any():
-            finite_offset = np.isfinite(offsets).all(-1)
+            finite_offset = finite_points(offsets)
             for parent, child in _BONE_LEVELS:  # parents are placed before their children
                 hold = unseen[:, child] & finite[:, child] & finite_offset[:, child] & finite[:, parent]
                 out[:, child] = np.where(hold[..., None], out[:, parent] + offsets[:, child], out[:, child])
