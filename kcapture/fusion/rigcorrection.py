@@ -34,6 +34,7 @@ from kcapture.transforms import apply, make_transform
 log = logging.getLogger(__name__)
 
 WINDOW_TAUS: Final = 3.0  # pairs older than 3 time constants weigh under 5 %: dropped
+WARN_EVERY_S: Final = 30.0  # a sensor's "moved" warning at most this often (every restart is counted)
 GAUSS_NEWTON_STEPS: Final = 2  # corrections are a few degrees: two steps converge
 
 
@@ -70,6 +71,7 @@ class SensorCorrection:
     shift_m: float = 0.0
     pairs: int = 0
     updates: int = 0
+    restarts: int = 0
     clamped: bool = False
 
 
@@ -146,6 +148,8 @@ class RigCorrected:
         self._pairs: dict[str, deque] = {name: deque() for name in self.corrections}
         self._ticks = 0
         self.history: list[tuple[float, str, np.ndarray]] = []  # (world time, sensor, T) of every refit
+        self._warned: dict[str, float] = {}  # sensor -> world time of its last "moved" warning
+        self._t = 0.0
 
     def step(self, frame: int, t: float, views: list[SensorView]) -> FusedFrame:
         corrected = [self._corrected(v) for v in views]
@@ -207,6 +211,7 @@ class RigCorrected:
 
     def _refit(self, t: float) -> None:
         o = self.options
+        self._t = t
         for name, pairs in self._pairs.items():
             while pairs and pairs[0][0] < t - WINDOW_TAUS * o.window_s:
                 pairs.popleft()
@@ -245,16 +250,21 @@ class RigCorrected:
         T_recent = regularised_fit(src[recent], dst[recent], np.ones(int(recent.sum())), T, o)
         people = src[recent].mean(axis=0)
         moved = float(np.linalg.norm(apply(T_recent, people) - apply(T, people)))
-        if moved > o.moved_m:
+        if moved <= o.moved_m:
+            return False
+        c = self.corrections[name]
+        c.restarts += 1
+        if self._t - self._warned.get(name, -np.inf) >= WARN_EVERY_S:
+            self._warned[name] = self._t
             log.warning("%s: its skeletons moved by about %.0f mm against the others in the last %.1f s: "
-                        "the sensor seems to have moved; its correction restarts", name, moved * 1e3,
-                        o.recent_s)
-            return True
-        return False
+                        "the sensor seems to have moved; its correction restarts (%d so far)", name,
+                        moved * 1e3, o.recent_s, c.restarts)
+        return True
 
     def report(self) -> str:
         """One line per corrected sensor."""
         return "\n".join(
             f"  {name}: rig correction {c.angle_deg:.2f} deg, {c.shift_m * 1e3:.0f} mm "
-            f"({c.pairs} point pairs{', CLAMPED: recalibrate' if c.clamped else ''})"
+            f"({c.pairs} point pairs{f', {c.restarts} restarts' if c.restarts else ''}"
+            f"{', CLAMPED: recalibrate' if c.clamped else ''})"
             for name, c in self.corrections.items())
