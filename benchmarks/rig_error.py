@@ -1,0 +1,141 @@
+"""Fusion against rig error: MPJPE and bone-length variation when the calibration is off, with and
+without the online rig correction; and real two-Kinect recordings, each view against the fused one.
+
+Simulated: for each layout, one seed's 20 s take fused through the offline path (the live pipeline
+on recorded arrivals) with the true rig and with every non-main sensor off by 1 deg / 20 mm, 2 deg /
+50 mm and 5 deg / 100 mm (`kcapture.simulator.layout.perturbed_rig`), in paper, mean and robust
+modes, and robust with `--rig-correction`. Baseline: the same mode with the true rig (ratio column).
+Real: KinectMultiTrack's parallel and 45-degree recordings (../shared/data; both views pre-aligned
+by the author's simple calibration): bone-length std (mean over bones, lower is steadier) and
+jitter (mean second difference, mm per frame^2) of each view and of robust fusion without and with
+the rig correction.
+Run: .venv/bin/python benchmarks/rig_error.py [--seeds 0] [--layouts front-back,ring,arc]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from kcapture.commands.eval import read_truth, truth_path
+from kcapture.evaluation.metrics import evaluate, fused_arrays
+from kcapture.formats.rig import Rig, SensorCalib, read_rig
+from kcapture.formats.session import read_session
+from kcapture.fusion import SensorView
+from kcapture.fusion.rigcorrection import RigCorrected
+from kcapture.live.alignment import AlignerConfig
+from kcapture.live.offline import fuse_records, merge_records
+from kcapture.simulator import SimConfig
+from kcapture.simulator.layout import perturbed_rig
+from kcapture.simulator.session_writer import write_simulated_session
+from kcapture.skeleton import BONES, N_JOINTS
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kinect2x_kinectmultitrack"
+ERRORS = ((0.0, 0.0), (1.0, 0.020), (2.0, 0.050), (5.0, 0.100))
+MODES = (("paper", False), ("mean", False), ("robust", False), ("robust", True))
+N_SENSORS = {"front-back": 2, "ring": 4, "arc": 3}
+
+
+def fuse(root: Path, rig: Rig, mode: str, corrected: bool):
+    s = read_session(root)
+    records = merge_records({n: s.recording(n, "take") for n in s.sensor_names})
+    wrap = (lambda f: RigCorrected(f, rig)) if corrected else None
+    frames, _ = fuse_records(records, rig, mode, AlignerConfig(fps=s.fps), wrap_fuser=wrap)
+    return evaluate(mode, *fused_arrays(frames), *read_truth(truth_path(s, "take")))
+
+
+def simulated(layouts, seeds) -> None:
+    print("simulated: MPJPE mm (x the same mode on the true rig) / mean bone-length std mm")
+    header = "".join(f"{f'{d:g} deg {m * 1e3:g} mm':>24}" for d, m in ERRORS)
+    with tempfile.TemporaryDirectory() as tmp:
+        for layout in layouts:
+            for seed in seeds:
+                root = Path(tmp) / f"{layout}_{seed}"
+                write_simulated_session(root, SimConfig(layout=layout, n_sensors=N_SENSORS[layout],
+                                                        duration=20.0, seed=seed), images=False,
+                                        progress=False)
+                true_rig = read_rig(root / "truth" / "rig.yaml")
+                print(f"\n{layout}, seed {seed}{'':14s}{header}")
+                for mode, corrected in MODES:
+                    cells, base = [], None
+                    start = time.perf_counter()
+                    for deg, shift in ERRORS:
+                        rig = perturbed_rig(true_rig, deg, shift, seed=seed + 100) if deg else true_rig
+                        r = fuse(root, rig, mode, corrected)
+                        base = base or r.mpjpe.overall
+                        cells.append(f"{r.mpjpe.overall * 1e3:7.1f} ({r.mpjpe.overall / base:4.2f}x) "
+                                     f"/ {r.bone_std * 1e3:4.1f}")
+                    label = mode + (" + rig correction" if corrected else "")
+                    print(f"  {label:26s}" + "".join(f"{c:>24}" for c in cells)
+                          + f"   {time.perf_counter() - start:5.1f} s")
+
+
+def _jitter_mm(joints: np.ndarray) -> float:
+    """Mean |second difference| of the joints (F, 25, 3), mm per frame^2, over finite triples."""
+    acc = np.linalg.norm(joints[2:] - 2 * joints[1:-1] + joints[:-2], axis=-1)
+    return float(np.nanmean(acc) * 1e3)
+
+
+def _bone_cv(joints: np.ndarray) -> float:
+    """Mean over bones of the coefficient of variation of the bone's length (lower is steadier)."""
+    lengths = np.stack([np.linalg.norm(joints[:, c] - joints[:, p], axis=-1) for p, c in BONES], axis=1)
+    return float(np.nanmean(np.nanstd(lengths, axis=0) / np.nanmean(lengths, axis=0)))
+
+
+def real() -> None:
+    from kcapture.evaluation.kinectmultitrack import read_multitrack
+    from kcapture.fusion.robust import RobustFuser, RobustOptions
+
+    if not DATA.is_dir():
+        print(f"\nreal data: {DATA} absent, skipped")
+        return
+    rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
+    options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False)
+    print("\nreal two-Kinect recordings (KinectMultiTrack): bone-length CV / jitter mm per frame^2")
+    print(f"{'set, scenario':28s}{'view 0':>16}{'view 1':>16}{'robust':>16}{'robust + corr':>16}")
+    sets = (("parallel", "Study_10_Kinect_0_*.csv"), ("45 degrees", "Study_10_Kinect_1_*.csv"))
+    for label, pattern in sets:
+        log = read_multitrack(next(DATA.glob(pattern)))
+        for scenario, name in ((2, "stepping"), (3, "walking")):
+            take = log.select(scenario)
+            cells = [f"{_bone_cv(take.joints[:, v]):.3f} / {_jitter_mm(take.joints[:, v]):4.1f}"
+                     for v in range(2)]
+            for corrected in (False, True):
+                fuser = RobustFuser(rig, options)
+                if corrected:
+                    fuser = RigCorrected(fuser, rig)
+                fused = np.full((len(take.t), N_JOINTS, 3), np.nan)
+                for i, t in enumerate(take.t):
+                    views = []
+                    for v in range(2):
+                        joints = take.joints[i, v]
+                        if np.isfinite(joints).any():
+                            states = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
+                            views.append(SensorView(v, f"k{v}", t, np.array([1], np.uint64), joints[None],
+                                                    states[None], np.eye(4)))
+                    bodies = fuser.step(i, t, views).bodies
+                    if bodies:
+                        fused[i] = bodies[0].joints
+                cells.append(f"{_bone_cv(fused):.3f} / {_jitter_mm(fused):4.1f}")
+            print(f"{label + ', ' + name:28s}" + "".join(f"{c:>16}" for c in cells))
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
+    parser.add_argument("--layouts", default="front-back,ring,arc")
+    parser.add_argument("--no-real", action="store_true", help="skip the real recordings")
+    args = parser.parse_args()
+    simulated(args.layouts.split(","), [int(s) for s in args.seeds.split(",")])
+    if not args.no_real:
+        real()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
