@@ -3,17 +3,28 @@ person in motion and its fused frames."""
 
 from __future__ import annotations
 
+import socket
+import struct
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from kcapture.calibration.sync import Track
 from kcapture.formats.fused import FusedBody, FusedFrame
-from kcapture.skeleton import BONES, N_JOINTS, PARENT
-from kcapture.transforms import rotation_from_axis_angle
+from kcapture.formats.protocol import Frame, encode
+from kcapture.formats.rig import Rig, SensorCalib
+from kcapture.fusion import make_fuser
+from kcapture.live.collector import Collector, open_socket, serve
+from kcapture.live.sinks import ListSink
+from kcapture.skeleton import BONES, MIRROR_INDEX, N_JOINTS, PARENT
+from kcapture.transforms import apply, invert, look_at, rotation_from_axis_angle
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
+FPS = 30.0  # the synthetic streams' and tracks' frame rate
 
 
 @pytest.fixture
@@ -92,3 +103,240 @@ def fused_frames(joints: np.ndarray, fps: float = 30.0, body_id: int = 3, missin
             state[missing[f]] = 0
         frames.append(FusedFrame(f, 10.0 + f / fps, [FusedBody(body_id, J, state, np.ones(N_JOINTS))]))
     return frames
+
+
+# ---------------------------------------------------------------------------------------------------
+# Synthetic streams (aligner, collector, run, offline, sender, faults) and sync tracks, with their truth
+
+STREAM_OFFSETS = np.random.default_rng(7).normal(0.0, 0.15, (25, 3)) + [0.0, 1.0, 0.0]
+
+
+def make_rig(n: int = 2, time_offsets=(0.0, -0.021, 0.013), address: dict | None = None) -> Rig:
+    """k0 at the world origin (main), the others on a 3 m circle looking at (0, 1, 2.5)."""
+    sensors = {}
+    for i in range(n):
+        name = f"k{i}"
+        if i == 0:
+            T = np.eye(4)
+        else:
+            angle = np.pi * i / max(1, n - 1)
+            eye = np.array([2.5 * np.sin(angle), 1.0, 2.5 - 2.5 * np.cos(angle)])
+            T = look_at(eye, np.array([0.0, 1.0, 2.5]))
+        sensors[name] = SensorCalib(name, i, T, time_offset=time_offsets[i],
+                                    address=tuple((address or {}).get(name, ())))
+    return Rig("k0", sensors)
+
+
+def truth_joints(t: np.ndarray, n_people: int = 1) -> np.ndarray:
+    """(..., P, 25, 3) world metres: people walking slowly (0.3 m/s) in front of k0."""
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    p = np.arange(n_people)
+    centre = np.stack([0.8 * np.sin(0.4 * t) + 1.2 * p - 0.6 * (n_people - 1), 0.0 * t + 0.0 * p,
+                       2.5 + 0.3 * np.cos(0.4 * t) + 0.0 * p], axis=-1)  # (..., P, 3)
+    return centre[..., None, :] + STREAM_OFFSETS
+
+
+def make_streams(rig: Rig, duration: float = 3.0, latency=0.008, jitter=0.002, seed: int = 0,
+                 n_people: int = 1, start: float = 100.0, fps: float = FPS,
+                 ) -> dict[str, list[tuple[float, Frame, float]]]:
+    """Per sensor: (arrival s, Frame, capture world s), frames at `fps` with a per-sensor phase.
+
+    Timestamps are on each sensor's clock: timestamp_us = (world capture time - time_offset) * 1e6.
+    """
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k, (name, s) in enumerate(rig.sensors.items()):
+        phase = 0.0 if k == 0 else rng.uniform(-0.4, 0.4) / fps
+        tc = start + phase + np.arange(round(duration * fps)) / fps
+        joints = truth_joints(tc, n_people)
+        T_sensor_from_world = invert(s.T_world_from_sensor)
+        frames = []
+        for i, t in enumerate(tc):
+            pos = apply(T_sensor_from_world, joints[i])
+            f = Frame(s.sensor_id, 1000 + i, round((t - s.time_offset) * 1e6),
+                      tracking_ids=np.arange(1, n_people + 1, dtype=np.uint64) + 100 * k,
+                      positions=pos.astype(np.float32).astype(np.float64),
+                      states=np.full((n_people, 25), 2, np.uint8))
+            frames.append((t + latency + abs(rng.normal(0, jitter)), f, t))
+        out[name] = frames
+    return out
+
+
+class Live:
+    """A collector serving on 127.0.0.1 in a thread; `play` sends a schedule of datagrams."""
+
+    def __init__(self, rig, config, sinks=(), recorder=None, fusion="mean"):
+        self.sink = ListSink()
+        self.collector = Collector(rig, make_fuser(fusion, rig), [self.sink, *sinks], config,
+                                   clock=time.monotonic, recorder=recorder)
+        self.sock = open_socket("127.0.0.1", 0)
+        self.address = self.sock.getsockname()
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=serve, args=(self.collector, self.sock, self.stop))
+        self.thread.start()
+
+    def play(self, schedule, sources=None, settle=0.3):
+        """schedule: [(send time s, datagram, source name)], sources: name -> bound socket."""
+        sources = sources or {}
+        default = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        start = time.monotonic()
+        for t, data, src in sorted(schedule, key=lambda x: x[0]):
+            wait = start + t - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            sources.get(src, default).sendto(data, self.address)
+        default.close()
+        time.sleep(settle)
+
+    def close(self):
+        self.stop.set()
+        self.thread.join()
+        self.sock.close()
+        self.collector.flush()
+        for s in self.collector.sinks:
+            s.close()
+        return self.collector.stats()
+
+
+def schedule_of(streams, t0=None, drop=None):
+    """Send times from the streams' arrival times, relative to the first."""
+    items = [(a, encode(f), name, f) for name, fs in streams.items() for a, f, _ in fs
+             if drop is None or not drop(name, f)]
+    t0 = min(a for a, *_ in items) if t0 is None else t0
+    return [(a - t0, data, name) for a, data, name, _ in items]
+
+
+def main_times_inside(streams, fps):
+    """The main sensor's frame times, without the first and last (start-up and end effects)."""
+    t = np.array([t for _, _, t in streams["k0"]])
+    return t[1:-1], (t[1] - 0.5 / fps, t[-2] + 0.5 / fps)
+
+
+def check_fused_against_truth(frames, rig, t_range, tol=0.01, sources=None, allow_empty=False):
+    """Every fused frame in t_range has one body within tol (m, mean over joints) of the truth
+    (or none, when allowed: every sensor's frame for it was lost). Returns the frames checked."""
+    checked = 0
+    for fr in frames:
+        if not t_range[0] <= fr.t <= t_range[1]:
+            continue
+        if allow_empty and not fr.bodies:
+            continue
+        assert len(fr.bodies) == 1, (fr.frame, fr.t)
+        b = fr.bodies[0]
+        err = np.linalg.norm(b.joints - truth_joints(np.array(fr.t))[0], axis=-1)
+        assert np.nanmean(err) < tol, (fr.frame, np.nanmean(err))
+        if sources is not None:
+            assert set(b.sources) == set(sources(fr.t)), (fr.t, b.sources)
+        checked += 1
+    return checked
+
+
+def garbage_datagrams(rng, valid: bytes) -> list[tuple[bytes, str | None]]:
+    """Malformed datagrams with the reason each must be counted under (None: random bytes)."""
+    nan = bytearray(valid)
+    struct.pack_into("<f", nan, 24 + 8, float("nan"))
+    bad_state = bytearray(valid)
+    bad_state[-1] = 7
+    bad_version = bytearray(valid)
+    bad_version[4] = 9
+    bad_kind = bytearray(valid)
+    bad_kind[5] = 5
+    many = bytearray(valid)
+    many[20] = 7
+    return [(bytes(rng.integers(0, 256, rng.integers(1, 400), dtype=np.uint8)), "bad_magic_or_length"),
+            (valid[:rng.integers(1, len(valid) - 1)], "bad_length"), (bytes(nan), "non_finite"),
+            (bytes(bad_state), "bad_state"), (bytes(bad_version), "bad_version"),
+            (bytes(bad_kind), "bad_kind"), (bytes(many), "too_many_bodies"), (b"KCAP", "bad_length")]
+
+
+def free_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+# A standing skeleton in its own frame (x = the person's left, y up, z forward), metres, SDK order.
+TEMPLATE = np.array([
+    [0, 0.95, 0], [0, 1.2, 0], [0, 1.48, 0], [0, 1.62, 0.02],
+    [0.18, 1.42, 0], [0.22, 1.15, 0], [0.24, 0.9, 0.05], [0.25, 0.82, 0.07],
+    [-0.18, 1.42, 0], [-0.22, 1.15, 0], [-0.24, 0.9, 0.05], [-0.25, 0.82, 0.07],
+    [0.09, 0.92, 0], [0.1, 0.5, 0.02], [0.1, 0.08, 0], [0.1, 0.03, 0.12],
+    [-0.09, 0.92, 0], [-0.1, 0.5, 0.02], [-0.1, 0.08, 0], [-0.1, 0.03, 0.12],
+    [0, 1.4, 0], [0.26, 0.75, 0.08], [0.22, 0.82, 0.1], [-0.26, 0.75, 0.08], [-0.22, 0.82, 0.1],
+])
+
+
+def motion(t: np.ndarray) -> np.ndarray:
+    """World joints (F, 25, 3) of a person facing the main sensor (at the origin, looking along +z),
+    moving along X, Y and Z with swinging arms: the calibration motion of the paper's sec. 6.1."""
+    t = np.asarray(t)[:, None]
+    centre = np.hstack([0.6 * np.sin(2 * np.pi * 0.25 * t), 0.15 * np.sin(2 * np.pi * 0.4 * t + 1.0),
+                        2.6 + 0.5 * np.sin(2 * np.pi * 0.17 * t + 2.0)])
+    body = np.broadcast_to(TEMPLATE * [-1, 1, -1], (len(t), N_JOINTS, 3)).copy()  # face -z (the main)
+    swing = 0.25 * np.sin(2 * np.pi * 0.9 * t)
+    for arm, sign in (((5, 6, 7, 21, 22), 1), ((9, 10, 11, 23, 24), -1)):
+        body[:, list(arm), 2] += sign * swing
+    return body + centre[:, None, :]
+
+
+def sensor_track(T_world_from_sensor, offset_s, rng, duration=12.0, phase=0.0, drop=0.0, noise_m=0.01,
+                 mirrored=False, inferred=0.05, latency_s=0.02):
+    """What one sensor reports: frames at its own capture times, in its own camera space and clock
+    (world = sensor + offset_s), noisy, with dropped frames, labels swapped when seen from behind."""
+    t_world = phase + np.arange(0, duration, 1 / FPS)
+    keep = rng.random(len(t_world)) >= drop
+    t_world = t_world[keep]
+    joints = apply(invert(T_world_from_sensor), motion(t_world))
+    joints = joints + rng.normal(0, noise_m, joints.shape)
+    states = np.where(rng.random(joints.shape[:2]) < inferred, 1, 2).astype(np.uint8)
+    joints[states == 1] += rng.normal(0, 0.1, ((states == 1).sum(), 3))
+    if mirrored:
+        joints, states = joints[:, MIRROR_INDEX], states[:, MIRROR_INDEX]
+    n = len(t_world)
+    arrival = t_world + latency_s + rng.uniform(0, 0.004, n)
+    return Track(t_world - offset_s, joints[:, None], states[:, None], np.ones((n, 1), np.uint64), arrival)
+
+
+MAIN = np.eye(4)
+
+
+BEHIND = look_at(np.array([0.3, 0.4, 5.4]), np.array([0.0, 0.9, 2.6]))  # T_world_from_sensor
+
+
+SIDE = look_at(np.array([3.0, 0.6, 2.0]), np.array([0.0, 0.9, 2.6]))
+
+
+def write_synthetic_session(root, offsets, rng, phases=(0.0, 0.011, 0.022)):
+    """A session folder with calib_motion recordings of the synthetic motion (main, behind, side),
+    a malformed datagram in each, capture phases (s) per sensor; truth/rig.yaml and
+    truth/calib_joints.npz; returns the rig with true extrinsics and zero time offsets."""
+    from kcapture.formats.protocol import encode
+    from kcapture.formats.recording import write_recording
+    from kcapture.formats.rig import Rig, SensorCalib, write_rig
+    from kcapture.formats.session import Session, SessionSensor, write_session
+
+    poses = {"k0": MAIN, "k1": BEHIND, "k2": SIDE}
+    sensors = {}
+    for i, (name, T) in enumerate(poses.items()):
+        track = sensor_track(T, offsets[name], rng, duration=8.0, phase=phases[i], drop=0.05,
+                             mirrored=name == "k1")
+        records = [(int(round(a * 1e6)), encode(Frame(i, s, int(round(t * 1e6)), tracking_ids=ids,
+                                                      positions=j, states=st)))
+                   for s, (t, a, j, st, ids) in enumerate(zip(track.t, track.arrival, track.joints,
+                                                              track.states, track.ids))]
+        records.insert(5, (records[5][0], b"KCAP\x01junk"))
+        write_recording(root / name / "calib_motion.kcrec", records)
+        sensors[name] = SensorCalib(name, i, T, source="truth")
+    write_session(Session(root, "k0", "board.yaml",
+                          tuple(SessionSensor(n, i) for i, n in enumerate(poses)), 30.0))
+    rig = Rig("k0", sensors)
+    write_rig(root / "rig.yaml", rig)
+    truth_rig = Rig("k0", {n: SensorCalib(n, s.sensor_id, s.T_world_from_sensor, time_offset=offsets[n],
+                                         source="truth") for n, s in sensors.items()})
+    write_rig(root / "truth" / "rig.yaml", truth_rig)
+    t = np.arange(0, 8.2, 1 / FPS)
+    np.savez(root / "truth" / "calib_joints.npz", t=t, joints=motion(t)[:, None],
+             present=np.ones((len(t), 1), bool))
+    return rig

@@ -1,8 +1,5 @@
-"""The online aligner on synthetic streams with a known truth (pure logic, simulated clock).
-
-The factories here (`make_rig`, `make_streams`, `truth_joints`) are shared by the collector, run
-and offline tests.
-"""
+"""The online aligner on synthetic streams with a known truth (pure logic, simulated clock); the
+stream factories (`make_rig`, `make_streams`, `truth_joints`) are in conftest.py."""
 
 from __future__ import annotations
 
@@ -10,66 +7,13 @@ import logging
 
 import numpy as np
 import pytest
+from conftest import make_rig, make_streams
 
 from kcapture.formats.protocol import Frame
-from kcapture.formats.rig import Rig, SensorCalib
 from kcapture.live.alignment import Aligner, AlignerConfig
-from kcapture.transforms import apply, invert, look_at
 
 FPS = 30.0
 PERIOD = 1 / FPS
-_OFFSETS = np.random.default_rng(7).normal(0.0, 0.15, (25, 3)) + [0.0, 1.0, 0.0]
-
-
-def make_rig(n: int = 2, time_offsets=(0.0, -0.021, 0.013), address: dict | None = None) -> Rig:
-    """k0 at the world origin (main), the others on a 3 m circle looking at (0, 1, 2.5)."""
-    sensors = {}
-    for i in range(n):
-        name = f"k{i}"
-        if i == 0:
-            T = np.eye(4)
-        else:
-            angle = np.pi * i / max(1, n - 1)
-            eye = np.array([2.5 * np.sin(angle), 1.0, 2.5 - 2.5 * np.cos(angle)])
-            T = look_at(eye, np.array([0.0, 1.0, 2.5]))
-        sensors[name] = SensorCalib(name, i, T, time_offset=time_offsets[i],
-                                    address=tuple((address or {}).get(name, ())))
-    return Rig("k0", sensors)
-
-
-def truth_joints(t: np.ndarray, n_people: int = 1) -> np.ndarray:
-    """(..., P, 25, 3) world metres: people walking slowly (0.3 m/s) in front of k0."""
-    t = np.asarray(t, dtype=np.float64)[..., None]
-    p = np.arange(n_people)
-    centre = np.stack([0.8 * np.sin(0.4 * t) + 1.2 * p - 0.6 * (n_people - 1), 0.0 * t + 0.0 * p,
-                       2.5 + 0.3 * np.cos(0.4 * t) + 0.0 * p], axis=-1)  # (..., P, 3)
-    return centre[..., None, :] + _OFFSETS
-
-
-def make_streams(rig: Rig, duration: float = 3.0, latency=0.008, jitter=0.002, seed: int = 0,
-                 n_people: int = 1, start: float = 100.0, fps: float = FPS,
-                 ) -> dict[str, list[tuple[float, Frame, float]]]:
-    """Per sensor: (arrival s, Frame, capture world s), frames at `fps` with a per-sensor phase.
-
-    Timestamps are on each sensor's clock: timestamp_us = (world capture time - time_offset) * 1e6.
-    """
-    rng = np.random.default_rng(seed)
-    out = {}
-    for k, (name, s) in enumerate(rig.sensors.items()):
-        phase = 0.0 if k == 0 else rng.uniform(-0.4, 0.4) / fps
-        tc = start + phase + np.arange(round(duration * fps)) / fps
-        joints = truth_joints(tc, n_people)
-        T_sensor_from_world = invert(s.T_world_from_sensor)
-        frames = []
-        for i, t in enumerate(tc):
-            pos = apply(T_sensor_from_world, joints[i])
-            f = Frame(s.sensor_id, 1000 + i, round((t - s.time_offset) * 1e6),
-                      tracking_ids=np.arange(1, n_people + 1, dtype=np.uint64) + 100 * k,
-                      positions=pos.astype(np.float32).astype(np.float64),
-                      states=np.full((n_people, 25), 2, np.uint8))
-            frames.append((t + latency + abs(rng.normal(0, jitter)), f, t))
-        out[name] = frames
-    return out
 
 
 def merged(streams: dict, drop=None) -> list[tuple[float, str, Frame, float]]:

@@ -9,90 +9,25 @@ from __future__ import annotations
 
 import json
 import socket
-import struct
-import threading
-import time
 
 import numpy as np
 import pytest
-from test_alignment import make_rig, make_streams, truth_joints
+from conftest import (
+    Live,
+    check_fused_against_truth,
+    garbage_datagrams,
+    main_times_inside,
+    make_rig,
+    make_streams,
+    schedule_of,
+)
 
 from kcapture.formats.fused import frame_from_json
-from kcapture.formats.protocol import FUSED_SENSOR_ID, Frame, decode, encode
+from kcapture.formats.protocol import FUSED_SENSOR_ID, Frame, decode
 from kcapture.formats.recording import read_recording
-from kcapture.fusion import make_fuser
 from kcapture.live.alignment import AlignerConfig
-from kcapture.live.collector import Collector, open_socket, serve
-from kcapture.live.sinks import JsonlSink, ListSink, PacketRecorder, UdpSink
-
-
-class Live:
-    """A collector serving on 127.0.0.1 in a thread; `play` sends a schedule of datagrams."""
-
-    def __init__(self, rig, config, sinks=(), recorder=None, fusion="mean"):
-        self.sink = ListSink()
-        self.collector = Collector(rig, make_fuser(fusion, rig), [self.sink, *sinks], config,
-                                   clock=time.monotonic, recorder=recorder)
-        self.sock = open_socket("127.0.0.1", 0)
-        self.address = self.sock.getsockname()
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=serve, args=(self.collector, self.sock, self.stop))
-        self.thread.start()
-
-    def play(self, schedule, sources=None, settle=0.3):
-        """schedule: [(send time s, datagram, source name)], sources: name -> bound socket."""
-        sources = sources or {}
-        default = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        start = time.monotonic()
-        for t, data, src in sorted(schedule, key=lambda x: x[0]):
-            wait = start + t - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            sources.get(src, default).sendto(data, self.address)
-        default.close()
-        time.sleep(settle)
-
-    def close(self):
-        self.stop.set()
-        self.thread.join()
-        self.sock.close()
-        self.collector.flush()
-        for s in self.collector.sinks:
-            s.close()
-        return self.collector.stats()
-
-
-def schedule_of(streams, t0=None, drop=None):
-    """Send times from the streams' arrival times, relative to the first."""
-    items = [(a, encode(f), name, f) for name, fs in streams.items() for a, f, _ in fs
-             if drop is None or not drop(name, f)]
-    t0 = min(a for a, *_ in items) if t0 is None else t0
-    return [(a - t0, data, name) for a, data, name, _ in items]
-
-
-def main_times_inside(streams, fps):
-    """The main sensor's frame times, without the first and last (start-up and end effects)."""
-    t = np.array([t for _, _, t in streams["k0"]])
-    return t[1:-1], (t[1] - 0.5 / fps, t[-2] + 0.5 / fps)
-
-
-def check_fused_against_truth(frames, rig, t_range, tol=0.01, sources=None, allow_empty=False):
-    """Every fused frame in t_range has one body within tol (m, mean over joints) of the truth
-    (or none, when allowed: every sensor's frame for it was lost). Returns the frames checked."""
-    checked = 0
-    for fr in frames:
-        if not t_range[0] <= fr.t <= t_range[1]:
-            continue
-        if allow_empty and not fr.bodies:
-            continue
-        assert len(fr.bodies) == 1, (fr.frame, fr.t)
-        b = fr.bodies[0]
-        err = np.linalg.norm(b.joints - truth_joints(np.array(fr.t))[0], axis=-1)
-        assert np.nanmean(err) < tol, (fr.frame, np.nanmean(err))
-        if sources is not None:
-            assert set(b.sources) == set(sources(fr.t)), (fr.t, b.sources)
-        checked += 1
-    return checked
+from kcapture.live.collector import open_socket
+from kcapture.live.sinks import JsonlSink, PacketRecorder, UdpSink
 
 
 def test_loss_reordering_and_duplicates(tmp_path):
@@ -126,24 +61,6 @@ def test_loss_reordering_and_duplicates(tmp_path):
         frame_from_json(line)
 
 
-def _garbage(rng, valid: bytes) -> list[tuple[bytes, str | None]]:
-    """Malformed datagrams with the reason each must be counted under (None: random bytes)."""
-    nan = bytearray(valid)
-    struct.pack_into("<f", nan, 24 + 8, float("nan"))
-    bad_state = bytearray(valid)
-    bad_state[-1] = 7
-    bad_version = bytearray(valid)
-    bad_version[4] = 9
-    bad_kind = bytearray(valid)
-    bad_kind[5] = 5
-    many = bytearray(valid)
-    many[20] = 7
-    return [(bytes(rng.integers(0, 256, rng.integers(1, 400), dtype=np.uint8)), "bad_magic_or_length"),
-            (valid[:rng.integers(1, len(valid) - 1)], "bad_length"), (bytes(nan), "non_finite"),
-            (bytes(bad_state), "bad_state"), (bytes(bad_version), "bad_version"),
-            (bytes(bad_kind), "bad_kind"), (bytes(many), "too_many_bodies"), (b"KCAP", "bad_length")]
-
-
 def test_flood_of_garbage_between_valid_packets():
     fps = 90.0
     rig = make_rig(2)
@@ -152,7 +69,7 @@ def test_flood_of_garbage_between_valid_packets():
     rng = np.random.default_rng(3)
     junk, expected = [], {}
     for t, data, name in schedule:
-        for g, reason in _garbage(rng, data):
+        for g, reason in garbage_datagrams(rng, data):
             if reason == "bad_magic_or_length" and g[:4] == b"KCAP":
                 continue
             junk.append((t + rng.uniform(0, 1 / fps), g, name))

@@ -20,8 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from test_alignment import make_rig, make_streams
-from test_run import _free_port
+from conftest import free_port, make_rig, make_streams
 
 from kcapture.cli import main
 from kcapture.formats.fused import frame_to_json
@@ -257,7 +256,7 @@ def test_one_forged_datagram_and_a_silent_sensor_do_not_hang_run(tmp_path):
     schedule = sorted((a - 100.0 + 0.2, encode(f)) for name, fs in streams.items() if name != "k2"
                       for a, f, _ in fs)
     forged = [(0.05, HEADER.pack(MAGIC, 1, 1, sid, 7, 2**64 - 1, 0, b"\0\0\0")) for sid in (2, 1)]
-    port = _free_port()
+    port = free_port()
     out = tmp_path / "out.jsonl"
     proc = subprocess.Popen([sys.executable, "-m", "kcapture", "run", "--rig", str(tmp_path / "rig.yaml"),
                              "--listen", f"127.0.0.1:{port}", "--duration", "3", "--fusion", "mean",
@@ -384,7 +383,7 @@ def test_record_only_then_split_into_a_session_for_calibrate_sync_and_fuse(tmp_p
     streams = make_streams(rig, duration=2.0, seed=35)
     schedule = sorted((a - 100.0, encode(f)) for fs in streams.values() for a, f, _ in fs)
     schedule += [(1.0, b"junk"), (1.1, encode(replace(streams["k1"][0][1], sensor_id=9)))]
-    port = _free_port()
+    port = free_port()
     rc = {}
     run_args = ["run", "--rig", str(tmp_path / "rig.yaml"), "--listen", f"127.0.0.1:{port}",
                 "--duration", "3.0", "--record-only", "--record", str(tmp_path / "rx.kcrec")]

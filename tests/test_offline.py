@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import numpy as np
-from test_alignment import make_rig, make_streams
-from test_collector import Live, _garbage, check_fused_against_truth, main_times_inside, schedule_of
+from conftest import (
+    Live,
+    check_fused_against_truth,
+    garbage_datagrams,
+    main_times_inside,
+    make_rig,
+    make_streams,
+    schedule_of,
+)
 
 from kcapture.cli import main
 from kcapture.formats.fused import frame_to_json, read_fused
@@ -28,7 +35,7 @@ def test_offline_fuse_equals_live_output_for_the_same_packets(tmp_path):
         name == "k2" and gap[0] < f.timestamp_us * 1e-6 + rig.sensors["k2"].time_offset < gap[1]))
     extra = [(t + rng.uniform(0, 0.03), data, name) for t, data, name in schedule if rng.random() < 0.1]
     extra += [(t + rng.uniform(0, 0.01), g, name) for t, data, name in schedule[::7]
-              for g, _ in _garbage(rng, data)[:3]]
+              for g, _ in garbage_datagrams(rng, data)[:3]]
     recorder = PacketRecorder(tmp_path / "rx.kcrec")
     live = Live(rig, config, recorder=recorder, fusion="robust")
     live.play(schedule + extra, settle=config.inactive_after_s + 0.2)

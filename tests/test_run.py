@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_alignment import make_rig, make_streams
+from conftest import free_port, make_rig, make_streams
 
 from kcapture.cli import main
 from kcapture.formats.fused import frame_from_json, frame_to_json, read_fused
@@ -26,14 +26,6 @@ from kcapture.live.offline import fuse_recordings
 from kcapture.simulator import SimConfig, build_rig, simulate_take
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def test_embedded_run_streams_fused_frames_close_to_the_simulated_truth(capsys):
@@ -75,7 +67,7 @@ def test_run_with_a_rig_fed_by_send_equals_offline_fuse(tmp_path):
     streams = make_streams(rig, duration=1.5, seed=21)
     records = sorted((round(a * 1e6), encode(f)) for fs in streams.values() for a, f, _ in fs)
     write_recording(tmp_path / "both.kcrec", records)
-    port = _free_port()
+    port = free_port()
     rc = {}
     run_args = ["run", "--rig", str(tmp_path / "rig.yaml"), "--listen", f"127.0.0.1:{port}",
                 "--duration", "3.2", "--fusion", "mean", "--out-jsonl", str(tmp_path / "live.jsonl"),

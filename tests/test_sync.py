@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import BEHIND, MAIN, SIDE, sensor_track, write_synthetic_session
 
 from kcapture.calibration.sync import (
     Track,
@@ -15,54 +16,8 @@ from kcapture.calibration.sync import (
 from kcapture.errors import CalibrationError
 from kcapture.formats.protocol import Frame
 from kcapture.skeleton import MIRROR_INDEX, N_JOINTS
-from kcapture.transforms import apply, invert, look_at
 
 FPS = 30.0
-# A standing skeleton in its own frame (x = the person's left, y up, z forward), metres, SDK order.
-TEMPLATE = np.array([
-    [0, 0.95, 0], [0, 1.2, 0], [0, 1.48, 0], [0, 1.62, 0.02],
-    [0.18, 1.42, 0], [0.22, 1.15, 0], [0.24, 0.9, 0.05], [0.25, 0.82, 0.07],
-    [-0.18, 1.42, 0], [-0.22, 1.15, 0], [-0.24, 0.9, 0.05], [-0.25, 0.82, 0.07],
-    [0.09, 0.92, 0], [0.1, 0.5, 0.02], [0.1, 0.08, 0], [0.1, 0.03, 0.12],
-    [-0.09, 0.92, 0], [-0.1, 0.5, 0.02], [-0.1, 0.08, 0], [-0.1, 0.03, 0.12],
-    [0, 1.4, 0], [0.26, 0.75, 0.08], [0.22, 0.82, 0.1], [-0.26, 0.75, 0.08], [-0.22, 0.82, 0.1],
-])
-
-
-def motion(t: np.ndarray) -> np.ndarray:
-    """World joints (F, 25, 3) of a person facing the main sensor (at the origin, looking along +z),
-    moving along X, Y and Z with swinging arms: the calibration motion of the paper's sec. 6.1."""
-    t = np.asarray(t)[:, None]
-    centre = np.hstack([0.6 * np.sin(2 * np.pi * 0.25 * t), 0.15 * np.sin(2 * np.pi * 0.4 * t + 1.0),
-                        2.6 + 0.5 * np.sin(2 * np.pi * 0.17 * t + 2.0)])
-    body = np.broadcast_to(TEMPLATE * [-1, 1, -1], (len(t), N_JOINTS, 3)).copy()  # face -z (the main)
-    swing = 0.25 * np.sin(2 * np.pi * 0.9 * t)
-    for arm, sign in (((5, 6, 7, 21, 22), 1), ((9, 10, 11, 23, 24), -1)):
-        body[:, list(arm), 2] += sign * swing
-    return body + centre[:, None, :]
-
-
-def sensor_track(T_world_from_sensor, offset_s, rng, duration=12.0, phase=0.0, drop=0.0, noise_m=0.01,
-                 mirrored=False, inferred=0.05, latency_s=0.02):
-    """What one sensor reports: frames at its own capture times, in its own camera space and clock
-    (world = sensor + offset_s), noisy, with dropped frames, labels swapped when seen from behind."""
-    t_world = phase + np.arange(0, duration, 1 / FPS)
-    keep = rng.random(len(t_world)) >= drop
-    t_world = t_world[keep]
-    joints = apply(invert(T_world_from_sensor), motion(t_world))
-    joints = joints + rng.normal(0, noise_m, joints.shape)
-    states = np.where(rng.random(joints.shape[:2]) < inferred, 1, 2).astype(np.uint8)
-    joints[states == 1] += rng.normal(0, 0.1, ((states == 1).sum(), 3))
-    if mirrored:
-        joints, states = joints[:, MIRROR_INDEX], states[:, MIRROR_INDEX]
-    n = len(t_world)
-    arrival = t_world + latency_s + rng.uniform(0, 0.004, n)
-    return Track(t_world - offset_s, joints[:, None], states[:, None], np.ones((n, 1), np.uint64), arrival)
-
-
-MAIN = np.eye(4)
-BEHIND = look_at(np.array([0.3, 0.4, 5.4]), np.array([0.0, 0.9, 2.6]))  # T_world_from_sensor
-SIDE = look_at(np.array([3.0, 0.6, 2.0]), np.array([0.0, 0.9, 2.6]))
 
 
 def test_look_at_gives_sensor_looking_along_its_z():
@@ -155,40 +110,6 @@ def test_track_from_frames_sorts_and_drops_duplicates():
     track = track_from_frames([frames[3], frames[0], frames[1], frames[1], frames[4], frames[2]])
     np.testing.assert_allclose(track.t, (1000 + 33333 * np.arange(5)) * 1e-6)
     np.testing.assert_array_equal(track.joints[2, 0], frames[2].positions[0])
-
-
-def write_synthetic_session(root, offsets, rng, phases=(0.0, 0.011, 0.022)):
-    """A session folder with calib_motion recordings of the synthetic motion (main, behind, side),
-    a malformed datagram in each, capture phases (s) per sensor; truth/rig.yaml and
-    truth/calib_joints.npz; returns the rig with true extrinsics and zero time offsets."""
-    from kcapture.formats.protocol import encode
-    from kcapture.formats.recording import write_recording
-    from kcapture.formats.rig import Rig, SensorCalib, write_rig
-    from kcapture.formats.session import Session, SessionSensor, write_session
-
-    poses = {"k0": MAIN, "k1": BEHIND, "k2": SIDE}
-    sensors = {}
-    for i, (name, T) in enumerate(poses.items()):
-        track = sensor_track(T, offsets[name], rng, duration=8.0, phase=phases[i], drop=0.05,
-                             mirrored=name == "k1")
-        records = [(int(round(a * 1e6)), encode(Frame(i, s, int(round(t * 1e6)), tracking_ids=ids,
-                                                      positions=j, states=st)))
-                   for s, (t, a, j, st, ids) in enumerate(zip(track.t, track.arrival, track.joints,
-                                                              track.states, track.ids))]
-        records.insert(5, (records[5][0], b"KCAP\x01junk"))
-        write_recording(root / name / "calib_motion.kcrec", records)
-        sensors[name] = SensorCalib(name, i, T, source="truth")
-    write_session(Session(root, "k0", "board.yaml",
-                          tuple(SessionSensor(n, i) for i, n in enumerate(poses)), 30.0))
-    rig = Rig("k0", sensors)
-    write_rig(root / "rig.yaml", rig)
-    truth_rig = Rig("k0", {n: SensorCalib(n, s.sensor_id, s.T_world_from_sensor, time_offset=offsets[n],
-                                         source="truth") for n, s in sensors.items()})
-    write_rig(root / "truth" / "rig.yaml", truth_rig)
-    t = np.arange(0, 8.2, 1 / FPS)
-    np.savez(root / "truth" / "calib_joints.npz", t=t, joints=motion(t)[:, None],
-             present=np.ones((len(t), 1), bool))
-    return rig
 
 
 def test_calibrate_sync_command_writes_offsets_and_dmax(tmp_path, capsys):
