@@ -233,5 +233,15 @@ def test_skeleton_and_sequence_commands_draw_fused_and_sensor_skeletons(sim_sess
     assert main(["render", "sequence", *args, "--every", "40", "--out", str(seq)]) == 0
     pictures = sorted(seq.glob("frame_*.png"))
     assert len(pictures) >= 2
-    videos = list(seq.glob("take.*"))
-    assert all(v.stat().st_size > 0 for v in videos)
+    (video,) = seq.glob("take.*")  # OpenCV's own MJPG writer is always there, mp4v where FFmpeg is
+    capture = cv2.VideoCapture(str(video))
+    decoded = []
+    while True:
+        ok, frame = capture.read()
+        if not ok:
+            break
+        decoded.append(frame)
+    capture.release()
+    assert len(decoded) == len(pictures)  # one video frame per picture, in order
+    first = cv2.imread(str(pictures[0]))
+    assert decoded[0].shape == first.shape and np.abs(decoded[0].astype(int) - first).mean() < 8
