@@ -1,6 +1,11 @@
 """Collector benchmark on loopback: a studio load, and the highest sustained datagram rate.
 
     .venv/bin/python benchmarks/collector.py [--duration 30] [--fusion mean] [--rates 5000,10000,...]
+        [--repeat 3]
+
+0. CPU per datagram by part (thread time): decode, alignment, tick assembly and the rest of
+   `Collector.feed`, offline on the rate schedule, against a bare recvfrom loop on the same datagrams,
+   as ratios; median and spread over --repeat runs.
 
 1. Studio: 10 sensors x 6 bodies at 30 Hz for --duration s, sent in real time by another process
    (with 2-15 ms latency jitter): drops by the collector itself (sent - received), fused frames,
@@ -10,7 +15,7 @@
    rates, each for 2 s; sustained = nothing dropped and the backlog drained within 0.2 s of the last
    send. Receivers: the baseline (a bare recvfrom loop that only counts) and the collector (decode,
    checks, duplicates, alignment; a no-op fuser, since fusion runs once per tick, not per datagram).
-   Ratios collector / baseline are printed.
+   Ratios collector / baseline are printed, one per run of the series (--repeat runs).
 """
 
 from __future__ import annotations
