@@ -11,6 +11,7 @@ import pytest
 from kcapture.calibration.extrinsics import calibrate_session
 from kcapture.cli import main
 from kcapture.formats.board import Board
+from kcapture.formats.images import write_png
 from kcapture.formats.rig import read_rig
 from kcapture.formats.session import Session, SessionSensor, read_session, write_session
 from kcapture.simulator import layout, scene
@@ -89,7 +90,7 @@ def test_guard_rejects_depth_of_another_scene(front_back, tmp_path, capsys):
     intr = layout.unit_intrinsics(rng, "k1")
     T_other = look_at(np.array([2.9, 1.5, 2.9]), np.array([3.5, 1.0, -1.0]))  # a corner of another room
     for f in scene.depth_file_names(2):
-        scene._write_png(session / "k1" / "extrinsics" / f, scene.render_depth(other, intr, T_other, rng))
+        write_png(session / "k1" / "extrinsics" / f, scene.render_depth(other, intr, T_other, rng))
     code, out = calibrate(session, "--icp")
     assert code == 0
     k1 = read_rig(out).sensors["k1"]
@@ -100,7 +101,7 @@ def test_guard_rejects_depth_of_another_scene(front_back, tmp_path, capsys):
 
 
 def _blank_ir(session: Path, name: str) -> None:
-    scene._write_png(session / name / "extrinsics" / "ir.png", np.full((424, 512), 300, np.uint16))
+    write_png(session / name / "extrinsics" / "ir.png", np.full((424, 512), 300, np.uint16))
 
 
 @pytest.mark.parametrize("case", ["missing_depth", "wrong_size_depth", "no_intrinsics", "no_board"])
@@ -116,7 +117,7 @@ def test_bad_input_one_line_no_rig(front_back, tmp_path, capsys, case):
             f.unlink()
         expect += str(ext / "depth.png")
     elif case == "wrong_size_depth":
-        scene._write_png(ext / "depth.png", np.zeros((240, 320), np.uint16))
+        write_png(ext / "depth.png", np.zeros((240, 320), np.uint16))
         expect += str(ext / "depth.png")
     elif case == "no_intrinsics":
         (session / "truth" / "k1.yaml").unlink()

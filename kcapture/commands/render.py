@@ -97,14 +97,9 @@ def _load_skeleton_inputs(args):
 
 def write_png(path: Path, image_rgb) -> None:
     """Write an RGB picture (h, w, 3) uint8 as PNG, atomically."""
-    import cv2
+    from kcapture.formats.images import write_png as write_image
 
-    from kcapture.formats.fileio import atomic_write_bytes
-
-    ok, data = cv2.imencode(".png", image_rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    if not ok:
-        raise KcaptureError(f"{path}: OpenCV could not encode the picture")
-    atomic_write_bytes(path, data.tobytes())
+    write_image(path, image_rgb[:, :, ::-1])
 
 
 def _caption(image, lines: list[tuple[str, tuple]], origin=(12, 28)) -> None:

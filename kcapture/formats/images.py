@@ -1,8 +1,8 @@
 """Image files of a session: IR views (8/16-bit PNG, JPEG) and uint16 millimetre depth PNGs.
 
-One reader per kind, so every module reads them the same way and bad files fail with one message
-naming the file. Depth PNGs follow formats.md section 6: single channel, uint16, millimetres, 0 = no
-depth. Converting to metres is `depth_mm_to_m`, done once where the depth enters the math.
+One reader per kind and one PNG writer, so every module reads them the same way and bad files fail
+with one message naming the file. Depth PNGs follow formats.md section 6: single channel, uint16,
+millimetres, 0 = no depth. Converting to metres is `depth_mm_to_m`, done once where the depth enters the math.
 """
 
 from __future__ import annotations
@@ -13,6 +13,17 @@ from pathlib import Path
 import numpy as np
 
 from kcapture.errors import FormatError
+from kcapture.formats.fileio import atomic_write_bytes
+
+
+def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
+    """Write an image as stored in OpenCV's layout (gray uint8/uint16, or BGR) as PNG, atomically."""
+    import cv2
+
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    if not ok:
+        raise FormatError(f"{path}: OpenCV could not encode the picture as PNG")
+    atomic_write_bytes(path, data.tobytes())
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:

@@ -16,7 +16,7 @@ import open3d as o3d
 
 from kcapture.formats.board import Board
 from kcapture.formats.camera import Intrinsics, pixel_rays, project
-from kcapture.formats.fileio import atomic_write_bytes
+from kcapture.formats.images import write_png
 from kcapture.transforms import (
     T_cv_from_sensor,
     T_sensor_from_cv,
@@ -290,15 +290,6 @@ def ir_background(scene: o3d.t.geometry.RaycastingScene, intr: Intrinsics, T_roo
     return level * rng.uniform(0.85, 1.15, depth.shape)
 
 
-def _write_png(path: Path, image: np.ndarray) -> None:
-    import cv2
-
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise OSError(f"{path}: PNG encoding failed")
-    atomic_write_bytes(path, data.tobytes())
-
-
 def depth_file_names(n_depth: int) -> list[str]:
     """`depth.png` then `depth_001.png` ... for `n_depth` static depth frames in total."""
     return ["depth.png"] + [f"depth_{i:03d}.png" for i in range(1, n_depth)]
@@ -325,11 +316,11 @@ def write_extrinsic_views(sensor_dir: str | os.PathLike, board: Board, intr: Int
     poses: dict = {}
     for name in depth_file_names(n_depth):
         depth_mm = render_depth(scene, intr, T_room_from_sensor, rng)
-        _write_png(out / name, depth_mm)
+        write_png(out / name, depth_mm)
         poses[name] = pose
     background = ir_background(scene, intr, T_room_from_sensor, rng)
     ir = render_board_image(board, intr, T_cv_from_board, rng, background=background)
-    _write_png(out / "ir.png", ir)
+    write_png(out / "ir.png", ir)
     poses["ir.png"] = pose
     return poses
 
