@@ -221,17 +221,21 @@ class StageTimer:
         setattr(obj, method, timed)
 
 
-def _step_time(fuser, seq) -> float:
-    """CPU seconds per step (process time: the machine is shared, and other processes' load should
-    not count): 30 warm-up steps, then the best of 4 runs of 30, the fuser's state carried on."""
-    for k in range(30):
-        fuser.step(k, k / 30, seq[k])
-    best = np.inf
-    for rep in range(4):
-        start = time.process_time()
-        for k in range(30 + 30 * rep, 60 + 30 * rep):
+def _step_times(fusers, seq, runs: int = 6) -> list[float]:
+    """CPU seconds per step of each fuser (process time: the machine is shared, and other processes'
+    load should not count): 30 warm-up steps each, then `runs` rounds in which each fuser in turn
+    runs the next 30 steps (interleaved, so a change of load hits all alike), best round kept, each
+    fuser's state carried on."""
+    for fuser in fusers:
+        for k in range(30):
             fuser.step(k, k / 30, seq[k])
-        best = min(best, (time.process_time() - start) / 30)
+    best = [np.inf] * len(fusers)
+    for rep in range(runs):
+        for i, fuser in enumerate(fusers):
+            start = time.process_time()
+            for k in range(30 + 30 * rep, 60 + 30 * rep):
+                fuser.step(k, k / 30, seq[k])
+            best[i] = min(best[i], (time.process_time() - start) / 30)
     return best
 
 
@@ -268,12 +272,12 @@ def speed() -> None:
             print(f"{S:>2} x {G:<13} {F:>6} {1000 * t_loop:10.3f} {1000 * t_fast:12.4f} "
                   f"{t_loop / t_fast:7.0f} {1 / t_fast:9.0f} {diff:9.1e}")
     print("\nwhole Fuser.step (association, fusion, and for robust left/right, filter, body model);")
-    print("CPU ms per step, best of 4 runs of 30 steps in this run; target robust / paper <= 2 at 10 x 6")
+    print("CPU ms per step, best of 6 interleaved runs of 30 steps; target robust / paper <= 2 at 10 x 6")
     print(f"{'sensors x bodies':<18} {'paper ms':>9} {'robust ms':>10} {'mean ms':>9} {'robust/paper':>13}")
     costs = {}
     for S, G in ((2, 1), (10, 6)):
-        rig, seq = _studio(rng, S, G)
-        times = [_step_time(make(rig), seq) for make in (PaperFuser, RobustFuser, MeanFuser)]
+        rig, seq = _studio(rng, S, G, n_ticks=210)
+        times = _step_times([make(rig) for make in (PaperFuser, RobustFuser, MeanFuser)], seq)
         print(f"{S:>2} x {G:<13} {1000 * times[0]:9.3f} {1000 * times[1]:10.3f} {1000 * times[2]:9.3f} "
               f"{times[1] / times[0]:13.2f}")
         costs[(S, G)] = (_part_costs(RobustFuser(rig), seq, ROBUST_STAGES),
