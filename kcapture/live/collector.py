@@ -425,8 +425,11 @@ def serve(collector: Collector, sock: socket.socket, stop: threading.Event | Non
     """
     stop = stop or threading.Event()
     # Non-blocking: the socket is drained datagram after datagram without the poll() that a socket
-    # timeout costs before every recv; select() waits only when it is empty.
+    # timeout costs before every recv; poll() waits only when it is empty.
     sock.setblocking(False)
+    poller = select.poll()
+    poller.register(sock, select.POLLIN)
+    wait, poll_ms = poller.poll, max(1, round(poll_s * 1000))
     stamps = _enable_kernel_stamps(sock)
     offset_ns = time.time_ns() - time.monotonic_ns()
     start = last_status = time.monotonic()
@@ -453,7 +456,7 @@ def serve(collector: Collector, sock: socket.socket, stop: threading.Event | Non
                 floor_us = arrival
             feed(data, floor_us, addr[0], addr[1])
         except BlockingIOError:
-            if not select.select((sock,), (), (), poll_s)[0]:
+            if not wait(poll_ms):
                 floor_us = max(floor_us, int(monotonic() * 1e6))
                 collector.poll(floor_us * 1e-6)
         if frames is not None and collector.fused >= frames:
