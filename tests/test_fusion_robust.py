@@ -468,3 +468,41 @@ def test_vectorised_parts_match_one_person_at_a_time():
             single_bones[g].observe(1, filtered[g], trusted[g])
             np.testing.assert_allclose(single_bones[g].enforce(1, filtered[g], np.full(N_JOINTS, 0.5)),
                                        enforced[g], atol=1e-12, equal_nan=True)
+
+
+@pytest.mark.parametrize("study", ["Study_10_Kinect_0_", "Study_10_Kinect_1_"], ids=["parallel", "45deg"])
+def test_real_two_kinect_fused_with_limb_chains_steadier_than_both_views(shared_data, study):
+    """Real Kinect v2 pairs: with each arm and leg taken from one view where the views disagree
+    (RobustOptions.limb_chains), the fused skeleton's bones are steadier and its joints less jittery
+    than either view's, stepping and walking; without, 45-degree walking mixes limbs (bones worse)."""
+    from kcapture.evaluation.kinectmultitrack import read_multitrack
+
+    def bone_cv(joints):
+        lengths = np.stack([np.linalg.norm(joints[:, c] - joints[:, p], axis=-1) for p, c in BONES], axis=1)
+        return float(np.nanmean(np.nanstd(lengths, axis=0) / np.nanmean(lengths, axis=0)))
+
+    def jitter_mm(joints):
+        return float(np.nanmean(np.linalg.norm(joints[2:] - 2 * joints[1:-1] + joints[:-2], axis=-1)) * 1e3)
+
+    log = read_multitrack(next((shared_data / "kinect2x_kinectmultitrack").glob(f"{study}*.csv")))
+    rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
+    options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False,
+                            limb_chains=True)
+    for scenario in (2, 3):  # stepping, walking
+        take = log.select(scenario)
+        fuser = RobustFuser(rig, options)
+        fused = np.full((len(take.t), N_JOINTS, 3), np.nan)
+        for i, t in enumerate(take.t):
+            views = []
+            for v in range(2):
+                joints = take.joints[i, v]
+                if np.isfinite(joints).any():
+                    states = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
+                    views.append(SensorView(v, f"k{v}", t, np.array([1], np.uint64), joints[None],
+                                            states[None], np.eye(4)))
+            bodies = fuser.step(i, t, views).bodies
+            if bodies:
+                fused[i] = bodies[0].joints
+        for v in range(2):
+            assert bone_cv(fused) < bone_cv(take.joints[:, v]), (scenario, v)
+            assert jitter_mm(fused) < jitter_mm(take.joints[:, v]), (scenario, v)
