@@ -208,3 +208,50 @@ def test_collector_refuses_untagged_forged_replayed_and_misattributed_datagrams(
     plain = Collector(rig, make_fuser("mean", rig))  # no key: tagged datagrams are read as plain v1
     plain.feed(sign_datagram(_datagram(0, 5), key), t, "127.0.0.1", 40000)
     assert plain.received["k0"] == 1 and not plain.malformed
+
+
+def _studio_files(tmp_path, entry: AgentEntry, serial: str | None):
+    """studio.yaml (agent k0 at `entry`'s address, the server on a free local port), its token and a
+    one-sensor rig.yaml recording `serial` for k0 (none when None)."""
+    from conftest import free_port
+
+    from kcapture.formats.rig import write_rig
+
+    (tmp_path / "studio.token").write_text(TOKEN.decode() + "\n")
+    host, port = entry.address
+    (tmp_path / "studio.yaml").write_text(
+        f"token_file: studio.token\nserver: 127.0.0.1:{free_port()}\n"
+        f"agents:\n  - {{name: k0, address: '{host}:{port}', sensor_id: 0}}\n"
+    )
+    write_rig(tmp_path / "rig.yaml", Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4), serial=serial)}))
+    return tmp_path / "studio.yaml", tmp_path / "rig.yaml"
+
+
+@pytest.mark.parametrize("serial", ["sim-1-ring-3-0", None])
+def test_run_studio_starts_when_the_rig_serial_is_the_agents_or_absent(agent, tmp_path, capsys, serial):
+    from kcapture.cli import main
+
+    a, entry = agent
+    studio, rig = _studio_files(tmp_path, entry, serial)
+    out = tmp_path / "live.jsonl"
+    code = main(["run", "--rig", str(rig), "--studio", str(studio), "--duration", "1.5",
+                 "--out-jsonl", str(out)])
+    err = capsys.readouterr().err
+    assert code == 0, err
+    assert "k0: received" in err and "kcapture run: error" not in err, err
+    assert _wait(lambda: not a.status()["streaming"]), "the stream was not stopped on exit"
+
+
+def test_run_studio_refuses_an_agent_reporting_another_device_serial(agent, tmp_path, capsys):
+    from kcapture.cli import main
+
+    a, entry = agent
+    studio, rig = _studio_files(tmp_path, entry, "kinect2-000123")
+    code = main(["run", "--rig", str(rig), "--studio", str(studio), "--duration", "1"])
+    err = [line for line in capsys.readouterr().err.splitlines() if line.startswith("kcapture run")]
+    assert code == 1 and len(err) == 1, err
+    assert err[0].startswith("kcapture run: error: agent k0 reports device serial 'sim-1-ring-3-0', "
+                             "the rig was calibrated with 'kinect2-000123' for sensor k0"), err
+    assert "recalibrate it" in err[0], err
+    assert "remove sensors.k0.serial" in err[0], err
+    assert "stream_start" not in a.status()["commands"] and not a.status()["streaming"]

@@ -315,7 +315,7 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
     from kcapture.errors import FormatError
     from kcapture.formats.board import read_board
     from kcapture.formats.camera import read_intrinsics
-    from kcapture.formats.rig import Rig, SensorCalib
+    from kcapture.formats.rig import Rig, SensorCalib, with_device_serials
 
     board = read_board(session.world_board_path)
     names = session.sensor_names
@@ -414,7 +414,7 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
             s.id, s.sensor_id, T_final[s.id], intrinsics=rel,
             source=r.source if r else "marker", icp=r.icp if r and s.id != session.main else None,
             reprojection_px=markers[s.id].reprojection_px if s.id in markers else None)
-    rig = Rig(session.main if world == "main" else world, sensors)
+    rig = with_device_serials(Rig(session.main if world == "main" else world, sensors), session.root)
     return ExtrinsicsOutcome(rig, markers, T_start, stage, floor)
 
 

@@ -106,7 +106,7 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
     """
     if world not in ("main", "floor"):
         raise ValueError(f"world: expected main or floor on the skeleton path, got {world!r}")
-    from kcapture.formats.rig import Rig, SensorCalib
+    from kcapture.formats.rig import Rig, SensorCalib, with_device_serials
 
     names = session.sensor_names
     main = session.main
@@ -160,10 +160,11 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
         if rig is not None:
             old = rig.sensors[n]
             calib = replace(calib, address=old.address, intrinsics=rel or old.intrinsics,
-                            sensor_id=old.sensor_id)
+                            sensor_id=old.sensor_id, serial=old.serial)
         sensors[n] = calib
     world_name = "floor" if world == "floor" else rig.world if rig is not None else main
-    out = Rig(world_name, sensors, dict(rig.dmax) if rig is not None else {})
+    out = with_device_serials(Rig(world_name, sensors, dict(rig.dmax) if rig is not None else {}),
+                              session.root)
     return SkeletonOutcome(out, fit, T_skeleton, stage)
 
 

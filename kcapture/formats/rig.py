@@ -20,13 +20,15 @@ from kcapture.transforms import check_transform
 FUSED_SENSOR_ID: Final = 65535  # reserved in the UDP header for fused output
 SOURCES: Final = ("marker", "icp", "truth", "coarse", "skeleton")
 _SENSOR_KEYS = {"sensor_id", "intrinsics", "T_world_from_sensor", "time_offset", "source", "icp",
-                "address", "reprojection_px", "skeleton"}
+                "address", "reprojection_px", "skeleton", "serial"}
 _ICP_KEYS = {"fitness", "inlier_rmse", "correction_deg", "correction_mm"}
 # Physical ranges of the numbers in rig.yaml (NaN and infinities are refused by Keys.number).
 MAX_TIME_OFFSET_S: Final = 1e7  # about 116 days between two sensor PCs' clocks
 MAX_TRANSLATION_M: Final = 1000.0  # a sensor more than a kilometre from the world origin is an error
 MAX_DMAX_M: Final = 10.0  # a joint moving 10 m in one frame (300 m/s at 30 fps) is no calibration
 _SKELETON_KEYS = {"residual_mm", "frames"}  # the skeleton path's fit (calibrate-extrinsics --from-skeletons)
+MAX_SERIAL_LENGTH: Final = 64
+DEVICE_FILE: Final = "device.yaml"  # <sensor>/device.yaml of a capture: the agent's hello (formats.md 7)
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,7 @@ class SensorCalib:
     address: tuple[str, ...] = ()  # allowed source IP addresses; empty = any
     reprojection_px: float | None = None
     skeleton: dict | None = None  # residual_mm, frames: the skeleton fit of this sensor
+    serial: str | None = None  # the device's serial at calibration time (run --studio checks it)
 
     def to_dict(self) -> dict:
         d: dict = {"sensor_id": int(self.sensor_id)}
@@ -60,6 +63,8 @@ class SensorCalib:
                              "frames": int(self.skeleton["frames"])}
         if self.address:
             d["address"] = list(self.address)
+        if self.serial is not None:
+            d["serial"] = self.serial
         return d
 
 
@@ -200,7 +205,8 @@ def _sensor_from(name: str, s: Keys) -> SensorCalib:
         source=s.string("source", default="marker", choices=SOURCES), icp=icp,
         address=tuple(address),
         reprojection_px=s.number("reprojection_px") if s.has("reprojection_px") else None,
-        skeleton=skeleton)
+        skeleton=skeleton,
+        serial=check_serial(s.get("serial"), s.path("serial")) if s.has("serial") else None)
 
 
 def _ip_address(text: str, s: Keys) -> str:
@@ -226,6 +232,29 @@ def check_sensor_name(name: object, where: str) -> str:
         raise FormatError(f"{where}: sensor name {quote(name, 40)} is not a plain name (letters, "
                           "digits, _ - . and no path separators)")
     return name
+
+
+def check_serial(value: object, where: str) -> str:
+    """A device serial: a non-empty printable string of at most 64 characters (FormatError naming
+    `where` otherwise)."""
+    if (not isinstance(value, str) or not value or len(value) > MAX_SERIAL_LENGTH
+            or not value.isprintable()):
+        raise FormatError(f"{where}: expected a device serial (1 to {MAX_SERIAL_LENGTH} printable "
+                          f"characters), got {quote(value, 40)}")
+    return value
+
+
+def with_device_serials(rig: Rig, session_root: str | os.PathLike) -> Rig:
+    """`rig` with each sensor's `serial` taken from `<session_root>/<sensor>/device.yaml` where that
+    file exists and names one (`kcapture capture` writes it); other sensors keep theirs."""
+    for name in rig.sensors:
+        path = Path(session_root) / name / DEVICE_FILE
+        if not path.is_file():
+            continue
+        device = Keys(load_yaml_mapping(path), f"{path}:")
+        if device.has("serial"):
+            rig = rig.replace_sensor(name, serial=check_serial(device.get("serial"), device.path("serial")))
+    return rig
 
 
 def read_rig(path: str | os.PathLike) -> Rig:

@@ -2,7 +2,8 @@
 
 The rig's address allowlist comes from the agents' addresses; the collector gets the studio's
 datagram key (only tagged datagrams count) and the map of each agent's (IP, UDP source port) to its
-sensor id (a datagram from there with another id is refused).
+sensor id (a datagram from there with another id is refused). A rig sensor with a `serial` (written
+by calibrate-extrinsics from the capture's `device.yaml`) must be the device its agent reports.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
-from kcapture.errors import KcaptureError
+from kcapture.errors import KcaptureError, quote
 from kcapture.formats.protocol import datagram_key
 from kcapture.formats.rig import Rig
 from kcapture.studio.client import StudioClients
@@ -36,6 +37,21 @@ def studio_rig(studio: Studio, rig: Rig) -> Rig:
     return rig
 
 
+def check_serials(rig: Rig, hellos: dict[str, dict]) -> None:
+    """KcaptureError naming the sensor, both serials and the remedy when an agent's hello reports
+    another device serial than the one `rig` recorded at calibration time (a sensor without one is
+    not checked)."""
+    for name, hello in hellos.items():
+        recorded = rig.sensors[name].serial if name in rig.sensors else None
+        reported = str(hello.get("serial"))
+        if recorded is not None and reported != recorded:
+            raise KcaptureError(
+                f"agent {name} reports device serial {quote(reported, 40)}, the rig was calibrated with "
+                f"{quote(recorded, 40)} for sensor {name}: recalibrate it (capture, calibrate-extrinsics) "
+                f"or remove sensors.{name}.serial from the rig to accept this device"
+            )
+
+
 @dataclass
 class StudioLink:
     """Connected agents streaming to the collector; `collector_options` for `Collector(...)`."""
@@ -53,7 +69,7 @@ class StudioLink:
         token = read_token(studio.token_file)
         clients = StudioClients(studio, token)
         try:
-            clients.connect(clients=[c for c in clients.clients if c.name in rig.sensors])
+            check_serials(rig, clients.connect(clients=[c for c in clients.clients if c.name in rig.sensors]))
         except BaseException:
             clients.close()
             raise
