@@ -86,7 +86,8 @@ def test_true_rig_gets_no_correction_beyond_noise(session, caplog):
     plain, _ = _fuse(session, true_rig, corrected=False)
     with caplog.at_level(logging.WARNING, logger="kcapture.fusion.rigcorrection"):
         corrected, stage = _fuse(session, true_rig)
-    assert not caplog.records, [r.getMessage() for r in caplog.records]  # no false "moved" or "clamped"
+    ours = [r.getMessage() for r in caplog.records if r.name == "kcapture.fusion.rigcorrection"]
+    assert not ours, ours  # no false "moved" or "clamped"
     assert corrected == pytest.approx(plain, rel=0.02)
     centre = _person_centre(session)
     for name, c in stage.corrections.items():
@@ -118,7 +119,8 @@ def test_a_sensor_bumped_mid_take_is_followed_within_3s(tmp_path, caplog):
         bumped.append((arrival, data))
     with caplog.at_level(logging.WARNING, logger="kcapture.fusion.rigcorrection"):
         _, stage = _fuse(root, rig, records=bumped)
-    moved = [r.getMessage() for r in caplog.records if "moved" in r.getMessage()]
+    moved = [r.getMessage() for r in caplog.records
+             if r.name == "kcapture.fusion.rigcorrection" and "moved" in r.getMessage()]
     assert moved and all(m.startswith("k1:") for m in moved)
     T_error = invert(E)  # world-mapped through the old pose, k1's points are off by E^-1
     world_bump = bump_t + rig.sensors["k1"].time_offset
