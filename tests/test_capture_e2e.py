@@ -238,6 +238,8 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
             )
             assert deg < max_deg and m * 1e3 < max_mm, (path, s, deg, m)
     rig = studio_run["rig"]
+    # The devices' serials (from <sensor>/device.yaml), which run --studio below checks against the agents.
+    assert all(rig.sensors[s].serial == f"sim-{SEED}-ring-3-{i}" for i, s in enumerate(("k0", "k1", "k2")))
     for s in ("k1", "k2"):
         got = rig.sensors[s].time_offset - rig.sensors["k0"].time_offset
         want = truth.sensors[s].time_offset - truth.sensors["k0"].time_offset
