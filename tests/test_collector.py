@@ -177,3 +177,13 @@ def test_udp_sink_streams_fused_datagrams():
             ok = f.bodies[0].state > 0
             assert np.allclose(g.positions[0][ok], f.bodies[0].joints[ok], atol=1e-6)
             assert np.array_equal(g.states[0], f.bodies[0].state)
+
+
+def test_recent_values_keep_a_bounded_window_and_what_came_since():
+    from kcapture.live.collector import RecentValues
+
+    recent = RecentValues(keep=5)
+    for i in range(23):
+        recent.append(float(i))
+    assert recent.count == 23 and recent.values() == [18.0, 19.0, 20.0, 21.0, 22.0]
+    assert recent.since(20) == [20.0, 21.0, 22.0] and recent.since(23) == [] and len(recent.since(0)) == 5

@@ -269,10 +269,10 @@ class StatusLine:
         drops = sum(c.malformed.values()) + sum(c.unknown.values()) + sum(c.address.values()) + sum(
             sum(d.values()) for d in c.dropped.values()) + sum(
             s.late + s.clock_dropped + s.implausible for s in c.aligner.stats().values())
-        recent = c.latencies[lat0:]
+        recent = c.latencies.since(lat0)
         latency = f"{sorted(recent)[len(recent) // 2] * 1e3:5.1f} ms" if recent else "  -  "
         line = f"fps {fps} | drops {drops} | fused {(c.fused - fused0) / dt:4.1f} fps | latency {latency}"
-        self._last = (now, dict(c.received), c.fused, len(c.latencies))
+        self._last = (now, dict(c.received), c.fused, c.latencies.count)
         self._last_print = now
         if self.tty:
             self.stream.write("\r" + line + "\033[K")

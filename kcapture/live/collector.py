@@ -22,6 +22,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Final
 
 import numpy as np
 
@@ -43,6 +44,8 @@ from kcapture.live.clock import ClockHealth
 from kcapture.skeleton import TrackingState
 
 log = logging.getLogger(__name__)
+
+RECENT_LATENCIES: Final = 100_000  # latencies kept for the percentiles: the last hour at 30 Hz
 
 DUP_WINDOW = 1024  # seq numbers remembered per sensor for duplicate detection
 RCVBUF_BYTES = 8 * 1024 * 1024  # asked of the kernel; absorbs bursts while a tick is being fused
@@ -120,7 +123,8 @@ class SensorReport:
 
 @dataclass(frozen=True)
 class CollectorStats:
-    """A snapshot of the collector's counters; latencies in seconds (NaN when none)."""
+    """A snapshot of the collector's counters; latencies in seconds (NaN when none), over the last
+    RECENT_LATENCIES fused frames."""
 
     datagrams: int
     malformed: dict[str, int]  # ProtocolError.reason -> count
@@ -237,8 +241,8 @@ class Collector:
         self._failed_sinks: dict[int, tuple[str, str]] = {}
         self.refused_recorded = 0
         self.refused_not_recorded = 0  # refused datagrams left out of the recording (over the cap)
-        self.latencies: list[float] = []
-        self.processing: list[float] = []
+        self.latencies = RecentValues()
+        self.processing = RecentValues()
 
     def feed(self, data: bytes, arrival_us: int, source: str | None = None, port: int | None = None) -> int:
         """One datagram that arrived at `arrival_us` (collector clock, microseconds) from address
@@ -374,13 +378,39 @@ class Collector:
             sensors[name] = SensorReport(self.received[name], dropped, tr.used, tr.resyncs, tr.active,
                                          tr.clock)
 
-        def pct(values, q):
+        def pct(recent: RecentValues, q):
+            values = recent.values()
             return float(np.percentile(values, q)) if values else math.nan
 
         return CollectorStats(self.datagrams, dict(self.malformed), dict(self.unknown), dict(self.address),
                               sensors, self.fused, dict(self.ticks_by_reason),
                               pct(self.latencies, 50), pct(self.latencies, 99),
                               pct(self.processing, 50), pct(self.processing, 99), self.failed_sinks)
+
+
+class RecentValues:
+    """The last `keep` values of a stream (latencies of a run that may last days) and how many were
+    ever added, so that a reader can take the ones since its last look: memory stays bounded."""
+
+    def __init__(self, keep: int = RECENT_LATENCIES):
+        self.keep = keep
+        self.count = 0
+        self._values: list[float] = []
+
+    def append(self, value: float) -> None:
+        self._values.append(value)
+        self.count += 1
+        if len(self._values) > 2 * self.keep:
+            del self._values[:-self.keep]
+
+    def values(self) -> list[float]:
+        """The last `keep` values (fewer at the start)."""
+        return self._values[-self.keep:]
+
+    def since(self, count: int) -> list[float]:
+        """The values added after the first `count` (as many of them as are kept)."""
+        n = min(self.count - count, len(self._values))
+        return self._values[-n:] if n > 0 else []
 
 
 def now_us() -> int:

@@ -96,7 +96,7 @@ class CollectorProbe:
         dt = max(now - t0, 1e-6)
         received = dict(c.received)
         tracks = c.aligner.stats()
-        recent = c.latencies[lat0:]
+        recent = c.latencies.since(lat0)
         main = c.rig.world if c.rig.world in tracks else next(iter(tracks))
         main_lag = tracks[main].clock.lag_s if tracks[main].clock is not None else math.nan
         sensors = []
@@ -125,7 +125,7 @@ class CollectorProbe:
             latency_ms=float(np.median(recent)) * 1e3 if recent else math.nan, datagrams=c.datagrams,
             malformed=dict(c.malformed), unknown_sensor=sum(dict(c.unknown).values()),
             refused_addresses=sum(dict(c.address).values()))
-        self._last = (now, received, c.fused, lat0 + len(recent))
+        self._last = (now, received, c.fused, c.latencies.count)
         return health, sensors
 
 
