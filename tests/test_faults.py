@@ -163,6 +163,10 @@ def _write_bad_files(root: Path) -> list[tuple[list[str], str, int]]:
         (root / f"name_{tag}").mkdir()
         yaml_case(f"name_{tag}/session.yaml", yaml.safe_dump({"sensors": [{"id": name, "sensor_id": 0}]}),
                   "not a plain name")
+        (root / f"board_{tag}").mkdir()  # a board file outside the session
+        yaml_case(f"board_{tag}/session.yaml", yaml.safe_dump({"board": f"{name}.yaml",
+                                                                "sensors": [{"id": "k0", "sensor_id": 0}]}),
+                  "inside the session folder")
     # the fused JSON lines reader
     body = {"id": 1, "joints": [[0.0, 1.0, 2.0]] * 25, "state": [2] * 25, "confidence": [1.0] * 25}
     good = json.dumps({"frame": 0, "t": 0.0, "bodies": [body]})

@@ -124,9 +124,21 @@ def read_session(root: str | os.PathLike) -> Session:
     main = k.string("main", default=names[0])
     if main not in names:
         raise k.error("main", f"{quote(main)} names no sensor")
-    return Session(root, main, k.string("board", default="board.yaml"), tuple(sensors),
+    board = _inside(k.string("board", default="board.yaml"), k.path("board"))
+    world_board = _inside(k.string("world_board"), k.path("world_board")) if k.has("world_board") else None
+    return Session(root, main, board, tuple(sensors),
                    k.number("fps", default=30.0, low=MIN_FPS, high=MAX_FPS, unit=" frames per second"),
-                   k.string("world_board") if k.has("world_board") else None)
+                   world_board)
+
+
+def _inside(name: str, where: str) -> str:
+    """A file named by session.yaml lies inside the session: a relative path without `..`
+    (FormatError naming `where` otherwise), so a session cannot make kcapture read elsewhere."""
+    parts = Path(name).parts
+    if not parts or Path(name).is_absolute() or ".." in parts:
+        raise FormatError(f"{where}: {quote(name, 40)} must be a path inside the session folder "
+                          "(relative, without ..)")
+    return name
 
 
 def write_session(session: Session) -> None:
