@@ -101,7 +101,7 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
     addresses and dmax are kept; without one the world is the session's main sensor. icp: refine by
     depth ICP from the skeleton poses, guarded as for the marker path (a rejected correction keeps
     the skeleton pose). world "floor": the marker path's floor frame (RANSAC floor plane in the
-    depth frames, `extrinsics.level_with_floor`) applied to the skeleton rig. Raises FormatError or
+    depth frames, `floor.level_with_floor`) applied to the skeleton rig. Raises FormatError or
     CalibrationError naming the sensor or pair.
     """
     if world not in ("main", "floor"):
@@ -140,7 +140,7 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
                 log_line("warning: " + r.warning.replace("marker pose", "skeleton pose"))
     T_final = {n: stage.sensors[n].T_final if stage else T_skeleton[n] for n in names}
     if world == "floor":
-        from kcapture.calibration.extrinsics import level_with_floor
+        from kcapture.calibration.floor import level_with_floor
 
         T_floor_from_world = level_with_floor(clouds, T_final, main, log_line)[0]
         T_final = {n: T_floor_from_world @ T for n, T in T_final.items()}
