@@ -223,8 +223,8 @@ def test_robust_fuser_reads_the_intrinsics_beside_rig_yaml(tmp_path):
     k1 = replace(Intrinsics.kinect_default("k1_ir"), fx=371.5, cx=250.25)
     write_intrinsics(tmp_path / "k1.yaml", k1)
     fuser = make_fuser("robust", read_rig(tmp_path / "rig.yaml"))
-    assert fuser._intrinsics("k1").fx == 371.5 and fuser._intrinsics("k1").cx == 250.25
-    assert fuser._intrinsics("k0") == Intrinsics.kinect_default()
+    assert fuser.intrinsics["k1"].fx == 371.5 and fuser.intrinsics["k1"].cx == 250.25
+    assert "k0" not in fuser.intrinsics  # no file: the border weight falls back to the Kinect default
     (tmp_path / "k0.yaml").write_text("camera_name: k0_ir\n")
     with pytest.raises(FormatError, match="k0.yaml"):
         make_fuser("robust", read_rig(tmp_path / "rig.yaml"))
