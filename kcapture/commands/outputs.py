@@ -53,7 +53,7 @@ class Outputs:
 def make_outputs(args, rig, *, fps: float, latency_s: float, replay: bool = False) -> Outputs:
     """The outputs of `add_output_args`' flags for `rig`. A replay (`fuse`) waits a few seconds
     for an LSL inlet before pushing."""
-    out = Outputs(rotations=args.rotations, rig=rig if getattr(args, "rig_correction", False) else None)
+    out = Outputs(rotations=args.rotations, rig=rig if args.rig_correction else None)
     if args.out_lsl:
         from kcapture.export.lsl import LslSink
 
