@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from conftest import ROOT
 
 from kcapture.errors import FormatError
 from kcapture.formats.camera import Intrinsics, write_intrinsics
@@ -506,3 +507,21 @@ def test_real_two_kinect_fused_with_limb_chains_steadier_than_both_views(shared_
         for v in range(2):
             assert bone_cv(fused) < bone_cv(take.joints[:, v]), (scenario, v)
             assert jitter_mm(fused) < jitter_mm(take.joints[:, v]), (scenario, v)
+
+
+def test_fuse_limb_chains_flag(tmp_path, capsys):
+    """`--limb-chains` reaches the robust fusion of `kcapture fuse`; with another mode it is a usage error."""
+    from kcapture.cli import main
+    from kcapture.formats.fused import read_fused
+
+    sample = ROOT / "data" / "sample_session"
+    if not sample.is_dir():
+        pytest.skip("no data/sample_session")
+    rig = str(sample / "truth" / "rig.yaml")
+    assert main(["fuse", "--session", str(sample), "--rig", rig, "--limb-chains",
+                 "--out", str(tmp_path / "limbs.jsonl")]) == 0
+    assert len(list(read_fused(tmp_path / "limbs.jsonl"))) > 250
+    assert main(["fuse", "--session", str(sample), "--rig", rig, "--fusion", "paper", "--limb-chains",
+                 "--out", str(tmp_path / "paper.jsonl")]) == 2
+    assert "--limb-chains goes with the robust fusion" in capsys.readouterr().err
+    assert not (tmp_path / "paper.jsonl").exists()

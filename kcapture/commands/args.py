@@ -40,6 +40,10 @@ MAX_LATENCY_MS: Final = 10_000.0
 
 def add_alignment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fusion", default=None, help="fusion mode (default: robust)")
+    p.add_argument("--limb-chains", action="store_true",
+                   help="robust fusion: take each arm and leg from one view where the views disagree "
+                        "by more than 0.15 m (steadier bones on real rigs; slightly less accurate "
+                        "where views agree)")
     p.add_argument("--rig-correction", action="store_true",
                    help="correct each sensor's pose online from the skeletons (a rig a few cm off; "
                         "bounded at 5 deg / 200 mm, reported at the end)")

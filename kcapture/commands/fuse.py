@@ -55,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
     cuts = []
     try:
         _, stats = fuse_records(merge_records(recordings, salvage=True, cuts=cuts), rig, fusion, config,
-                                wrap_fuser=outputs.wrap, sinks=[out, *outputs.sinks], keep=False)
+                                wrap_fuser=outputs.wrap, limb_chains=args.limb_chains,
+                                sinks=[out, *outputs.sinks], keep=False)
     except BaseException:
         out.abort(keep=False)
         for sink in outputs.sinks:

@@ -40,6 +40,14 @@ class Outputs:
             fuser = WithRotations(fuser)
         return self.rerun.wrap(fuser) if self.rerun is not None else fuser
 
+    def status(self) -> str:
+        """The live status line's part: each corrected sensor's correction so far, or ''."""
+        if self.corrected is None:
+            return ""
+        return "rig " + " ".join(
+            f"{name} {c.angle_deg:.1f}deg/{c.shift_m * 1e3:.0f}mm{'!' if c.clamped else ''}"
+            for name, c in self.corrected.corrections.items() if c.updates)
+
     def report(self) -> str:
         """Lines for the final report (the rig correction's), or ''."""
         return self.corrected.report() if self.corrected is not None else ""

@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
               "the collector uses the simulator's TRUE rig",
               file=sys.stderr)
     fusion = resolve_fusion(args.fusion)
-    fuser = make_fuser(fusion, rig)
+    fuser = make_fuser(fusion, rig, limb_chains=args.limb_chains)
     try:
         sock = _bind(args.listen, pick_free=simulated is not None)
     except BaseException:
@@ -155,7 +155,7 @@ def run(args: argparse.Namespace) -> int:
         outputs.attach(collector)
         if view is not None:
             view.start(collector)
-        status = StatusLine(collector, sys.stderr)
+        status = StatusLine(collector, sys.stderr, extra=outputs.status)
         if simulated is not None:
             simulated.start((host, port), stop, tail_s=config.inactive_after_s + 0.5)
         if studio is not None:
@@ -247,11 +247,12 @@ class StatusLine:
     """The live status on stderr: per-sensor fps, drops, fused fps, latency. Rewritten in place on a
     terminal; a plain line every 5 s otherwise."""
 
-    def __init__(self, collector, stream):
+    def __init__(self, collector, stream, extra=None):
         import time
 
         self.collector = collector
         self.stream = stream
+        self.extra = extra  # a callable giving more of the line (the rig correction), or None
         self.tty = stream.isatty()
         self._time = time.monotonic
         self._last = (self._time(), dict(collector.received), collector.fused, 0)
@@ -272,6 +273,8 @@ class StatusLine:
         recent = c.latencies.since(lat0)
         latency = f"{sorted(recent)[len(recent) // 2] * 1e3:5.1f} ms" if recent else "  -  "
         line = f"fps {fps} | drops {drops} | fused {(c.fused - fused0) / dt:4.1f} fps | latency {latency}"
+        more = self.extra() if self.extra is not None else ""
+        line += f" | {more}" if more else ""
         self._last = (now, dict(c.received), c.fused, c.latencies.count)
         self._last_print = now
         if self.tty:

@@ -12,6 +12,7 @@ from typing import Protocol
 
 import numpy as np
 
+from kcapture.errors import UsageError
 from kcapture.formats.fused import FusedFrame
 from kcapture.formats.rig import Rig
 
@@ -52,17 +53,22 @@ def _paper(rig: Rig) -> Fuser:
     return PaperFuser(rig)
 
 
-def _robust(rig: Rig) -> Fuser:
-    from kcapture.fusion.robust import RobustFuser
+def _robust(rig: Rig, limb_chains: bool = False) -> Fuser:
+    from kcapture.fusion.robust import RobustFuser, RobustOptions
 
-    return RobustFuser(rig, intrinsics=rig.intrinsics_found())
+    return RobustFuser(rig, RobustOptions(limb_chains=limb_chains), intrinsics=rig.intrinsics_found())
 
 
 FUSERS: dict[str, Callable[[Rig], Fuser]] = {"mean": _mean, "paper": _paper, "robust": _robust}
 
 
-def make_fuser(name: str, rig: Rig) -> Fuser:
-    """The fusion mode called `name` for `rig`; ValueError names the known modes."""
+def make_fuser(name: str, rig: Rig, *, limb_chains: bool = False) -> Fuser:
+    """The fusion mode called `name` for `rig`; ValueError names the known modes. limb_chains: the
+    robust mode takes each arm and leg from one view where the views disagree (`--limb-chains`)."""
     if name not in FUSERS:
         raise ValueError(f"unknown fusion mode {name!r} (known: {', '.join(FUSERS)})")
+    if limb_chains:
+        if name != "robust":
+            raise UsageError(f"--limb-chains goes with the robust fusion, not {name}")
+        return _robust(rig, limb_chains=True)
     return FUSERS[name](rig)

@@ -52,7 +52,7 @@ def merge_records(recordings: Mapping[str, str | os.PathLike], salvage: bool = F
 
 
 def fuse_records(records: Iterable[tuple[int, bytes]], rig: Rig, fusion: str | None = None,
-                 config: AlignerConfig | None = None, *, wrap_fuser=None,
+                 config: AlignerConfig | None = None, *, wrap_fuser=None, limb_chains: bool = False,
                  sinks: Sequence = (), keep: bool = True) -> tuple[list[FusedFrame], CollectorStats]:
     """Fused frames and the collector's stats for (arrival_us, datagram) records, consumed as they
     come (a generator is not materialised). `wrap_fuser` (fuser -> fuser) adds stages around the
@@ -60,7 +60,7 @@ def fuse_records(records: Iterable[tuple[int, bytes]], rig: Rig, fusion: str | N
     LSL, rerun). With `keep` False the frames are not kept in memory (the list returned is empty;
     the count is `stats.fused`), so memory does not grow with the take."""
     kept = [ListSink()] if keep else []
-    fuser = make_fuser(resolve_fusion(fusion), rig)
+    fuser = make_fuser(resolve_fusion(fusion), rig, limb_chains=limb_chains)
     if wrap_fuser is not None:
         fuser = wrap_fuser(fuser)
     collector = Collector(rig, fuser, [*kept, *sinks], config or AlignerConfig())
