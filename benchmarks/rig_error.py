@@ -7,8 +7,8 @@ on recorded arrivals) with the true rig and with every non-main sensor off by 1 
 modes, and robust with `--rig-correction`. Baseline: the same mode with the true rig (ratio column).
 Real: KinectMultiTrack's parallel and 45-degree recordings (../shared/data; both views pre-aligned
 by the author's simple calibration): bone-length std (mean over bones, lower is steadier) and
-jitter (mean second difference, mm per frame^2) of each view and of robust fusion without and with
-the rig correction.
+jitter (mean second difference, mm per frame^2) of each view and of robust fusion alone, with the
+rig correction, and with limb-consistent sources.
 Run: .venv/bin/python benchmarks/rig_error.py [--seeds 0] [--layouts front-back,ring,arc]
 """
 
@@ -18,22 +18,21 @@ import argparse
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from kcapture.commands.eval import read_truth, truth_path
-from kcapture.evaluation.metrics import evaluate, fused_arrays
+from kcapture.evaluation.metrics import bone_length_cv, evaluate, frame_jitter_mm, fused_arrays
 from kcapture.formats.rig import Rig, SensorCalib, read_rig
 from kcapture.formats.session import read_session
-from kcapture.fusion import SensorView
 from kcapture.fusion.rigcorrection import RigCorrected
 from kcapture.live.alignment import AlignerConfig
 from kcapture.live.offline import fuse_records, merge_records
 from kcapture.simulator import SimConfig
 from kcapture.simulator.layout import perturbed_rig
 from kcapture.simulator.session_writer import write_simulated_session
-from kcapture.skeleton import BONES, N_JOINTS
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kinect2x_kinectmultitrack"
 ERRORS = ((0.0, 0.0), (1.0, 0.020), (2.0, 0.050), (5.0, 0.100))
@@ -75,20 +74,8 @@ def simulated(layouts, seeds) -> None:
                           + f"   {time.perf_counter() - start:5.1f} s")
 
 
-def _jitter_mm(joints: np.ndarray) -> float:
-    """Mean |second difference| of the joints (F, 25, 3), mm per frame^2, over finite triples."""
-    acc = np.linalg.norm(joints[2:] - 2 * joints[1:-1] + joints[:-2], axis=-1)
-    return float(np.nanmean(acc) * 1e3)
-
-
-def _bone_cv(joints: np.ndarray) -> float:
-    """Mean over bones of the coefficient of variation of the bone's length (lower is steadier)."""
-    lengths = np.stack([np.linalg.norm(joints[:, c] - joints[:, p], axis=-1) for p, c in BONES], axis=1)
-    return float(np.nanmean(np.nanstd(lengths, axis=0) / np.nanmean(lengths, axis=0)))
-
-
 def real() -> None:
-    from kcapture.evaluation.kinectmultitrack import read_multitrack
+    from kcapture.evaluation.kinectmultitrack import fuse_views, read_multitrack
     from kcapture.fusion.robust import RobustFuser, RobustOptions
 
     if not DATA.is_dir():
@@ -97,31 +84,19 @@ def real() -> None:
     rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
     options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False)
     print("\nreal two-Kinect recordings (KinectMultiTrack): bone-length CV / jitter mm per frame^2")
-    print(f"{'set, scenario':28s}{'view 0':>16}{'view 1':>16}{'robust':>16}{'robust + corr':>16}")
+    print(f"{'set, scenario':28s}{'view 0':>16}{'view 1':>16}{'robust':>16}{'robust + corr':>16}"
+          f"{'+ limb chains':>16}")
     sets = (("parallel", "Study_10_Kinect_0_*.csv"), ("45 degrees", "Study_10_Kinect_1_*.csv"))
     for label, pattern in sets:
         log = read_multitrack(next(DATA.glob(pattern)))
         for scenario, name in ((2, "stepping"), (3, "walking")):
             take = log.select(scenario)
-            cells = [f"{_bone_cv(take.joints[:, v]):.3f} / {_jitter_mm(take.joints[:, v]):4.1f}"
+            cells = [f"{bone_length_cv(take.joints[:, v]):.3f} / {frame_jitter_mm(take.joints[:, v]):4.1f}"
                      for v in range(2)]
-            for corrected in (False, True):
-                fuser = RobustFuser(rig, options)
-                if corrected:
-                    fuser = RigCorrected(fuser, rig)
-                fused = np.full((len(take.t), N_JOINTS, 3), np.nan)
-                for i, t in enumerate(take.t):
-                    views = []
-                    for v in range(2):
-                        joints = take.joints[i, v]
-                        if np.isfinite(joints).any():
-                            states = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
-                            views.append(SensorView(v, f"k{v}", t, np.array([1], np.uint64), joints[None],
-                                                    states[None], np.eye(4)))
-                    bodies = fuser.step(i, t, views).bodies
-                    if bodies:
-                        fused[i] = bodies[0].joints
-                cells.append(f"{_bone_cv(fused):.3f} / {_jitter_mm(fused):4.1f}")
+            for corrected, limbs in ((False, False), (True, False), (False, True)):
+                fuser = RobustFuser(rig, replace(options, limb_chains=limbs))
+                fused = fuse_views(take, RigCorrected(fuser, rig) if corrected else fuser)
+                cells.append(f"{bone_length_cv(fused):.3f} / {frame_jitter_mm(fused):4.1f}")
             print(f"{label + ', ' + name:28s}" + "".join(f"{c:>16}" for c in cells))
 
 

@@ -313,7 +313,7 @@ def test_real_two_kinect_logs_steadier_than_the_mean(shared_data):
     """Real Kinect v2 pairs (KinectMultiTrack, parallel sensors, already in one frame, no sensor
     poses or states): robust without its pose-based parts halves the jitter of the plain mean and
     keeps bone lengths at least as steady. The truth used: a person's bones do not change length."""
-    from kcapture.evaluation.kinectmultitrack import mean_fusion, read_multitrack
+    from kcapture.evaluation.kinectmultitrack import fuse_views, mean_fusion, read_multitrack
     from kcapture.evaluation.metrics import bone_length_std, jitter
 
     log = read_multitrack(next((shared_data / "kinect2x_kinectmultitrack").glob("Study_10_Kinect_0_*.csv")))
@@ -321,19 +321,7 @@ def test_real_two_kinect_logs_steadier_than_the_mean(shared_data):
     options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False)
     for scenario in (2, 3):  # stepping, walking
         take = log.select(scenario)
-        fuser = RobustFuser(rig, options)
-        fused = np.full((len(take.t), N_JOINTS, 3), np.nan)
-        for i, t in enumerate(take.t):
-            views = []
-            for v in range(2):
-                joints = take.joints[i, v]
-                if np.isfinite(joints).any():
-                    states = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
-                    views.append(SensorView(v, f"k{v}", t, np.array([1], np.uint64), joints[None],
-                                            states[None], np.eye(4)))
-            bodies = fuser.step(i, t, views).bodies
-            if bodies:
-                fused[i] = bodies[0].joints
+        fused = fuse_views(take, RobustFuser(rig, options))
         plain = mean_fusion(take.joints)
         assert jitter(take.t, fused) < 0.6 * jitter(take.t, plain)
         assert np.nanmean(bone_length_std(fused)) < np.nanmean(bone_length_std(plain))
@@ -476,14 +464,9 @@ def test_real_two_kinect_fused_with_limb_chains_steadier_than_both_views(shared_
     """Real Kinect v2 pairs: with each arm and leg taken from one view where the views disagree
     (RobustOptions.limb_chains), the fused skeleton's bones are steadier and its joints less jittery
     than either view's, stepping and walking; without, 45-degree walking mixes limbs (bones worse)."""
-    from kcapture.evaluation.kinectmultitrack import read_multitrack
-
-    def bone_cv(joints):
-        lengths = np.stack([np.linalg.norm(joints[:, c] - joints[:, p], axis=-1) for p, c in BONES], axis=1)
-        return float(np.nanmean(np.nanstd(lengths, axis=0) / np.nanmean(lengths, axis=0)))
-
-    def jitter_mm(joints):
-        return float(np.nanmean(np.linalg.norm(joints[2:] - 2 * joints[1:-1] + joints[:-2], axis=-1)) * 1e3)
+    from kcapture.evaluation.kinectmultitrack import fuse_views, read_multitrack
+    from kcapture.evaluation.metrics import bone_length_cv as bone_cv
+    from kcapture.evaluation.metrics import frame_jitter_mm as jitter_mm
 
     log = read_multitrack(next((shared_data / "kinect2x_kinectmultitrack").glob(f"{study}*.csv")))
     rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
@@ -491,19 +474,7 @@ def test_real_two_kinect_fused_with_limb_chains_steadier_than_both_views(shared_
                             limb_chains=True)
     for scenario in (2, 3):  # stepping, walking
         take = log.select(scenario)
-        fuser = RobustFuser(rig, options)
-        fused = np.full((len(take.t), N_JOINTS, 3), np.nan)
-        for i, t in enumerate(take.t):
-            views = []
-            for v in range(2):
-                joints = take.joints[i, v]
-                if np.isfinite(joints).any():
-                    states = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
-                    views.append(SensorView(v, f"k{v}", t, np.array([1], np.uint64), joints[None],
-                                            states[None], np.eye(4)))
-            bodies = fuser.step(i, t, views).bodies
-            if bodies:
-                fused[i] = bodies[0].joints
+        fused = fuse_views(take, RobustFuser(rig, options))
         for v in range(2):
             assert bone_cv(fused) < bone_cv(take.joints[:, v]), (scenario, v)
             assert jitter_mm(fused) < jitter_mm(take.joints[:, v]), (scenario, v)

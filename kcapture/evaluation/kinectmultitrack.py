@@ -57,6 +57,26 @@ class MultiTrack:
         return Track(t, joints, states, np.ones((len(rows), 1), np.uint64), self.t[rows])
 
 
+def fuse_views(take: MultiTrack, fuser) -> np.ndarray:
+    """(F, 25, 3) a fuser's first body at each tick of a take (the log's views as `SensorView`s in
+    its common frame, every joint with a value Tracked), NaN where the fuser gives none."""
+    from kcapture.fusion import SensorView
+
+    fused = np.full((len(take.t), N_JOINTS, 3), np.nan)
+    for i, t in enumerate(take.t):
+        views = []
+        for v in range(take.joints.shape[1]):
+            joints = take.joints[i, v]
+            if np.isfinite(joints).any():
+                states = np.where(np.isfinite(joints).all(-1), 2, 0).astype(np.uint8)
+                views.append(SensorView(v, f"k{v}", t, np.array([1], np.uint64), joints[None],
+                                        states[None], np.eye(4)))
+        bodies = fuser.step(i, t, views).bodies
+        if bodies:
+            fused[i] = bodies[0].joints
+    return fused
+
+
 def read_multitrack(path: str | os.PathLike) -> MultiTrack:
     """Read one KinectMultiTrack CSV, pairing the views by (Scenario_Id, Tracker_Time) and reordering
     the joints from alphabetical to SDK order by their column names. Raises FormatError naming the

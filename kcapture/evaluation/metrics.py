@@ -18,6 +18,7 @@ each source, and the mean distance between two sources' matched bodies.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Final
@@ -329,3 +330,19 @@ def _nearest(t_sorted: np.ndarray, t: np.ndarray) -> np.ndarray:
         return np.zeros(len(t), np.int64)
     i = np.clip(np.searchsorted(t_sorted, t), 1, len(t_sorted) - 1)
     return np.where(np.abs(t_sorted[i - 1] - t) <= np.abs(t_sorted[i] - t), i - 1, i)
+
+
+def bone_length_cv(joints: np.ndarray) -> float:
+    """Mean over the bones of the coefficient of variation of the bone's length over the frames of
+    joints (F, 25, 3) (NaN skipped): lower is steadier (a person's bones do not change length)."""
+    lengths = np.stack([np.linalg.norm(joints[:, c] - joints[:, p], axis=-1) for p, c in BONES], axis=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(np.nanmean(np.nanstd(lengths, axis=0) / np.nanmean(lengths, axis=0)))
+
+
+def frame_jitter_mm(joints: np.ndarray) -> float:
+    """Mean |second difference| of joints (F, 25, 3) over the finite triples, in mm per frame^2 (a
+    jitter that needs no time stamps: the real logs' ticks are irregular)."""
+    acc = np.linalg.norm(joints[2:] - 2 * joints[1:-1] + joints[:-2], axis=-1)
+    return float(np.nanmean(acc) * 1e3)
