@@ -36,15 +36,16 @@ from kcapture.simulator.session_writer import write_simulated_session
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kinect2x_kinectmultitrack"
 ERRORS = ((0.0, 0.0), (1.0, 0.020), (2.0, 0.050), (5.0, 0.100))
-MODES = (("paper", False), ("mean", False), ("robust", False), ("robust", True))
+MODES = (("paper", False, False), ("mean", False, False), ("robust", False, False), ("robust", True, False),
+         ("robust", False, True))  # (mode, rig correction, limb chains)
 N_SENSORS = {"front-back": 2, "ring": 4, "arc": 3}
 
 
-def fuse(root: Path, rig: Rig, mode: str, corrected: bool):
+def fuse(root: Path, rig: Rig, mode: str, corrected: bool, limbs: bool = False):
     s = read_session(root)
     records = merge_records({n: s.recording(n, "take") for n in s.sensor_names})
     wrap = (lambda f: RigCorrected(f, rig)) if corrected else None
-    frames, _ = fuse_records(records, rig, mode, AlignerConfig(fps=s.fps), wrap_fuser=wrap)
+    frames, _ = fuse_records(records, rig, mode, AlignerConfig(fps=s.fps), wrap_fuser=wrap, limb_chains=limbs)
     return evaluate(mode, *fused_arrays(frames), *read_truth(truth_path(s, "take")))
 
 
@@ -60,16 +61,17 @@ def simulated(layouts, seeds) -> None:
                                         progress=False)
                 true_rig = read_rig(root / "truth" / "rig.yaml")
                 print(f"\n{layout}, seed {seed}{'':14s}{header}")
-                for mode, corrected in MODES:
+                for mode, corrected, limbs in MODES:
                     cells, base = [], None
                     start = time.perf_counter()
                     for deg, shift in ERRORS:
                         rig = perturbed_rig(true_rig, deg, shift, seed=seed + 100) if deg else true_rig
-                        r = fuse(root, rig, mode, corrected)
+                        r = fuse(root, rig, mode, corrected, limbs)
                         base = base or r.mpjpe.overall
                         cells.append(f"{r.mpjpe.overall * 1e3:7.1f} ({r.mpjpe.overall / base:4.2f}x) "
                                      f"/ {r.bone_std * 1e3:4.1f}")
                     label = mode + (" + rig correction" if corrected else "")
+                    label += " + limb chains" if limbs else ""
                     print(f"  {label:26s}" + "".join(f"{c:>24}" for c in cells)
                           + f"   {time.perf_counter() - start:5.1f} s")
 
