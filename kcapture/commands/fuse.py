@@ -67,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
     if out.failed is not None:
         raise KcaptureError(f"{args.out}: {out.failed} (the partial output is left in {args.out}.part)")
     salvaged = "".join(f"\n  salvaged: {cut}" for cut in cuts)
-    corrections = f"\n{outputs.report()}" if outputs.report() else ""
+    corrections = outputs.report()
+    corrections = f"\n{corrections}" if corrections else ""
     print(f"kcapture fuse: {stats.fused} fused frames ({fusion}) -> {args.out}\n{stats.report()}{salvaged}"
           f"{corrections}", file=sys.stderr)
     return 0

@@ -163,8 +163,9 @@ def run(args: argparse.Namespace) -> int:
         interrupted = _serve_until_ctrl_c(collector, sock, stop, args, status)
         collector.flush()
         status.clear()
+        corrections = outputs.report()
         print(("kcapture run: interrupted, output flushed\n" if interrupted else "")
-              + collector.stats().report() + (f"\n{outputs.report()}" if outputs.report() else "")
+              + collector.stats().report() + (f"\n{corrections}" if corrections else "")
               + (f"\n  refused datagrams not recorded (over the cap): {collector.refused_not_recorded}"
                  if collector.refused_not_recorded else ""), file=sys.stderr)
         failed = False

@@ -154,7 +154,7 @@ class RigCorrected:
     def step(self, frame: int, t: float, views: list[SensorView]) -> FusedFrame:
         corrected = [self._corrected(v) for v in views]
         fused = self.fuser.step(frame, t, corrected)
-        self._observe(t, views, corrected, fused)
+        self._observe(t, views, fused)
         self._ticks += 1
         if self._ticks % self.options.update_every == 0:
             self._refit(t)
@@ -167,10 +167,10 @@ class RigCorrected:
         return SensorView(view.sensor_id, view.name, view.t, view.tracking_ids, apply(c.T, view.joints),
                           view.states, c.T @ view.T_world_from_sensor)
 
-    def _observe(self, t: float, views: list[SensorView], corrected: list[SensorView],
-                 fused: FusedFrame) -> None:
+    def _observe(self, t: float, views: list[SensorView], fused: FusedFrame) -> None:
         """Pairs of this tick: each non-main view body's raw label-free points against the main
-        sensor's (or else the fused) points of the fused person it is matched to."""
+        sensor's (or else the fused) points of the fused person it is matched to. The points are
+        means of joints, so a view's corrected points are its raw points under its correction."""
         if not fused.bodies:
             return
         f_joints = np.array([b.joints for b in fused.bodies])
@@ -180,18 +180,19 @@ class RigCorrected:
         main_points = np.full_like(f_points, np.nan)
         main_ok = np.zeros_like(f_ok)
         matched = {}
-        for raw, cor in zip(views, corrected):
-            if len(raw.tracking_ids) == 0:
+        for view in views:
+            if len(view.tracking_ids) == 0:
                 continue
-            tracked = raw.states == TrackingState.Tracked
-            c_points, c_ok = invariant_points(cor.joints, tracked)[:2]
-            person = self._match(_centres(c_points, c_ok), f_centres)
-            if raw.name == self.main:
+            points, ok = invariant_points(view.joints, view.states == TrackingState.Tracked)[:2]
+            c = self.corrections.get(view.name)
+            corrected = apply(c.T, points) if c is not None and c.updates else points
+            person = self._match(_centres(corrected, ok), f_centres)
+            if view.name == self.main:
                 for b, p in enumerate(person):
                     if p >= 0:
-                        main_points[p], main_ok[p] = c_points[b], c_ok[b]
-            elif raw.name in self.corrections:
-                matched[raw.name] = (invariant_points(raw.joints, tracked)[:2], person)
+                        main_points[p], main_ok[p] = corrected[b], ok[b]
+            elif c is not None:
+                matched[view.name] = ((points, ok), person)
         target = np.where(main_ok[..., None], main_points, f_points)
         target_ok = main_ok | f_ok
         for name, ((points, ok), person) in matched.items():
