@@ -15,8 +15,11 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import yaml
 
+from kcapture.calibration.floor import floor_clip_plane, read_device_floor
 from kcapture.cli import main
 from kcapture.formats.camera import read_intrinsics
 from kcapture.formats.rig import read_rig
@@ -213,7 +216,16 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
             "ir.png",
             "depth.png",
             "depth_001.png",
+            "floor_plane.yaml",  # the device's floor plane: the sim agent's is the room's floor
         }
+        T_room_from_sensor = yaml.safe_load((session / "truth" / "scene.yaml").read_text())["sensors"][s][
+            "T_room_from_sensor"
+        ]
+        np.testing.assert_allclose(
+            read_device_floor(session / s / "extrinsics" / "floor_plane.yaml"),
+            floor_clip_plane(np.array(T_room_from_sensor)),
+            atol=1e-9,
+        )
         for name in ("calib_motion.kcrec", "take.kcrec", "factory_intrinsics.yaml"):
             assert (session / s / name).is_file()
     for name in ("rig.yaml", "k0.yaml", "joints.npz", "calib_joints.npz", "k2/board_poses.yaml"):

@@ -14,6 +14,7 @@ from kcapture.formats.protocol import seq_from_timestamp
 from kcapture.simulator import SimConfig, build_rig, simulate_take
 from kcapture.simulator.scene import WORLD_BOARD
 from kcapture.simulator.session_writer import SESSION_BOARD
+from kcapture.studio.jobs import Jobs
 from kcapture.transforms import apply
 
 T0 = 1_765_000_000.0  # a wall-clock moment (Unix seconds)
@@ -113,3 +114,7 @@ def test_board_views_and_room_frames_match_their_truth():
     p_sensor = apply(np.linalg.inv(d.sensor.T_room_from_sensor), below)
     assert plane[:3] @ p_sensor + plane[3] == pytest.approx(0.0, abs=1e-9)
     assert plane[3] == pytest.approx(d.sensor.T_room_from_sensor[1, 3])
+    # the agent's job hands the plane to `capture extrinsics` (which writes extrinsics/floor_plane.yaml)
+    result, files = Jobs(d).grab_extrinsics({"board": WORLD_BOARD.to_dict(), "n_depth": 1})
+    assert result["floor_clip_plane"] == pytest.approx(plane.tolist())
+    assert [name for name, _ in files] == ["ir.png", "depth.png"]

@@ -19,10 +19,11 @@ from kcapture.transforms import T_cv_from_sensor, apply  # noqa: E402
 W, H = 512, 424
 
 
-def _body(tracking_id: int, tracked: bool, rng: np.random.Generator, nan_joint: int | None = None):
+def _body(tracking_id: int, tracked: bool, rng: np.random.Generator, nan_joint: int | None = None,
+          positions: np.ndarray | None = None):
     joints = {}
     for jt in kn.JointType:
-        p = rng.uniform(-1, 1, 3) + [0, 0, 2.5]
+        p = rng.uniform(-1, 1, 3) + [0, 0, 2.5] if positions is None else positions[int(jt)]
         state = kn.TrackingState(int(jt) % 3) if tracked else kn.TrackingState.NOT_TRACKED
         if jt == nan_joint:
             p = (math.nan, p[1], p[2])
@@ -111,3 +112,29 @@ def test_the_pykinect_sender_is_retired_loudly():
     assert done.returncode == 1 and "kcapture agent --device kinect2" in done.stderr
     with pytest.raises(ImportError, match="retired"):
         from kcapture.pykinect_sender import body_frame_to_frame  # noqa: F401
+
+
+def test_the_floor_clip_plane_is_in_the_joints_frame_and_zeros_are_no_floor():
+    """A person standing 2.5 m in front of a sensor 1.1 m up, tilted 12 deg down and rolled 3 deg:
+    the SDK reports the joints and the floor plane in the same camera space, so the mapped feet lie on
+    the mapped plane and the head is 1.62 m above it. All zeros (no floor found) maps to None."""
+    from conftest import REST
+
+    from kcapture.calibration.floor import floor_clip_plane
+    from kcapture.transforms import make_transform, rotation_from_axis_angle
+
+    tilt = rotation_from_axis_angle(np.array([0.0, 0.0, 1.0]), np.radians(3.0)) @ rotation_from_axis_angle(
+        np.array([1.0, 0.0, 0.0]), np.radians(12.0))
+    T_room_from_sensor = make_transform(tilt, np.array([0.0, 1.1, 0.0]))
+    person = REST - [0.0, REST[:, 1].min(), 0.0] + [0.2, 0.0, 2.5]  # lowest joint on the floor
+    in_sensor = apply(np.linalg.inv(T_room_from_sensor), person)
+    body = _body(7, True, np.random.default_rng(0), positions=in_sensor)
+    sdk_plane = kn.Vector4(*map(float, floor_clip_plane(T_room_from_sensor)))
+    fs = kn.FrameSet(bodies=[body], floor_clip_plane=sdk_plane, relative_time_ns=1_000_000)
+    frame, plane = frameset_to_frame(fs, sensor_id=1), floor_plane_of(fs)
+    height = frame.positions[0] @ plane[:3] + plane[3]  # each joint's height above the floor
+    np.testing.assert_allclose(height[frame.states[0] > 0], person[frame.states[0] > 0, 1], atol=1e-6)
+    assert plane[3] == pytest.approx(1.1) and plane[1] > 0.9  # the sensor's height; the normal up
+    assert floor_plane_of(kn.FrameSet(floor_clip_plane=kn.Vector4(0.0, 0.0, 0.0, 0.0))) is None
+    assert floor_plane_of(kn.FrameSet()) is None
+    assert floor_plane_of(kn.FrameSet(floor_clip_plane=kn.Vector4(math.nan, 1.0, 0.0, 1.0))) is None

@@ -14,7 +14,7 @@ on a session's clouds, cross-checked with each device's own floor plane where th
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Final
 
@@ -35,13 +35,15 @@ SAMPLE_POINTS: Final = 30000    # points of the merged clouds that RANSAC sees
 @dataclass(frozen=True)
 class FloorPlane:
     """The floor in the world frame: unit `normal` (3,) pointing up, `offset` with normal . x = offset
-    for floor points x; `inliers` (count), `rms_m` of the refit, sensor heights above it (metres)."""
+    for floor points x; `inliers` (count), `rms_m` of the refit, sensor heights above it (metres), the
+    cross-checks with the devices' own floor planes."""
 
     normal: np.ndarray
     offset: float
     inliers: int
     rms_m: float
     heights_m: dict[str, float]
+    device_checks: tuple[DeviceFloorCheck, ...] = ()  # set by `level_with_floor`
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Signed height (N,) of points (N, 3) above the floor, metres."""
@@ -137,6 +139,16 @@ def floor_frame(clouds_sensor: dict[str, np.ndarray], T_world_from_sensor: dict[
     return T_floor_from_world(plane, T_world_from_sensor[main]), plane
 
 
+def floor_clip_plane(T_room_from_sensor: np.ndarray) -> np.ndarray:
+    """The floor of a room frame (y = 0, +Y up) as a device floor plane (4,) in the sensor frame:
+    (a, b, c, d) with a x + b y + c z + d = 0 for floor points, (a, b, c) the unit normal up and d the
+    sensor's height, as the Kinect SDK's FloorClipPlane. T_room_from_sensor : (4, 4)."""
+    T = np.asarray(T_room_from_sensor, dtype=np.float64)
+    up = np.array([0.0, 1.0, 0.0])
+    # a floor point x_s of the sensor frame has up . (R x_s + t) = 0: (R^T up) . x_s + up . t = 0
+    return np.append(T[:3, :3].T @ up, up @ T[:3, 3])
+
+
 def floor_from_device(plane_sensor: Sequence[float],
                       T_world_from_sensor: np.ndarray) -> tuple[np.ndarray, float]:
     """The device's floor clip plane (a, b, c, d) in Kinect sensor space (a x + b y + c z + d = 0, the
@@ -151,8 +163,75 @@ def floor_from_device(plane_sensor: Sequence[float],
 
 
 DEVICE_FLOOR_FILE: Final = "floor_plane.yaml"  # optional: the device's floor plane at capture time
-FLOOR_AGREE_DEG: Final = 2.0   # the device's floor plane and the depth's disagree beyond these ...
-FLOOR_AGREE_M: Final = 0.05    # ... (the SDK's plane comes from its body tracker, a few cm and a degree)
+# The device's floor plane and the depth's disagree beyond these. The depth floor is within 0.1 deg and
+# a few mm of the truth on the simulator (benchmarks.md, Robust calibration) and the marker rig within
+# about 0.5 deg and 1 cm; the SDK's plane is its body tracker's estimate from the same depth, of
+# unpublished accuracy: 2 deg and 5 cm leave room for both and still catch a wrong plane or a sensor
+# whose pose is off (a table top is 0.7 m up; a 10 deg error moves a point 3 m away by 0.5 m).
+FLOOR_AGREE_DEG: Final = 2.0
+FLOOR_AGREE_M: Final = 0.05
+
+
+@dataclass(frozen=True)
+class DeviceFloorCheck:
+    """One sensor's device floor plane against the depth floor: the angle between their normals
+    (degrees) and the difference of the sensor's height above each (metres)."""
+
+    sensor: str
+    angle_deg: float
+    height_m: float
+
+    @property
+    def agrees(self) -> bool:
+        return self.angle_deg <= FLOOR_AGREE_DEG and self.height_m <= FLOOR_AGREE_M
+
+    def describe(self) -> str:
+        verdict = "agrees" if self.agrees else "warning: disagrees"
+        return (f"floor: {self.sensor}'s device floor plane {verdict} ({self.angle_deg:.2f} deg, sensor "
+                f"height {self.height_m * 1000:.0f} mm apart; limits {FLOOR_AGREE_DEG:g} deg, "
+                f"{FLOOR_AGREE_M * 1000:.0f} mm)")
+
+
+def _planes_apart(n1: np.ndarray, o1: float, n2: np.ndarray, o2: float,
+                  at: np.ndarray) -> tuple[float, float]:
+    """(angle between the unit normals in degrees, |height of the point `at` (3,) above each| apart)."""
+    deg = float(np.degrees(np.arccos(np.clip(n1 @ n2, -1.0, 1.0))))
+    return deg, abs(float(n1 @ at - o1) - float(n2 @ at - o2))
+
+
+def check_device_floors(floor: FloorPlane, T_world_from_sensor: dict[str, np.ndarray],
+                        device_planes: dict[str, np.ndarray]) -> tuple[DeviceFloorCheck, ...]:
+    """Each sensor's device floor plane (name -> (4,) in its sensor frame) against `floor` (world frame),
+    through that sensor's pose T_world_from_sensor (4, 4): the height compared is the sensor's own."""
+    checks = []
+    for n, device in device_planes.items():
+        normal, offset = floor_from_device(device, T_world_from_sensor[n])
+        deg, height = _planes_apart(floor.normal, floor.offset, normal, offset, T_world_from_sensor[n][:3, 3])
+        checks.append(DeviceFloorCheck(n, deg, height))
+    return tuple(checks)
+
+
+def devices_against_depth(floor: FloorPlane, T_world_from_sensor: dict[str, np.ndarray],
+                          device_planes: dict[str, np.ndarray],
+                          checks: Sequence[DeviceFloorCheck]) -> str | None:
+    """Why the depth floor is refused, or None: when two or more sensors recorded a device floor plane,
+    every one disagrees with the depth floor and they all agree with each other (in the world frame,
+    within the same limits), the depth found another plane (a platform, a table top) and the world
+    would be levelled on it."""
+    if len(checks) < 2 or any(c.agrees for c in checks):
+        return None
+    names = [c.sensor for c in checks]
+    planes = {n: floor_from_device(device_planes[n], T_world_from_sensor[n]) for n in names}
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            deg, height = _planes_apart(*planes[a], *planes[b], T_world_from_sensor[a][:3, 3])
+            if deg > FLOOR_AGREE_DEG or height > FLOOR_AGREE_M:
+                return None
+    numbers = "; ".join(f"{c.sensor} {c.angle_deg:.2f} deg, {c.height_m * 1000:.0f} mm" for c in checks)
+    return (f"floor: the depth floor plane disagrees with every device's floor plane ({numbers}; limits "
+            f"{FLOOR_AGREE_DEG:g} deg, {FLOOR_AGREE_M * 1000:.0f} mm), which agree with each other: the "
+            f"depth's largest level plane is not the floor (a platform or a table top?); clear it from "
+            f"view, or remove the sensors' extrinsics/{DEVICE_FLOOR_FILE} to level on the depth plane")
 
 
 def read_device_floor(path: Path) -> np.ndarray:
@@ -162,32 +241,51 @@ def read_device_floor(path: Path) -> np.ndarray:
 
     k = Keys(load_yaml_mapping(path), f"{path}:", allowed={"floor_clip_plane"})
     plane = k.require("floor_clip_plane")
-    if (not isinstance(plane, list) or len(plane) != 4
-            or not all(isinstance(v, (int, float)) and np.isfinite(v) for v in plane)
-            or np.linalg.norm(plane[:3]) < 1e-6):
+    if not _is_plane(plane):
         raise k.error("floor_clip_plane", f"expected [a, b, c, d] with a nonzero normal, got {plane!r}")
     return np.array(plane, dtype=np.float64)
+
+
+def _is_plane(plane) -> bool:
+    return (isinstance(plane, (list, tuple)) and len(plane) == 4
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in plane)
+            and float(np.linalg.norm(np.asarray(plane[:3], dtype=np.float64))) > 1e-6)
+
+
+def write_device_floor(path: Path, plane: Sequence[float]) -> np.ndarray:
+    """Write `<sensor>/extrinsics/floor_plane.yaml` (atomically) from a device floor plane (4,) and return
+    it as float64; ValueError for anything `read_device_floor` would refuse."""
+    from kcapture.formats.fileio import write_yaml
+
+    values = np.asarray(plane, dtype=np.float64)
+    if values.shape != (4,) or not _is_plane(values.tolist()):
+        raise ValueError(f"floor_clip_plane: expected [a, b, c, d] with a nonzero normal, got {plane!r}")
+    write_yaml(path, {"floor_clip_plane": values.tolist()})
+    return values
 
 
 def level_with_floor(clouds: dict[str, np.ndarray], T_world_from_sensor: dict[str, np.ndarray], main: str,
                      log: Callable[[str], None] = lambda s: None, device_planes: dict | None = None):
     """(T_floor_from_world (4, 4), FloorPlane) from the sensors' depth clouds (`--world floor`), cross-
-    checked with each device's own floor plane where given (name -> (4,) sensor frame): a disagreement
-    beyond FLOOR_AGREE_DEG or FLOOR_AGREE_M is logged as a warning."""
+    checked with each device's own floor plane where given (name -> (4,) sensor frame; the checks are
+    the FloorPlane's `device_checks`): a disagreement beyond FLOOR_AGREE_DEG or FLOOR_AGREE_M is logged
+    as a warning; CalibrationError when the devices agree with each other against the depth
+    (`devices_against_depth`)."""
     T, plane = floor_frame(clouds, T_world_from_sensor, main)
     heights = ", ".join(f"{n} {h:.2f} m" for n, h in plane.heights_m.items())
     log(f"floor: {plane.inliers} depth points within 1 cm of the plane (RMS {plane.rms_m * 1000:.1f} mm); "
         f"sensor heights {heights}")
-    for n, device in (device_planes or {}).items():
-        normal, offset = floor_from_device(device, T_world_from_sensor[n])
-        deg = float(np.degrees(np.arccos(np.clip(normal @ plane.normal, -1.0, 1.0))))
-        height_m = abs(float(plane.distance(T_world_from_sensor[n][:3, 3][None])[0])
-                       - float(normal @ T_world_from_sensor[n][:3, 3] - offset))
-        verdict = "agrees" if deg <= FLOOR_AGREE_DEG and height_m <= FLOOR_AGREE_M else "warning: disagrees"
-        log(f"floor: {n}'s device floor plane {verdict} ({deg:.2f} deg, sensor height "
-            f"{height_m * 1000:.0f} mm apart; limits {FLOOR_AGREE_DEG:g} deg, {FLOOR_AGREE_M * 1000:.0f} mm)")
-    return T, plane
+    device_planes = device_planes or {}
+    checks = check_device_floors(plane, T_world_from_sensor, device_planes)
+    for c in checks:
+        log(c.describe())
+    refusal = devices_against_depth(plane, T_world_from_sensor, device_planes, checks)
+    if refusal:
+        raise CalibrationError(refusal)
+    return T, replace(plane, device_checks=checks)
 
 
 __all__ = ["FloorPlane", "fit_floor", "T_floor_from_world", "floor_frame", "floor_from_device",
-           "level_with_floor", "read_device_floor", "DEVICE_FLOOR_FILE"]
+           "floor_clip_plane", "DeviceFloorCheck", "check_device_floors", "devices_against_depth",
+           "level_with_floor", "read_device_floor", "write_device_floor", "DEVICE_FLOOR_FILE",
+           "FLOOR_AGREE_DEG", "FLOOR_AGREE_M"]

@@ -10,6 +10,12 @@ the un-mirrored image `image[:, ::-1]`, so column u of the stored image is colum
 SDK's, and the factory principal point becomes cx' = (w - 1) - cx; fx, fy, cy and the radial terms
 are unchanged (the SDK reports no tangential terms; a p2 would change sign). Joint positions are
 Kinect camera space, kcapture's sensor frame as is (design.md): no mirroring applies to them.
+
+Floor: the body frame's `FloorClipPlane` (kinect-next `FrameSet.floor_clip_plane`, a `Vector4`
+(x, y, z, w) copied from `IBodyFrame::get_FloorClipPlane`) is a plane in the same camera space:
+x X + y Y + z Z + w = 0 for floor points, (x, y, z) the unit normal up, w the sensor's height. Like the
+joints it maps to the sensor frame as is (`floor_plane_of`); all zeros (the SDK has not found the
+floor) is None, and the device keeps the last plane it saw.
 """
 
 from __future__ import annotations
@@ -103,7 +109,8 @@ def frameset_to_frame(frameset, sensor_id: int, fps: float = FPS) -> Frame:
 
 
 def floor_plane_of(frameset) -> np.ndarray | None:
-    """The FrameSet's floor clip plane (x, y, z, w) as a (4,) array, None when absent or all zero."""
+    """The FrameSet's floor clip plane (x, y, z, w) as a (4,) array (a, b, c, d) in the sensor frame
+    (Kinect camera space unchanged), None when absent, all zero (no floor found) or not finite."""
     plane = frameset.floor_clip_plane
     if plane is None:
         return None

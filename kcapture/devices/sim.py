@@ -27,6 +27,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.calibration.floor import floor_clip_plane
 from kcapture.devices.base import FPS, Cue, Device, DeviceInfo, Images
 from kcapture.formats.board import Board
 from kcapture.formats.camera import Intrinsics
@@ -283,7 +284,7 @@ class SimDevice(Device):
         return Images(image, depth, stamp, {"T_cv_from_board": pose})
 
     def floor_plane(self) -> np.ndarray:
-        """The room's floor (y = 0) in this sensor's frame: (n, d) with n . p + d = 0, d the height."""
-        T = self.sensor.T_room_from_sensor
-        up = np.array([0.0, 1.0, 0.0])
-        return np.append(T[:3, :3].T @ up, up @ T[:3, 3])
+        """The room's true floor (y = 0) in this sensor's frame: (n, d) with n . p + d = 0, d the height.
+        Without noise: the SDK's plane is fitted to the floor's depth over many frames and its error is
+        not published, so none is invented (the cross-check's limits allow for it, floor.py)."""
+        return floor_clip_plane(self.sensor.T_room_from_sensor)

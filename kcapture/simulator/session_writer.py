@@ -97,7 +97,8 @@ def write_simulated_session(out_dir: str | os.PathLike, config: SimConfig, image
     """Simulate `config` and write the session folder `out_dir`; returns its Session.
 
     Contents: session.yaml, board.yaml, world_board.yaml; per sensor intrinsics/ (n_views IR board
-    views), extrinsics/ (ir.png, depth.png, depth_NNN.png), calib_motion.kcrec, take.kcrec; truth/.
+    views), extrinsics/ (ir.png, depth.png, depth_NNN.png, the device floor plane floor_plane.yaml),
+    calib_motion.kcrec, take.kcrec; truth/.
     ir_bits 8 stores the IR images as 8-bit PNGs (contrast-stretched, less than half the size).
     Raises KcaptureError for a non-empty `out_dir` without `force`, ValueError for bad options.
     """
@@ -184,6 +185,7 @@ def _write_all(root: Path, config: SimConfig, images: bool, progress: bool, n_vi
 
 def _write_images(root: Path, config: SimConfig, sim_rig: SimRig, T_room_from_board: np.ndarray,
                   n_views: int, bar: _Progress) -> None:
+    from kcapture.calibration.floor import DEVICE_FLOOR_FILE, floor_clip_plane, write_device_floor
     from kcapture.simulator.boards import write_intrinsic_views
     from kcapture.simulator.scene import WORLD_BOARD, make_room, raycasting_scene, write_extrinsic_views
 
@@ -199,6 +201,9 @@ def _write_images(root: Path, config: SimConfig, sim_rig: SimRig, T_room_from_bo
         bar.step(f"{s.name} intrinsic views")
         extrinsic = write_extrinsic_views(root / s.name, WORLD_BOARD, s.intrinsics, s.T_room_from_sensor,
                                           T_room_from_board, room, rng, n_depth=N_DEPTH)
+        # the device's floor plane, as the sim agent reports it (the true floor, no noise)
+        write_device_floor(root / s.name / "extrinsics" / DEVICE_FLOOR_FILE,
+                           floor_clip_plane(s.T_room_from_sensor))
         board_poses = {f"intrinsics/{k}": _matrix(v) for k, v in intrinsic.items()}
         board_poses.update({f"extrinsics/{k}": _matrix(v) for k, v in extrinsic.items()})
         write_yaml(root / "truth" / s.name / "board_poses.yaml", board_poses)

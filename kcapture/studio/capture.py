@@ -2,7 +2,8 @@
 write the session folder (formats.md section 6) atomically (kcapture/studio/staging.py).
 
 Steps: `intrinsics` (IR board views per sensor, every `every` s, until `views` are kept),
-`extrinsics` (the world board's IR view and `n_depth` depth frames), `calib-motion` and `take`
+`extrinsics` (the world board's IR view, `n_depth` depth frames and, when the device has found it,
+its floor plane as `<sensor>/extrinsics/floor_plane.yaml`), `calib-motion` and `take`
 (every agent records its body frames over the same wall-clock window). Each step also writes
 session.yaml, board.yaml, world_board.yaml, `<sensor>/factory_intrinsics.yaml` (from the device),
 `<sensor>/device.yaml` (the agent's hello: kind, serial, host) and, when every agent is simulated,
@@ -20,6 +21,7 @@ from typing import Final
 
 import numpy as np
 
+from kcapture.calibration.floor import DEVICE_FLOOR_FILE, write_device_floor
 from kcapture.errors import KcaptureError
 from kcapture.formats.board import write_board
 from kcapture.formats.camera import Intrinsics, write_intrinsics
@@ -233,11 +235,26 @@ def _extrinsics(step, clients: StudioClients, stage: Stage, options: CaptureOpti
                 c.name,
                 reply.result.get("reason", "?"),
             )
-        report.summary[c.name] = f"world board {n} corners, {len(names) - 1} depth frames"
+        floor = _write_device_floor(stage, c.name, reply.result.get("floor_clip_plane"))
+        report.summary[c.name] = f"world board {n} corners, {len(names) - 1} depth frames, {floor}"
         if sim is not None and reply.result.get("truth"):
             merge_board_poses(
                 stage.session, stage.root / "truth", c.name, "extrinsics/", reply.result["truth"]
             )
+
+
+def _write_device_floor(stage: Stage, name: str, plane) -> str:
+    """`<sensor>/extrinsics/floor_plane.yaml` from the agent's `floor_clip_plane` (None: the device has
+    not found the floor, nothing written); KcaptureError naming the agent for a malformed value."""
+    if plane is None:
+        log.info("%s: the device reports no floor plane (no %s written)", name, DEVICE_FLOOR_FILE)
+        return "no device floor plane"
+    try:
+        a, b, c, d = write_device_floor(stage.path(f"{name}/extrinsics/{DEVICE_FLOOR_FILE}"), plane)
+    except (TypeError, ValueError) as e:
+        raise KcaptureError(f"agent {name} returned a bad floor plane: {str(e)[:120]}") from e
+    log.info("%s: device floor plane normal (%.3f, %.3f, %.3f), sensor %.2f m above it", name, a, b, c, d)
+    return "device floor plane"
 
 
 def _record(step, clients: StudioClients, stage: Stage, options: CaptureOptions, report, sim) -> None:

@@ -104,7 +104,8 @@ class Jobs:
         return result, [(name, png_bytes(images.ir))]
 
     def grab_extrinsics(self, args: dict) -> tuple[dict, list]:
-        """The world board's IR view and `n_depth` depth frames of the static scene."""
+        """The world board's IR view and `n_depth` depth frames of the static scene, and the device's
+        floor plane after the grab (`floor_clip_plane`, (a, b, c, d) in the sensor frame, or None)."""
         board = board_from(args)
         n_depth = int(args.get("n_depth", 3))
         if not 1 <= n_depth <= MAX_DEPTH_FRAMES:
@@ -114,10 +115,12 @@ class Jobs:
         files = [("ir.png", png_bytes(images.ir))]
         files += [(name, png_bytes(d)) for name, d in zip(depth_names(n_depth), images.depth)]
         pose = _matrix(images.truth.get("T_cv_from_board")) if images.truth else None
+        plane = self.device.floor_plane()
         result = {
             "corners": 0 if det is None else det.n_corners,
             "reason": reason,
             "truth": {name: pose for name, _ in files} if images.truth else None,
+            "floor_clip_plane": None if plane is None else [float(v) for v in plane],
         }
         return result, files
 
