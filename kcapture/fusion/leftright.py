@@ -5,15 +5,20 @@ The Kinect tracker assumes the person faces it, so a skeleton seen from behind c
 labels swapped, and its torso normal (`skeleton.facing_direction`, from shoulders and hips) then
 points back at the sensor: one sensor alone cannot tell. kcapture keeps one facing direction and
 yaw rate per person in the floor plane, predicted forward each tick and updated from the sensors'
-torso normals (Tracked shoulder and hip pairs count fully, pairs with an Inferred joint little),
-their signs resolved by continuity, and from the one label-free cue, the feet (each foot joint lies
-ahead of its ankle, whatever the labels). Sensor n is then a back view when its raw normal points
-against the facing (label test, decided when |cos| > hysteresis); when its normal is unusable or
-ambiguous (side-on, occluded torso) the geometry decides by its sign (the facing against the
-direction to the sensor), since the tracker itself swaps its labels the moment the person turns
-past side-on; only without a facing the last decision stands. The feet also set a new
-person's facing and flip it when it persistently points backwards; a new person without usable
-feet is taken as facing the sensor that tracks most of its joints.
+torso normals, their signs resolved by continuity, and from the one label-free cue, the feet (each
+foot joint lies ahead of its ankle, whatever the labels). A view's normal comes from the
+left-to-right axes of its shoulders and hips, each from the pair and from each side to the spine
+joint between them (Tracked pairs count fully, pairs with an Inferred joint little), so that a
+body seen side-on, its far side hidden, still has one. Sensor n is then a back view when its raw
+normal points against the facing (label test, decided when |cos| > hysteresis): it needs no view
+angle, so it also holds side-on, where the tracker's own mirror decision flips with a small
+component of the heading. When the normal is unusable or ambiguous (torso hidden) the geometry
+decides by its sign (the facing against the direction to the sensor), since the tracker itself
+swaps its labels the moment the person turns past side-on; only without a facing the last
+decision stands. The feet also set a new person's facing and flip it when it persistently points
+backwards; a new person without usable feet is taken as facing the sensor that tracks most of its
+joints. All of it runs in floor-plane coordinates (`floor_basis`), the joints it reads gathered
+and differenced by one matrix product per tick.
 """
 
 from __future__ import annotations
@@ -22,8 +27,7 @@ from typing import Final
 
 import numpy as np
 
-from kcapture.fusion.arrays import finite_points, squared_norm
-from kcapture.fusion.association import planar
+from kcapture.fusion.arrays import finite_points
 from kcapture.fusion.people import PersonTable
 from kcapture.skeleton import MIRROR_INDEX, Joint, TrackingState
 
@@ -40,59 +44,102 @@ YAW_RATE_DECAY: Final = 0.8  # per tick without any facing measurement
 
 
 MIN_NORM: Final = 1e-9  # a shorter vector has no direction
-_TORSO: Final = [Joint.ShoulderLeft, Joint.ShoulderRight, Joint.HipLeft, Joint.HipRight]
-_FEET_JOINTS: Final = [Joint.AnkleLeft, Joint.FootLeft, Joint.AnkleRight, Joint.FootRight]
+_TRACKED: Final = int(TrackingState.Tracked)
+# The joints left/right reads, gathered once per tick: the torso (each side and the spine joint
+# between the sides) and the feet.
+_JOINTS: Final = [Joint.ShoulderLeft, Joint.ShoulderRight, Joint.SpineShoulder,
+                  Joint.HipLeft, Joint.HipRight, Joint.SpineBase,
+                  Joint.AnkleLeft, Joint.FootLeft, Joint.AnkleRight, Joint.FootRight]
+_N_TORSO: Final = 6  # the first _N_TORSO of _JOINTS
+# Differences a - b within _JOINTS: the six left-to-right torso axes (shoulders: left - right,
+# left - spine, spine - right; the hips alike), then each foot - its ankle.
+_DIFF_A: Final = np.array([0, 0, 2, 3, 3, 5, 7, 9])
+_DIFF_B: Final = np.array([1, 2, 1, 4, 5, 4, 6, 8])
+_DIFF_SCALE: Final = np.array([1.0, 2.0, 2.0, 1.0, 2.0, 2.0, 1.0, 1.0])[:, None]  # a half axis, twice
 _PAIR_WEIGHT: Final = np.zeros(256)  # by the lower state of a pair: Tracked 1, Inferred a little
 _PAIR_WEIGHT[TrackingState.Tracked], _PAIR_WEIGHT[TrackingState.Inferred] = 1.0, INFERRED_PAIR_WEIGHT
 
 
-def _skew(u: np.ndarray) -> np.ndarray:
-    """(3, 3) K with a @ K = a x u for row vectors a (..., 3)."""
-    return np.array([[0.0, -u[2], u[1]], [u[2], 0.0, -u[0]], [-u[1], u[0], 0.0]])
+def floor_basis(up: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal columns e1, e2 spanning the floor plane of the unit up (3,), e1 x e2 = up:
+    `v @ basis` gives v's floor-plane coordinates, `c @ basis.T` the vector back."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    e1 = a - (a @ up) * up
+    e1 /= np.sqrt(e1 @ e1)
+    return np.stack([e1, np.cross(up, e1)], axis=1)
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    n = np.sqrt(squared_norm(v))[..., None]
+    """Unit vectors of v (..., 2), NaN where shorter than MIN_NORM."""
+    n = np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1])[..., None]
     return np.divide(v, n, out=np.full(v.shape, np.nan), where=n > MIN_NORM)
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Dot products over the last axis (..., 3) x (..., 3) -> (...), broadcasting."""
-    return (a * b).sum(-1)
+    """Dot products of floor-plane vectors (..., 2) x (..., 2) -> (...), broadcasting."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
 
 
-def torso_normals(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
-    """Torso normal per body as labelled, in the floor plane, and its weight.
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(a x b) . up of floor-plane vectors (..., 2) x (..., 2) -> (...)."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
-    The left-to-right axes of the shoulders and of the hips (weight 1 for a pair both Tracked,
-    INFERRED_PAIR_WEIGHT for one with an Inferred joint, 0 for a missing one), averaged and crossed
-    with up, the convention of `skeleton.facing_direction`. joints (..., 25, 3), states (..., 25) ->
-    normals (..., 3) unit, NaN without a usable pair; weight (...) in [0, 2]."""
-    torso = joints[..., _TORSO, :]  # (..., 4, 3)
-    lateral = torso[..., 0::2, :] - torso[..., 1::2, :]  # (..., 2, 3) shoulders, hips
-    st = states[..., _TORSO]
-    w = _PAIR_WEIGHT[np.minimum(st[..., 0::2], st[..., 1::2])]  # (..., 2)
-    finite = finite_points(lateral)
-    w = np.where(finite, w, 0.0)
-    total = w.sum(-1)
+
+def _rotate(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Floor-plane vectors v (..., 2) turned by angle (...) rad about up."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([v[..., 0] * c - v[..., 1] * s, v[..., 0] * s + v[..., 1] * c], axis=-1)
+
+
+def _cue_matrix(basis: np.ndarray) -> np.ndarray:
+    """(30, 18) M: the _JOINTS of a body flattened (30,) @ M = the 8 differences (`_DIFF_A`,
+    `_DIFF_B`, `_DIFF_SCALE`) in floor-plane coordinates (16,), then the sum of the torso joints'
+    (2,)."""
+    D = np.zeros((len(_DIFF_A), len(_JOINTS)))
+    D[np.arange(len(D)), _DIFF_A] = _DIFF_SCALE[:, 0]
+    D[np.arange(len(D)), _DIFF_B] -= _DIFF_SCALE[:, 0]
+    diffs = np.einsum("dj,kc->jkdc", D, basis).reshape(3 * len(_JOINTS), -1)
+    torso = np.einsum("j,kc->jkc", np.arange(len(_JOINTS)) < _N_TORSO, basis).reshape(-1, 2)
+    return np.concatenate([diffs, torso], axis=1)
+
+
+def torso_cues(joints: np.ndarray, states: np.ndarray, present: np.ndarray, basis: np.ndarray,
+               matrix: np.ndarray | None = None):
+    """What left/right reads from bodies, in floor-plane coordinates (`floor_basis`).
+
+    The torso normal as labelled: the left-to-right axes of the shoulders and of the hips, each
+    from its pair and from each half pair with the spine joint between them (SpineShoulder,
+    SpineBase; the half twice, so that a body seen side-on, its far side hidden, still has an
+    axis), averaged with weights (1 for a pair both Tracked, INFERRED_PAIR_WEIGHT for one with an
+    Inferred joint, 0 for a missing one) and crossed with up, the convention of
+    `skeleton.facing_direction`. The feet: each foot - its ankle, both Tracked (label-free: a foot
+    lies ahead of its ankle whatever the labels).
+
+    joints (S, G, 25, 3), states (S, G, 25), present (S, G, 25) the joints with a position;
+    matrix `_cue_matrix(basis)` if at hand -> normals (S, G, 2) unit, NaN without a usable pair;
+    weight (S, G) in [0, 2] (2 for a torso all Tracked, 2/3 for one side of it); feet (G, 2) the
+    mean floor-plane step over the contributing feet of all sensors, NaN if none, and their number
+    (G,); centre (G, 2) the mean of the torso joints seen, NaN if none."""
+    S, G = joints.shape[:2]
+    if matrix is None:
+        matrix = _cue_matrix(basis)
+    pres = present[:, :, _JOINTS]  # (S, G, 10)
+    st = states[:, :, _JOINTS]
+    out = np.where(pres[..., None], joints[:, :, _JOINTS], 0.0).reshape(S * G, -1) @ matrix
+    diff = out[:, :-2].reshape(S, G, -1, 2)  # (S, G, 8, 2), meaningless where not ok
+    ok = pres[:, :, _DIFF_A] & pres[:, :, _DIFF_B]
+    low = np.minimum(st[:, :, _DIFF_A], st[:, :, _DIFF_B])
+    w = _PAIR_WEIGHT[low[..., :_N_TORSO]] * ok[..., :_N_TORSO]  # (S, G, 6)
+    lateral = np.einsum("sgk,sgkc->sgc", w, diff[:, :, :_N_TORSO])
+    normals = _unit(np.stack([lateral[..., 1], -lateral[..., 0]], axis=-1))  # lateral x up
+    foot = ok[..., _N_TORSO:] & (low[..., _N_TORSO:] == _TRACKED)  # (S, G, 2)
+    n_feet = foot.sum((0, 2))
+    step = np.einsum("sgk,sgkc->gc", foot.astype(np.float64), diff[:, :, _N_TORSO:])
+    n_seen = pres[..., :_N_TORSO].sum((0, 2))[:, None]
     with np.errstate(invalid="ignore", divide="ignore"):
-        mean = (np.where(finite[..., None], lateral, 0.0) * w[..., None]).sum(-2) / total[..., None]
-    return _unit(mean @ _skew(up)), total  # mean x up lies in the floor plane
-
-
-def feet_direction(joints: np.ndarray, states: np.ndarray, up: np.ndarray):
-    """Label-free forward cue: sum over sensors of (foot - ankle), both sides, floor plane.
-
-    joints (S, ..., 25, 3), states (S, ..., 25) -> the mean per contributing foot (..., 3) m, NaN
-    if none, and the number of feet that contributed (...)."""
-    feet = joints[..., _FEET_JOINTS, :]
-    step = feet[..., 1::2, :] - feet[..., 0::2, :]  # (S, ..., 2, 3) foot - ankle, left and right
-    st = states[..., _FEET_JOINTS]
-    ok = (np.minimum(st[..., 0::2], st[..., 1::2]) == TrackingState.Tracked) & finite_points(step)
-    total = planar(np.where(ok[..., None], step, 0.0).sum((0, -2)), up)
-    n = ok.sum((0, -1))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where((n > 0)[..., None], total / np.maximum(n, 1)[..., None], np.nan), n
+        feet = np.where(n_feet[:, None] > 0, step / n_feet[:, None], np.nan)
+        centre = out[:, -2:].reshape(S, G, 2).sum(0) / np.where(n_seen > 0, n_seen, np.nan)
+    return normals, w.sum(-1) / 3.0, feet, n_feet, centre
 
 
 class LeftRight:
@@ -102,11 +149,13 @@ class LeftRight:
     def __init__(self, hysteresis: float = HYSTERESIS, use_feet: bool = True):
         self.hysteresis = hysteresis
         self.use_feet = use_feet
-        # back: per sensor column (see _columns), 1 seen from behind, 0 from the front, NaN unknown
+        # facing (3,) world, in the floor plane; back: per sensor column (see _columns), 1 seen
+        # from behind, 0 from the front, NaN unknown
         self.table = PersonTable(facing=((3,), np.nan), t=((), np.nan), yaw_rate=((), 0.0),
                                  feet_score=((), 0.0), back=((0,), np.nan))
         self._column: dict[int, int] = {}
         self._last_columns: tuple = ((), np.zeros(0, np.int64))
+        self._basis: tuple = (b"", np.zeros((3, 2)), np.zeros((30, 18)))
 
     def facing(self, person: int) -> np.ndarray | None:
         """The person's facing direction (3,) in the floor plane, or None if unknown."""
@@ -146,6 +195,14 @@ class LeftRight:
         self._last_columns = (key, np.array([self._column[sid] for sid in sensor_ids], np.int64))
         return self._last_columns[1]
 
+    def _floor(self, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`floor_basis(up)` and its `_cue_matrix`, kept while up does not change."""
+        key = up.tobytes()
+        if key != self._basis[0]:
+            basis = floor_basis(np.asarray(up, np.float64))
+            self._basis = (key, basis, _cue_matrix(basis))
+        return self._basis[1:]
+
     def correct_many(self, people, t: float, sensor_ids: list[int], sensor_pos: np.ndarray,
                      joints: np.ndarray, states: np.ndarray, up: np.ndarray,
                      present: np.ndarray | None = None):
@@ -154,103 +211,101 @@ class LeftRight:
         inputs when no view is swapped) and back (S, G) bool."""
         S, G = joints.shape[:2]
         cols = self._columns(sensor_ids)
+        basis, matrix = self._floor(up)
         tab = self.table
         if present is None:
-            present = np.isfinite(joints).all(-1)
+            present = finite_points(joints)
         seen = present.any(-1)  # (S, G)
-        normals, weight = torso_normals(joints, states, up)  # (S, G, 3), (S, G)
+        normals, weight, feet, n_feet, centre = torso_cues(joints, states, present, basis, matrix)
         if self.use_feet:  # (a sensor that does not see a person has no joint positions for them)
-            feet, n_feet = feet_direction(joints, states, up)
-            feet_ok = (feet * feet).sum(-1) > FEET_MIN_M**2  # False where NaN (no foot)
+            feet_ok = _dot(feet, feet) > FEET_MIN_M**2  # False where NaN (no foot)
         else:
-            feet, n_feet, feet_ok = np.full((G, 3), np.nan), np.zeros(G, np.int64), np.zeros(G, bool)
-        feet_unit = np.where(feet_ok[:, None], _unit(feet), np.nan)
+            n_feet, feet_ok = np.zeros(G, np.int64), np.zeros(G, bool)
+        feet_unit = np.where(feet_ok[:, None], _unit(feet), np.nan)  # (G, 2)
         found = tab.find(people)
         old = found >= 0
-        facing = tab.facing[np.maximum(found, 0)]
-        if old.all():
-            active, rows = old, found
+        if old.all():  # the usual tick: everyone known, all arrays taken whole (views, no copies)
+            old = active = slice(None)
+            rows = found
+            facing = tab.facing[rows] @ basis  # (G, 2)
         else:
-            new_facing = self._new_facing(normals, states, feet_unit)  # NaN where no usable normal
+            facing = tab.facing[np.maximum(found, 0)] @ basis  # NaN rows for the new
+            new_facing = _new_facing(normals, states, feet_unit)  # NaN where no usable normal
             facing[~old] = new_facing[~old]
-            active = old | np.isfinite(new_facing).all(-1)
+            active = old | np.isfinite(new_facing[:, 0])
             rows = np.full(G, -1, np.int64)
             rows[active] = tab.rows([p for p, a in zip(people, active) if a])
-        if old.any():
-            r = rows[old]
+        r = rows[old]
+        if len(r):
             facing[old], tab.yaw_rate[r] = _update_facing(
                 facing[old], t - tab.t[r], tab.yaw_rate[r], normals[:, old], weight[:, old],
-                feet_unit[old], np.minimum(n_feet[old], 2) * FEET_WEIGHT, up)
+                feet_unit[old], np.minimum(n_feet[old], 2) * FEET_WEIGHT)
         a_rows = rows[active]
         tab.t[a_rows] = t
         dots = _dot(normals, facing[None])  # (S, G)
-        n_pts = present.sum((0, 2))
-        centre = np.where(present[..., None], joints, 0.0).sum((0, 2)) / np.maximum(n_pts, 1)[:, None]
-        geo = _dot(_unit(planar(sensor_pos[:, None] - centre[None], up)), facing[None])  # (S, G)
-        h = self.hysteresis
-        decided = tab.back[a_rows][:, cols]  # (A, S), NaN unknown
+        geo = _dot(_unit((sensor_pos @ basis)[:, None] - centre[None]), facing[None])  # (S, G)
+        decided = tab.back[a_rows][:, cols].T  # (S, A), NaN unknown
         last = np.full((S, G), np.nan)
-        last[:, active] = decided.T
+        last[:, active] = decided
         fallback = np.where(np.isnan(last), geo < 0, last > 0.5)
-        back = np.where(np.abs(dots) > h, dots < 0, np.where(np.isfinite(geo), geo < 0, fallback))
-        back &= seen & active[None]
-        tab.back[a_rows[:, None], cols[None]] = np.where(seen[:, active].T, back[:, active].T, decided)
+        back = np.where(np.abs(dots) > self.hysteresis, dots < 0,
+                        np.where(np.isfinite(geo), geo < 0, fallback))
+        back &= seen
+        if not isinstance(active, slice):
+            back &= active[None]
+        tab.back[a_rows[:, None], cols[None]] = np.where(seen[:, active], back[:, active], decided).T
         # the feet flip a facing that persistently points backwards
         facing = facing[active]
         if feet_ok.any():
-            agree = _dot(facing, np.where(feet_ok[:, None], feet_unit, 0.0)[active])
-            score = np.where(feet_ok[active], FEET_DECAY * tab.feet_score[a_rows] - agree,
-                             tab.feet_score[a_rows])
+            ok = feet_ok[active]
+            score = tab.feet_score[a_rows]
+            agree = _dot(facing, np.where(ok[:, None], feet_unit[active], 0.0))
+            score = np.where(ok, FEET_DECAY * score - agree, score)
             flip = score > FEET_FLIP_SCORE
-            facing = np.where(flip[:, None], -facing, facing)
-            tab.back[a_rows[flip]] = 1.0 - tab.back[a_rows[flip]]  # NaN (unknown) stays NaN
-            tab.feet_score[a_rows] = np.where(flip, 0.0, score)
-        tab.facing[a_rows] = facing
+            if flip.any():
+                facing = np.where(flip[:, None], -facing, facing)
+                tab.back[a_rows[flip]] = 1.0 - tab.back[a_rows[flip]]  # NaN (unknown) stays NaN
+                score[flip] = 0.0
+            tab.feet_score[a_rows] = score
+        tab.facing[a_rows] = facing @ basis.T
         if back.any():
             joints, states = joints.copy(), states.copy()
             joints[back] = joints[back][:, MIRROR_INDEX]
             states[back] = states[back][:, MIRROR_INDEX]
         return joints, states, back
 
-    @staticmethod
-    def _new_facing(normals: np.ndarray, states: np.ndarray, feet_unit: np.ndarray) -> np.ndarray:
-        """A new person's facing (G, 3): the normals (S, G, 3) sign-resolved against the feet
-        (G, 3) unit, NaN where unusable, or else against the sensor that tracks most joints; NaN
-        where no sensor has a usable normal."""
-        ok = np.isfinite(normals).all(-1)  # (S, G)
-        tracked = np.where(ok, (states == TrackingState.Tracked).sum(-1), -1)
-        best = normals[np.argmax(tracked, axis=0), np.arange(normals.shape[1])]  # (G, 3)
-        ref = np.where(np.isfinite(feet_unit).all(-1)[:, None], feet_unit, best)
-        signs = np.where(_dot(normals, ref[None]) >= 0, 1.0, -1.0)
-        facing = _unit(np.where(ok[..., None], normals * signs[..., None], 0.0).sum(0))
-        facing = np.where(np.isfinite(facing).all(-1)[:, None], facing, ref)
-        return np.where(ok.any(0)[:, None], facing, np.nan)
+
+def _new_facing(normals: np.ndarray, states: np.ndarray, feet_unit: np.ndarray) -> np.ndarray:
+    """A new person's facing (G, 2): the normals (S, G, 2) sign-resolved against the feet (G, 2)
+    unit, NaN where unusable, or else against the sensor that tracks most joints; NaN where no
+    sensor has a usable normal."""
+    ok = np.isfinite(normals[..., 0])  # (S, G)
+    tracked = np.where(ok, (states == _TRACKED).sum(-1), -1)
+    best = normals[np.argmax(tracked, axis=0), np.arange(normals.shape[1])]  # (G, 2)
+    ref = np.where(np.isfinite(feet_unit[:, :1]), feet_unit, best)
+    signs = np.where(_dot(normals, ref[None]) >= 0, 1.0, -1.0)
+    facing = _unit(np.where(ok[..., None], normals * signs[..., None], 0.0).sum(0))
+    facing = np.where(np.isfinite(facing[:, :1]), facing, ref)
+    return np.where(ok.any(0)[:, None], facing, np.nan)
 
 
 def _update_facing(facing: np.ndarray, dt: np.ndarray, yaw_rate: np.ndarray, normals: np.ndarray,
-                   weight: np.ndarray, feet: np.ndarray, feet_weight: np.ndarray, up: np.ndarray):
-    """Predict G facings (G, 3) with their yaw rates (G,) over dt (G,) s, then blend in the
-    sign-resolved normals (S, G, 3) of weight (S, G) and the feet's forward direction (G, 3) unit
-    (NaN where none) of weight (G,). Returns the new facings (G, 3) and yaw rates (G,)."""
+                   weight: np.ndarray, feet: np.ndarray, feet_weight: np.ndarray):
+    """Predict G floor-plane facings (G, 2) with their yaw rates (G,) over dt (G,) s, then blend in
+    the sign-resolved normals (S, G, 2) of weight (S, G) and the feet's forward direction (G, 2)
+    unit (NaN where none) of weight (G,). Returns the new facings (G, 2) and yaw rates (G,)."""
     dt = np.maximum(dt, 0.0)
-    predicted = _rotate(facing, up, yaw_rate * dt)
-    ok = np.isfinite(normals).all(-1) & (weight > 0)
-    signs = np.where(_dot(normals, predicted[None]) >= 0, 1.0, -1.0)
-    total = np.where(ok[..., None], normals * (signs * weight)[..., None], 0.0).sum(0)
-    has_feet = np.isfinite(feet).all(-1)[:, None]
+    predicted = _rotate(facing, yaw_rate * dt)
+    w = np.where(np.isfinite(normals[..., 0]), weight, 0.0)  # (S, G)
+    signed = np.where(_dot(normals, predicted[None]) >= 0, w, -w)
+    total = np.einsum("sg,sgc->gc", signed, np.where(w[..., None] > 0, normals, 0.0))
+    has_feet = np.isfinite(feet[:, :1])
     total = total + np.where(has_feet, feet_weight[:, None] * np.where(has_feet, feet, 0.0), 0.0)
     measured = _unit(total)
-    has = np.isfinite(measured).all(-1)
-    new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * np.where(has[:, None], measured, 0.0))
+    has = np.isfinite(measured[:, :1])
+    new = _unit((1 - FACING_GAIN) * predicted + FACING_GAIN * np.where(has, measured, 0.0))
     with np.errstate(invalid="ignore", divide="ignore"):
-        turn = np.arctan2(_dot(facing, new @ _skew(up)), _dot(facing, new)) / dt  # (f x n) . up
+        turn = np.arctan2(_cross(facing, new), _dot(facing, new)) / dt
     rate = np.clip((1 - YAW_RATE_GAIN) * yaw_rate + YAW_RATE_GAIN * turn, -MAX_YAW_RATE, MAX_YAW_RATE)
     rate = np.where(dt > 0, rate, yaw_rate)
-    return (np.where(has[:, None], new, predicted),
-            np.where(has, rate, yaw_rate * YAW_RATE_DECAY))
-
-
-def _rotate(v: np.ndarray, up: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """v (..., 3) turned by angle (...) rad about the unit axis up (3,) (Rodrigues)."""
-    c, s = np.cos(angle)[..., None], np.sin(angle)[..., None]
-    return v * c - (v @ _skew(up)) * s + up * (v @ up)[..., None] * (1 - c)  # up x v = -(v x up)
+    return np.where(has, new, predicted), np.where(has[:, 0], rate, yaw_rate * YAW_RATE_DECAY)
