@@ -12,9 +12,13 @@ compared with the truth through kcapture.evaluation.metrics (what `kcapture eval
   least one sensor tracks it (the simulator's true_states, indexed by true joint, so a back view's
   swapped labels are already corrected), at each fused frame (each other sensor's nearest frame);
 - MPJPE against the best single sensor's (each sensor mapped to world with the true rig);
-- left/right swaps, % of judged person-frames.
+- left/right swaps, % of judged person-frames;
+- left/right decisions (not a target, the cause to look at when a target fails): each view's
+  back decision for each person against the simulator's mirroring (the tracker's own label swap,
+  its ground truth), % of the view-person decisions that differ ("lr wrong").
 Targets on the worst seed of each case: swaps < 0.5 %, rate >= union - 0.3 points,
-MPJPE <= 0.3 x best single sensor. --details prints where the swaps happen (time, motion, person).
+MPJPE <= 0.3 x best single sensor. --details prints where the swaps happen (time, motion, person)
+and the runs of wrong left/right decisions (time, sensor, person, motion, what was decided).
 """
 
 from __future__ import annotations
@@ -65,6 +69,7 @@ class SeedResult:
     swaps: int
     id_switches: int
     ms_per_frame: float
+    lr_wrong: float  # fraction of the view-person left/right decisions against the tracker's
 
     @property
     def gap(self) -> float:
@@ -98,16 +103,68 @@ def swap_moments(take, frames) -> list[tuple[float, int, str, int]]:
     truth, present = interpolate_truth(take.t, take.joints, take.present, t)
     pj, ps = person_tracks(match_bodies(ids, joints, truth, present), joints, states)
     pj = np.where((ps > 0)[..., None], pj, np.nan)
-    choreo = take.choreography
     out = []
     for p in range(truth.shape[1]):
         swapped, _ = swapped_frames(pj[:, p], truth[:, p])
         edges = np.flatnonzero(np.diff(np.concatenate([[0], swapped.astype(int), [0]])))
         for a, b in zip(edges[::2], edges[1::2]):
-            k = int(np.clip((t[a] - choreo.start) / choreo.duration * len(choreo.motions), 0,
-                            len(choreo.motions) - 1))
-            out.append((float(t[a]), p, choreo.motions[k], int(b - a)))
+            out.append((float(t[a]), p, motion_at(take.choreography, t[a]), int(b - a)))
     return out
+
+
+class DecisionCheck:
+    """Wraps a RobustFuser's left/right stage: each tick, each view's back decision for each of its
+    bodies against the simulator's mirroring of that body (found by tracking id), so a failing seed
+    shows which decisions went wrong. `wrong` (t, sensor, person, decided back) per wrong one."""
+
+    def __init__(self, fuser: RobustFuser, take):
+        self.take = take
+        self.judged = 0
+        self.wrong: list[tuple[float, str, int, bool]] = []
+        stage = fuser._correct_leftright
+
+        def checked(tick):
+            stage(tick)
+            self._check(tick)
+
+        fuser._correct_leftright = checked
+
+    def _check(self, tick) -> None:
+        take = self.take
+        for g, group in enumerate(tick.groups):
+            for s, b in group.members:
+                v = tick.views[s]
+                k = int(np.searchsorted(take.capture_world_t[v.name], v.t))  # the view's own frame
+                p = np.flatnonzero(take.tracking_ids[v.name][k] == v.tracking_ids[b])
+                if len(p) != 1:
+                    continue
+                self.judged += 1
+                truth = bool(take.mirrored[v.name][k, p[0]])
+                if bool(tick.back[s, g]) != truth:
+                    self.wrong.append((tick.t, v.name, int(p[0]), not truth))
+
+    @property
+    def rate(self) -> float:
+        return len(self.wrong) / self.judged if self.judged else float("nan")
+
+    def runs(self, period: float) -> list[tuple[float, str, int, bool, int]]:
+        """(t, sensor, person, decided back, frames) of each run of consecutive wrong decisions."""
+        out: list[list] = []
+        last: dict[tuple, list] = {}
+        for t, name, p, back in self.wrong:
+            run = last.get((name, p, back))
+            if run is not None and t - run[-1] < 1.5 * period:
+                run[-1], run[-2] = t, run[-2] + 1
+                continue
+            run = [t, name, p, back, 1, t]
+            out.append(run)
+            last[(name, p, back)] = run
+        return [tuple(r[:5]) for r in out]
+
+
+def motion_at(choreo, t: float) -> str:
+    k = int(np.clip((t - choreo.start) / choreo.duration * len(choreo.motions), 0, len(choreo.motions) - 1))
+    return choreo.motions[k]
 
 
 def run_seed(layout: str, seed: int, duration: float, details: bool) -> SeedResult:
@@ -118,19 +175,27 @@ def run_seed(layout: str, seed: int, duration: float, details: bool) -> SeedResu
     tick_list = ticks(take, sim_rig)
     best = min(single_sensor(take, sim_rig, name).mpjpe.overall for name in sim_rig.names)
     intrinsics = {s.name: s.intrinsics for s in sim_rig.sensors}
-    frames, per_frame = run_fuser_frames(RobustFuser(sim_rig.to_rig(), intrinsics=intrinsics), tick_list)
+    fuser = RobustFuser(sim_rig.to_rig(), intrinsics=intrinsics)
+    check = DecisionCheck(fuser, take)
+    frames, per_frame = run_fuser_frames(fuser, tick_list)
     t, ids, joints, states = fused_arrays(frames)
     r = evaluate("robust", t, ids, joints, states, take.t, take.joints, take.present)
     res = SeedResult(layout, seed, union_rate(take, sim_rig, t), r.tracking.rate, best, r.mpjpe.overall,
-                     r.swap_rate, r.swaps, r.id_switches, 1000 * per_frame)
+                     r.swap_rate, r.swaps, r.id_switches, 1000 * per_frame, check.rate)
     print(f"{layout:<10} seed {seed:3d}  union {100 * res.union:6.2f}  rate {100 * res.rate:6.2f} "
           f"(gap {100 * res.gap:5.2f})  MPJPE {1000 * res.mpjpe_m:5.1f} / best single "
           f"{1000 * res.best_single_m:5.1f} = {res.ratio:5.3f}  swaps {100 * res.swap_rate:5.2f} % "
-          f"({res.swaps})  ids {res.id_switches}  {res.ms_per_frame:5.2f} ms/fr  "
+          f"({res.swaps})  ids {res.id_switches}  lr wrong {100 * res.lr_wrong:4.2f} %  "
+          f"{res.ms_per_frame:5.2f} ms/fr  "
           f"{'ok' if res.ok else 'FAIL'}", flush=True)
     if details and res.swaps:
         for t0, p, motion, n in swap_moments(take, frames):
             print(f"    swapped from t = {t0:6.2f} s, person {p}, {motion}, {n} frames", flush=True)
+    if details:
+        for t0, name, p, back, n in check.runs(1.0 / config.fps):
+            print(f"    left/right wrong from t = {t0:6.2f} s, {name} sees person {p} "
+                  f"({motion_at(take.choreography, t0)}): decided {'back' if back else 'front'}, "
+                  f"{n} frames", flush=True)
     return res
 
 
@@ -161,13 +226,15 @@ def main() -> int:
           f"targets: swaps < {100 * SWAP_MAX:.1f} %, rate >= union - {100 * RATE_GAP_MAX:.1f} points, "
           f"MPJPE <= {MPJPE_RATIO_MAX} x best single sensor")
     print(f"{'layout':<10} {'worst swaps % (seed)':>21} {'worst gap pts (seed)':>21} "
-          f"{'worst MPJPE ratio (seed)':>25} {'seeds ok':>9}")
+          f"{'worst MPJPE ratio (seed)':>25} {'seeds ok':>9} {'worst lr wrong % (seed)':>24}")
     for layout, rs in results.items():
         sw = max(rs, key=lambda r: r.swap_rate)
         gp = max(rs, key=lambda r: r.gap)
         mp = max(rs, key=lambda r: r.ratio)
+        lr = max(rs, key=lambda r: r.lr_wrong)
         print(f"{layout:<10} {100 * sw.swap_rate:14.2f} ({sw.seed:3d}) {100 * gp.gap:14.2f} ({gp.seed:3d}) "
-              f"{mp.ratio:18.3f} ({mp.seed:3d}) {sum(r.ok for r in rs):5d}/{len(rs)}")
+              f"{mp.ratio:18.3f} ({mp.seed:3d}) {sum(r.ok for r in rs):5d}/{len(rs)} "
+              f"{100 * lr.lr_wrong:17.2f} ({lr.seed:3d})")
     print(f"({time.perf_counter() - start:.0f} s)", file=sys.stderr)
     return 0 if all(r.ok for rs in results.values() for r in rs) else 1
 
