@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import socket
+import time
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from conftest import (
 )
 
 from kcapture.formats.fused import frame_from_json
-from kcapture.formats.protocol import FUSED_SENSOR_ID, Frame, decode
+from kcapture.formats.protocol import FUSED_SENSOR_ID, Frame, decode, encode
 from kcapture.formats.recording import read_recording
 from kcapture.live.alignment import AlignerConfig
 from kcapture.live.collector import open_socket
@@ -187,3 +188,135 @@ def test_recent_values_keep_a_bounded_window_and_what_came_since():
         recent.append(float(i))
     assert recent.count == 23 and recent.values() == [18.0, 19.0, 20.0, 21.0, 22.0]
     assert recent.since(20) == [20.0, 21.0, 22.0] and recent.since(23) == [] and len(recent.since(0)) == 5
+
+
+def _mixed_records(seed: int = 11) -> tuple:
+    """(rig, [(arrival_us, datagram)]) of 3 sensors x 2 people at 30 Hz for 4 s with what takes the
+    aligner off its fast path: loss, duplicates, reordering, garbage of every kind, an unknown id,
+    heartbeats, one-body frames, tagged datagrams, a +5 s clock jump and a 0.4 s stall."""
+    from kcapture.formats.protocol import heartbeat, sign_datagram
+
+    rig = make_rig(3)
+    streams = make_streams(rig, duration=4.0, fps=30.0, jitter=0.01, seed=seed, n_people=2)
+    rng = np.random.default_rng(seed)
+    records = []
+    for name, frames in streams.items():
+        for a, f, _ in frames:
+            if rng.random() < 0.05 or (name == "k2" and 101.5 < a < 101.9):  # loss, and k2's stall
+                continue
+            if name == "k1" and f.seq >= 1060:  # k1's clock jumps +5 s, seq running on
+                f = Frame(f.sensor_id, f.seq, f.timestamp_us + 5_000_000, f.kind, f.tracking_ids,
+                          f.positions, f.states)
+            if name == "k2" and f.seq % 7 == 0:  # one body only
+                f = Frame(f.sensor_id, f.seq, f.timestamp_us, f.kind, f.tracking_ids[:1], f.positions[:1],
+                          f.states[:1])
+            data = encode(f)
+            if name == "k0" and f.seq % 5 == 0:
+                data = sign_datagram(data, b"k" * 32)  # tagged: decoded without the tag (no key here)
+            records.append((a, data))
+            if rng.random() < 0.05:
+                records.append((a + rng.uniform(0.001, 0.05), data))  # a duplicate
+            if rng.random() < 0.1:
+                records += [(a + rng.uniform(0, 0.03), g) for g, _ in garbage_datagrams(rng, data)[:3]]
+        records.append((frames[10][0] + 0.001, encode(heartbeat(rig.sensors[name].sensor_id, 1, 0))))
+    records.append((101.0, encode(Frame(9, 1, 1_000_000))))  # an unknown sensor id
+    records.sort(key=lambda r: r[0])
+    return rig, [(round(a * 1e6), d) for a, d in records]
+
+
+def test_batch_boundaries_do_not_change_the_output():
+    """The same records fed one by one (`feed`) and in batches of any size (`feed_records`, as the
+    live receive loop and `kcapture fuse` do) give the same fused lines and the same counters; so
+    does the aligner without its one-pass case for in-line frames."""
+    from kcapture.formats.fused import frame_to_json
+    from kcapture.fusion import make_fuser
+    from kcapture.live.collector import Collector
+    from kcapture.live.sinks import ListSink
+
+    rig, records = _mixed_records()
+    config = AlignerConfig(fps=30.0, latency_s=0.05)
+
+    def run(batch, in_line=True):
+        sink = ListSink()
+        c = Collector(rig, make_fuser("robust", rig), [sink], config)
+        if not in_line:  # the aligner's general path for every frame: its one-pass case must agree
+            c.aligner._push_in_line = lambda *args: False
+        if batch is None:
+            for arrival_us, data in records:
+                c.feed(data, arrival_us)
+        else:
+            c.feed_records(records, batch)
+        c.poll(records[-1][0] * 1e-6 + 2.0)
+        c.flush()
+        return [frame_to_json(f) for f in sink.frames], c.stats().report()
+
+    lines, report = run(None)
+    assert len(lines) > 100 and "k1: received" in report and "clock re-syncs 1" in report
+    assert "malformed:" in report and "duplicate" in report
+    for batch in (1, 5, 64, 256):
+        assert run(batch) == (lines, report), batch
+    assert run(64, in_line=False) == (lines, report)
+
+
+def test_decode_rows_agrees_with_decode():
+    from kcapture.formats.protocol import SLOT_SIZE, ProtocolError, decode_rows, sign_datagram, split_tag
+
+    _, records = _mixed_records(seed=12)
+    rng = np.random.default_rng(5)
+    datagrams = [d for _, d in records] + [sign_datagram(records[0][1], b"x" * 32)[:-3],
+                                           bytes(rng.integers(0, 256, 2039, dtype=np.uint8))]
+    rows = np.empty((len(datagrams), SLOT_SIZE), np.uint8)
+    rows[:] = rng.integers(0, 256, rows.shape, dtype=np.uint8)  # stale bytes beyond each datagram
+    for k, d in enumerate(datagrams):
+        rows[k, :len(d)] = np.frombuffer(d, np.uint8)
+    got = decode_rows(rows, [len(d) for d in datagrams]).frames
+    refused = 0
+    for d, frame in zip(datagrams, got):
+        try:
+            expected = decode(split_tag(d)[0])
+        except ProtocolError:
+            expected = None
+        if expected is None:
+            refused += 1
+            assert frame is None
+        else:
+            assert frame == expected
+            assert frame.positions.dtype == np.float64 and frame.states.shape == (frame.body_count, 25)
+    assert refused > 10
+
+
+def test_a_full_socket_buffer_is_counted():
+    """Datagrams the kernel drops because the socket buffer is full count as `overflow` (Linux)."""
+    import sys
+    import threading
+
+    from kcapture.fusion import make_fuser
+    from kcapture.live.collector import Collector, serve
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the kernel's drop count (SO_RXQ_OVFL) is Linux only")
+    rig = make_rig(2)
+    streams = make_streams(rig, duration=1.0, fps=90.0, seed=8)
+    sock = open_socket("127.0.0.1", 0)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # room for a few datagrams only
+    collector = Collector(rig, make_fuser("mean", rig), [], AlignerConfig(fps=90.0))
+    stop = threading.Event()
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    burst = [encode(f) for _, f, _ in streams["k0"]]
+    for data in burst[:40]:  # while nobody reads: the buffer fills, the kernel drops the rest
+        sender.sendto(data, sock.getsockname())
+    thread = threading.Thread(target=serve, args=(collector, sock, stop))
+    thread.start()
+    for data in burst[40:]:  # then one at a time, read as they come
+        sender.sendto(data, sock.getsockname())
+        time.sleep(0.002)
+    deadline = time.monotonic() + 20.0
+    while collector.datagrams + collector.overflow < len(burst) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    stop.set()
+    thread.join()
+    sender.close()
+    sock.close()
+    stats = collector.stats()
+    assert stats.overflow > 0 and stats.datagrams + stats.overflow == len(burst)
+    assert "socket buffer full" in stats.report()

@@ -10,7 +10,7 @@ import math
 import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import Final
+from typing import Final, NamedTuple
 
 import numpy as np
 
@@ -152,6 +152,78 @@ def decode(data: bytes) -> Frame:
     frame.__dict__.update(sensor_id=sensor_id, seq=seq, timestamp_us=ts, kind=kind_, tracking_ids=ids,
                           positions=positions, states=states)
     return frame
+
+
+# A batch of datagrams in the rows of one (N, SLOT_SIZE) uint8 array (the receive ring): the header
+# fields and the bodies of every row are read at once through one structured view.
+SLOT_SIZE: Final = 2048  # a ring row: the most a receive reads (MAX_DATAGRAM + the tag + 1 = 2039) fits
+_ROW_DTYPE: Final = np.dtype({
+    "names": ["magic", "version", "kind", "sensor_id", "seq", "timestamp_us", "body_count", "flags",
+              "bodies"],
+    "formats": ["<u4", "u1", "u1", "<u2", "<u4", "<u8", "u1", "u1", (BODY_DTYPE, (MAX_BODIES,))],
+    "offsets": [0, 4, 5, 6, 8, 12, 20, 21, HEADER_SIZE], "itemsize": SLOT_SIZE})
+_MAGIC_U32: Final = int.from_bytes(MAGIC, "little")
+
+
+class RowBatch(NamedTuple):
+    """`decode_rows` of N ring rows: frames[k] the Frame of row k or None (refused); tagged[k]: row k
+    carries an auth tag; sensor_id (N,) uint16; positions (N, 6, 25, 3) float64 and states (N, 6, 25)
+    uint8 of every row's six body slots (meaningful for a frame's first body_count bodies)."""
+
+    frames: list[Frame | None]
+    tagged: list[bool]
+    sensor_id: np.ndarray
+    positions: np.ndarray
+    states: np.ndarray
+
+
+def decode_rows(rows: np.ndarray, lengths) -> RowBatch:
+    """Decode the datagrams in `rows` (N, SLOT_SIZE) uint8, row k holding `lengths[k]` bytes, with one
+    structured view and a few numpy operations for the whole batch (no numpy call per row).
+
+    frames[k] is the Frame `decode` gives for row k (a tagged row judged without its tag, as
+    `split_tag` gives it), or None where `decode` would refuse it (`decode` names the reason). The
+    frames' arrays are views of arrays allocated for this batch (never of `rows`, which the caller
+    may reuse at once).
+    """
+    lengths = np.asarray(lengths, np.int64)
+    view = rows.view(_ROW_DTYPE)[:, 0]
+    tagged = ((view["flags"] & AUTH_FLAG) != 0) & (lengths >= HEADER_SIZE + AUTH_TAG_SIZE)
+    size = lengths - AUTH_TAG_SIZE * tagged
+    n = view["body_count"].astype(np.int64)
+    kind = view["kind"]
+    ok = ((size >= HEADER_SIZE) & (view["magic"] == _MAGIC_U32) & (view["version"] == VERSION)
+          & ((kind == Kind.BODY_FRAME) | ((kind == Kind.HEARTBEAT) & (n == 0)))
+          & (n <= MAX_BODIES) & (size == HEADER_SIZE + n * BODY_SIZE))
+    bodies = view["bodies"]
+    states = bodies["states"].copy()
+    with np.errstate(invalid="ignore"):  # the unused bodies of a row are stale bytes, NaN patterns included
+        positions = bodies["positions"].astype(np.float64)
+    used = np.arange(MAX_BODIES) < n[:, None]  # (N, 6): the bodies a row carries
+    bad = (states > 2).any(axis=2) | ~np.isfinite(positions).all(axis=(2, 3))
+    ok &= ~(bad & used).any(axis=1)
+    ids = bodies["tracking_id"].copy()
+    frames: list[Frame | None] = []
+    append = frames.append
+    for good, sensor_id, seq, ts, k, count, i, p, st in zip(
+            ok.tolist(), view["sensor_id"].tolist(), view["seq"].tolist(), view["timestamp_us"].tolist(),
+            kind.tolist(), n.tolist(), ids, positions, states):
+        if not good:
+            append(None)
+            continue
+        frame = _new(Frame)
+        if count == MAX_BODIES:
+            frame.__dict__.update(sensor_id=sensor_id, seq=seq, timestamp_us=ts, kind=_KINDS[k],
+                                  tracking_ids=i, positions=p, states=st)
+        elif count:
+            frame.__dict__.update(sensor_id=sensor_id, seq=seq, timestamp_us=ts, kind=_KINDS[k],
+                                  tracking_ids=i[:count], positions=p[:count], states=st[:count])
+        else:
+            frame.__dict__.update(sensor_id=sensor_id, seq=seq, timestamp_us=ts, kind=_KINDS[k],
+                                  tracking_ids=np.zeros(0, np.uint64), positions=np.zeros((0, N_JOINTS, 3)),
+                                  states=np.zeros((0, N_JOINTS), np.uint8))
+        append(frame)
+    return RowBatch(frames, tagged.tolist(), view["sensor_id"], positions, states)
 
 
 def heartbeat(sensor_id: int, seq: int, timestamp_us: int) -> Frame:

@@ -51,7 +51,7 @@ from typing import Final
 
 from kcapture.formats.protocol import Frame, seq_delta
 from kcapture.formats.rig import Rig
-from kcapture.live.clock import ClockHealth, Held, SensorClock, find_cluster
+from kcapture.live.clock import BUCKET_S, ClockHealth, Held, SensorClock, find_cluster
 
 log = logging.getLogger(__name__)
 
@@ -193,6 +193,10 @@ class Aligner:
         if tr.dropped:
             tr.clock_dropped += 1
             return ticks
+        if self._push_in_line(tr, frame, arrival_s):
+            if not self._pending and name != self.main and self._active(self._tracks[self.main], arrival_s):
+                return ticks
+            return ticks + self._step(arrival_s)
         was_locked = tr.clock.locked
         accepted = self._check(tr, frame, arrival_s)
         inserted = bool(accepted)
@@ -209,6 +213,76 @@ class Aligner:
         if not self._pending and name != self.main and self._active(self._tracks[self.main], arrival_s):
             return ticks  # this frame neither completes a tick nor moves the horizon
         return ticks + self._step(arrival_s)
+
+    def _push_in_line(self, tr: _Track, frame: Frame, arrival: float) -> bool:
+        """The common case of `push`, in one pass: a trusted clock with nothing held, a frame in line
+        with it, no pause, in the same lag bucket as the sensor's previous frame, the sensor active;
+        then what `_check`, `_note` and `_insert` do, in the same order with the same arithmetic (the
+        decisions are those of the general path). False (nothing changed) for any other case."""
+        c = tr.clock
+        if not c.locked or c.held or tr.inactive_seen:
+            return False
+        ts_us = frame.timestamp_us
+        ref, b = c.ref, c._bucket
+        if ref is None or b is None or not ts_us > ref[1]:
+            return False
+        gap = (ts_us - ref[1]) * 1e-6
+        if gap >= self.config.jump_threshold_s or math.floor(arrival / BUCKET_S) > b[0]:
+            return False  # a pause to log, or a lag bucket to close (the drift fit): the general path
+        ts = ts_us * 1e-6
+        t = ts + c.offset + (c.C + (c.delta or 0.0) * (ts - c.anchor_ts))  # c.world(ts)
+        floor = min(c._floor_done, b[3])  # c.floor()
+        if not -self._tol <= arrival - t - floor <= self._late_tol:
+            return False
+        # _note -> SensorClock.note, within the open bucket
+        c.frames_missing += max(0, round(gap / c.period) - 1)
+        c.ref = (frame.seq, ts_us, t)
+        c.latest_ts = ts
+        raw = arrival - (ts + c.offset)
+        lag = arrival - t
+        if raw < b[1]:
+            b[1], b[2] = raw, arrival
+        b[3] = min(b[3], lag)
+        # _insert
+        if arrival > tr.last_arrival:
+            tr.last_arrival = arrival
+        last = tr.last_arrival
+        event = last + self.config.inactive_after_s
+        if event < self._next_event:
+            self._next_event = event
+        lags = tr.lag
+        while lags and lags[-1][1] >= lag:
+            lags.pop()
+        lags.append((arrival, lag))
+        start = last - self.config.lag_window_s
+        while lags and lags[0][0] < start:
+            lags.popleft()
+        mins = self._lag_mins
+        mins[tr.name] = lags[0][1] if lags else math.inf  # tr.lag_min(last, lag_window_s)
+        if self.main in mins and self._active(self._tracks[self.main], last):
+            self._lag_est = mins[self.main]
+        else:
+            self._lag_est = min(mins.values())
+        if self._last_emitted is not None and t < self._last_emitted - EPS_S:
+            tr.late += 1
+            return True
+        times = tr.times
+        if not times or t >= times[-1]:
+            times.append(t)
+            tr.items.append((arrival, frame))
+        else:
+            i = bisect.bisect_right(times, t)
+            times.insert(i, t)
+            tr.items.insert(i, (arrival, frame))
+        if len(times) > self.config.buffer_frames:
+            del times[0], tr.items[0]
+        if t > tr.latest_t:
+            tr.latest_t = t
+        tr.aligned += 1
+        if tr.name == self.main:
+            self._anchor = t if self._anchor is None else max(self._anchor, t)
+            self._next_cache = None  # the next tick may snap to this frame
+        return True
 
     def advance(self, now: float) -> list[Tick]:
         """Process the time-driven events up to `now`: deadlines, sensors going inactive."""
@@ -548,19 +622,22 @@ class Aligner:
         t = self._pending.popleft()
         half = self.config.period / 2 + EPS_S
         frames, frame_t, arrivals = {}, {}, []
+        bisect_left = bisect.bisect_left
         for name, tr in self._tracks.items():
-            if tr.dropped or not tr.times:
+            times = tr.times
+            if tr.dropped or not times:
                 continue
-            i = bisect.bisect_left(tr.times, t)
-            best = min((j for j in (i - 1, i) if 0 <= j < len(tr.times)), key=lambda j: abs(tr.times[j] - t))
-            if abs(tr.times[best] - t) <= half:
+            # the frame nearest t: of the two around it, the earlier one on a tie
+            i = bisect_left(times, t)
+            best = i - 1 if i == len(times) or (i and abs(times[i - 1] - t) <= abs(times[i] - t)) else i
+            if abs(times[best] - t) <= half:
                 arrival, frame = tr.items[best]
-                frames[name], frame_t[name] = frame, tr.times[best]
+                frames[name], frame_t[name] = frame, times[best]
                 arrivals.append(arrival)
                 tr.used += 1
-            cut = bisect.bisect_left(tr.times, t - EPS_S)
+            cut = bisect_left(times, t - EPS_S)
             if cut:
-                del tr.times[:cut], tr.items[:cut]
+                del times[:cut], tr.items[:cut]
         tick = Tick(self._count, t, frames, frame_t, ready_s, max(arrivals) if arrivals else math.nan, reason)
         self._count += 1
         self._last_emitted = t

@@ -11,8 +11,10 @@ Drop reasons: every `ProtocolError.reason` (malformed), `unknown_sensor`, `addre
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
+import os
 import select
 import socket
 import struct
@@ -20,7 +22,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -31,8 +33,10 @@ from kcapture.formats.protocol import (
     AUTH_FLAG_OFFSET,
     AUTH_TAG_SIZE,
     MAX_DATAGRAM,
+    SLOT_SIZE,
     ProtocolError,
     decode,
+    decode_rows,
     seq_delta,
     split_tag,
     verify_tag,
@@ -41,14 +45,16 @@ from kcapture.formats.rig import Rig
 from kcapture.fusion import Fuser, SensorView
 from kcapture.live.alignment import RESTART_S, Aligner, AlignerConfig, Tick
 from kcapture.live.clock import ClockHealth
-from kcapture.skeleton import TrackingState
+from kcapture.skeleton import MAX_BODIES, N_JOINTS, TrackingState
 
 log = logging.getLogger(__name__)
 
 RECENT_LATENCIES: Final = 100_000  # latencies kept for the percentiles: the last hour at 30 Hz
 
 DUP_WINDOW = 1024  # seq numbers remembered per sensor for duplicate detection
-RCVBUF_BYTES = 8 * 1024 * 1024  # asked of the kernel; absorbs bursts while a tick is being fused
+RCVBUF_BYTES = 32 * 1024 * 1024  # asked of the kernel; absorbs bursts while a tick is fused (or the
+# collector is descheduled): about 5 s of a studio's 300 datagrams/s, 0.2 s at 60,000/s
+RING_SLOTS = 128  # datagrams read from the socket per receive at most, and fed as one batch
 # Per-source counters are bounded: a flood from forged source addresses (or sensor ids) counts the
 # first MAX_COUNTED_KEYS by name and the rest in one "other" bucket; a report line names at most
 # REPORT_KEYS of them.
@@ -77,33 +83,68 @@ def _capped_items(items: dict, other, name_other: str) -> str:
     return text + f"{', ' if text else ''}{name_other} ({rest})" if rest else text
 
 
-def tick_views(tick: Tick, rig: Rig) -> list[SensorView]:
+def tick_views(tick: Tick, rig: Rig, poses: RigPoses | None = None) -> list[SensorView]:
     """The tick's frames as SensorViews in the world frame, in rig order; NotTracked joints are NaN.
 
-    All sensors' bodies are mapped in one batch (B_total, 25, 3): a tick costs a few numpy calls,
-    not a few per sensor.
+    Frames decoded by `Collector.feed_batch` carry their world-frame joints already (mapped for the
+    whole batch at once, `_WORLD`); the others are mapped here, all sensors' bodies in one batch
+    (B_total, 25, 3), with the same arithmetic (`RigPoses.to_world`). `poses`: `RigPoses(rig)`,
+    computed once by a caller that maps many ticks.
     """
-    names = list(tick.frames)
-    if not names:
+    frames = tick.frames
+    if not frames:
         return []
-    frames = [tick.frames[n] for n in names]
-    counts = [f.body_count for f in frames]
-    T = np.stack([rig.sensors[n].T_world_from_sensor for n in names])
-    T = T[np.repeat(np.arange(len(names)), counts)]
-    positions = np.concatenate([f.positions for f in frames])
-    states = np.concatenate([f.states for f in frames])
-    joints = positions @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]  # transforms.apply, batched
-    joints[states == TrackingState.NotTracked] = np.nan
-    views, k = [], 0
-    for name, frame, n in zip(names, frames, counts):
-        s = rig.sensors[name]
+    poses = poses or RigPoses(rig)
+    names = list(frames)
+    fs = list(frames.values())
+    mapped = [f.__dict__.get(_WORLD) for f in fs]
+    if any(m is None for m in mapped):
+        counts = [len(f.tracking_ids) for f in fs]
+        rows = np.repeat([poses.index[n] for n in names], counts)
+        joints = poses.to_world(np.concatenate([f.positions for f in fs]),
+                                np.concatenate([f.states for f in fs]), rows)
+        mapped = np.split(joints, np.cumsum(counts)[:-1])
+    views = []
+    frame_t, sensors = tick.frame_t, poses.sensors
+    for name, frame, joints in zip(names, fs, mapped):
+        s = sensors[name]
         view = _new(SensorView)  # SensorView(...) without the frozen dataclass __init__: the same fields
-        view.__dict__.update(sensor_id=s.sensor_id, name=name, t=tick.frame_t[name],
-                             tracking_ids=frame.tracking_ids, joints=joints[k:k + n], states=frame.states,
+        view.__dict__.update(sensor_id=s.sensor_id, name=name, t=frame_t[name],
+                             tracking_ids=frame.tracking_ids, joints=joints, states=frame.states,
                              T_world_from_sensor=s.T_world_from_sensor)
         views.append(view)
-        k += n
     return views
+
+
+_WORLD: Final = "_joints_world"  # the Frame attribute (outside its fields) of its world-frame joints
+
+
+class RigPoses:
+    """The rig's sensor poses for mapping joints to the world frame: `index` name -> row in rig order,
+    `sensors` name -> SensorCalib, and per row the rotation's transpose and the translation."""
+
+    def __init__(self, rig: Rig):
+        self.sensors = dict(rig.sensors)
+        self.index = {name: i for i, name in enumerate(self.sensors)}
+        T = np.stack([s.T_world_from_sensor for s in self.sensors.values()])
+        self.RT = np.ascontiguousarray(np.swapaxes(T[:, :3, :3], 1, 2))  # (S, 3, 3): x_world = x @ RT + t
+        self.t = T[:, :3, 3].copy()  # (S, 3)
+        self.by_id = np.zeros(65536, np.intp)  # sensor_id -> row (0 for ids not in the rig)
+        for name, s in self.sensors.items():
+            self.by_id[s.sensor_id] = self.index[name]
+
+    def to_world(self, positions: np.ndarray, states: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """positions (B, 25, 3) sensor metres of bodies seen by sensors `rows` (B,) -> world metres
+        (B, 25, 3), NaN where `states` (B, 25) is NotTracked.
+
+        One stacked matmul of every body's (25, 3) by its sensor's (3, 3): a body's result is that of
+        its own product, whatever else is in the stack, so a batch of datagrams mapped at once gives
+        the same joints as a tick mapped on its own (tests/test_collector.py checks it).
+        """
+        with np.errstate(all="ignore"):  # a batch's unused body slots hold stale bytes
+            joints = positions @ self.RT[rows] + self.t[rows][:, None]
+        joints[states == TrackingState.NotTracked] = np.nan
+        return joints
 
 
 _new = object.__new__
@@ -138,6 +179,7 @@ class CollectorStats:
     processing_p50_s: float  # from the moment a tick was due to its output (beyond the alignment wait)
     processing_p99_s: float
     failed_sinks: dict[str, str] = field(default_factory=dict)  # sink -> the error that disabled it
+    overflow: int = 0  # datagrams the kernel dropped before the collector read them (socket buffer full)
 
     @property
     def dropped_total(self) -> int:
@@ -161,6 +203,9 @@ class CollectorStats:
         if self.address:
             lines.append("  outside the address allowlist: "
                          + _capped_items(self.address, OTHER_ADDRESSES, OTHER_ADDRESSES))
+        if self.overflow:
+            lines.append(f"  socket buffer full: {self.overflow} datagrams dropped by the kernel before "
+                         "the collector read them")
         if self.failed_sinks:
             lines.append("  sinks disabled after an error: " + "; ".join(
                 f"{k}: {v}" for k, v in self.failed_sinks.items()))
@@ -225,12 +270,14 @@ class Collector:
 
     def __post_init__(self):
         self.aligner = Aligner(self.rig, self.config)
+        self._poses = RigPoses(self.rig)
         self._by_id = {s.sensor_id: s for s in self.rig.sensors.values()}
         self._allowed_any = (set().union(*(s.address for s in self.rig.sensors.values()))
                              if all(s.address for s in self.rig.sensors.values()) else None)
         self._seq = {name: _SeqWindow() for name in self.rig.sensors}
         self._restart_frames = int(RESTART_S * self.config.fps)
         self.datagrams = 0
+        self.overflow = 0  # set by serve from the kernel's drop count (SO_RXQ_OVFL)
         self.malformed: Counter = Counter()
         self.unknown: Counter = Counter()
         self.address: Counter = Counter()
@@ -248,16 +295,61 @@ class Collector:
         """One datagram that arrived at `arrival_us` (collector clock, microseconds) from address
         `source` (None: no address check, as offline) and UDP `port`. Returns the number of fused
         frames written."""
-        self.datagrams += 1
-        arrival_s = arrival_us * 1e-6
         if len(data) > AUTH_FLAG_OFFSET and data[AUTH_FLAG_OFFSET] & AUTH_FLAG:
             body, tag = split_tag(data)
         else:  # what split_tag returns for an untagged datagram, without the call
             body, tag = data, None
         try:
-            frame = decode(body)
+            frame, reason = decode(body), None
         except ProtocolError as e:
             frame, reason = None, e.reason
+        return self._accept(frame, reason, data, tag, arrival_us, source, port)
+
+    def feed_batch(self, rows: np.ndarray, lengths: Sequence[int], arrivals_us: Sequence[int],
+                   sources: Sequence[str] | None = None, ports: Sequence[int] | None = None) -> int:
+        """Datagrams in arrival order, row k of `rows` (N, SLOT_SIZE) uint8 holding `lengths[k]` bytes
+        that arrived at `arrivals_us[k]` from `sources[k]`, `ports[k]` (None: no address check):
+        the same decisions as `feed` on each in turn, whatever the batch boundaries, with the decoding
+        done for the whole batch at once (`decode_rows`); a row it does not accept goes through `feed`
+        (which names the reason). Returns the number of fused frames written."""
+        count = len(lengths)
+        if not count:
+            return 0
+        rows = rows[:count]
+        frames, tagged, sensor_ids, positions, states = decode_rows(rows, lengths)
+        # every row's bodies in the world frame at once (the rows refused or of unknown ids are not used)
+        bodies = (count * MAX_BODIES, N_JOINTS)
+        sensor_rows = np.repeat(self._poses.by_id[sensor_ids], MAX_BODIES)
+        world = self._poses.to_world(positions.reshape(*bodies, 3), states.reshape(bodies),
+                                     sensor_rows).reshape(positions.shape)
+        world.flags.writeable = False  # shared by the frame's views: a fuser must not write into them
+        for frame, w in zip(frames, world):
+            if frame is not None:
+                frame.__dict__[_WORLD] = w[:len(frame.tracking_ids)]
+        lengths = list(lengths)
+        arrivals = [int(a) for a in arrivals_us]
+        need_data = self.recorder is not None or bool(self.agents) or self.auth_key is not None
+        accept, by_id, written = self._accept, self._by_id, 0
+        for k, frame in enumerate(frames):
+            source = sources[k] if sources is not None else None
+            port = ports[k] if ports is not None else None
+            if frame is None or frame.sensor_id not in by_id:  # malformed or unknown: the general path
+                written += self.feed(rows[k, :lengths[k]].tobytes(), arrivals[k], source, port)
+                continue
+            if need_data:
+                data = rows[k, :lengths[k]].tobytes()
+                tag = data[-AUTH_TAG_SIZE:] if tagged[k] else None
+            else:
+                data = tag = None
+            written += accept(frame, None, data, tag, arrivals[k], source, port)
+        return written
+
+    def _accept(self, frame, reason: str | None, data: bytes | None, tag: bytes | None, arrival_us: int,
+                source: str | None, port: int | None) -> int:
+        """The checks after decoding (`frame`, or None and the malformed `reason`), then the aligner.
+        `data` (the datagram, for the recorder and the studio checks) may be None when neither is on."""
+        self.datagrams += 1
+        arrival_s = arrival_us * 1e-6
         sensor = self._by_id.get(frame.sensor_id) if frame is not None else None
         if source is not None and (sensor.address if sensor is not None else self._allowed_any):
             allowed = sensor.address if sensor is not None else self._allowed_any
@@ -290,6 +382,30 @@ class Collector:
             self._record(arrival_us, data, refused=False)
         ticks = self.aligner.push(name, frame, arrival_s)
         return self._handle(ticks) if ticks else 0
+
+    def feed_records(self, records: Iterable[tuple[int, bytes]], batch: int = 256) -> int | None:
+        """`feed` every (arrival_us, datagram) of `records` in order, `batch` at a time through
+        `feed_batch` (the same decisions); returns the last arrival_us (None when there was none)."""
+        rows = np.empty((batch, SLOT_SIZE), np.uint8)
+        lengths: list[int] = []
+        arrivals: list[int] = []
+        last = None
+        for arrival_us, data in records:
+            last = arrival_us
+            size = len(data)
+            if size > SLOT_SIZE:  # longer than any datagram a live receive reads: the general path
+                self.feed_batch(rows, lengths, arrivals)
+                lengths, arrivals = [], []
+                self.feed(data, arrival_us)
+                continue
+            rows[len(lengths), :size] = np.frombuffer(data, np.uint8)
+            lengths.append(size)
+            arrivals.append(arrival_us)
+            if len(lengths) == batch:
+                self.feed_batch(rows, lengths, arrivals)
+                lengths, arrivals = [], []
+        self.feed_batch(rows, lengths, arrivals)
+        return last
 
     def _advance(self, arrival_s: float) -> int:
         ticks = self.aligner.advance(arrival_s)
@@ -336,7 +452,7 @@ class Collector:
         if self.max_frames is not None:
             ticks = ticks[:max(0, self.max_frames - self.fused)]
         for tick in ticks:
-            fused = self.fuser.step(tick.index, tick.t, tick_views(tick, self.rig))
+            fused = self.fuser.step(tick.index, tick.t, tick_views(tick, self.rig, self._poses))
             self._write(fused)
             self.fused += 1
             self.ticks_by_reason[tick.reason] += 1
@@ -385,7 +501,8 @@ class Collector:
         return CollectorStats(self.datagrams, dict(self.malformed), dict(self.unknown), dict(self.address),
                               sensors, self.fused, dict(self.ticks_by_reason),
                               pct(self.latencies, 50), pct(self.latencies, 99),
-                              pct(self.processing, 50), pct(self.processing, 99), self.failed_sinks)
+                              pct(self.processing, 50), pct(self.processing, 99), self.failed_sinks,
+                              self.overflow)
 
 
 class RecentValues:
@@ -419,16 +536,26 @@ def now_us() -> int:
 
 
 def open_socket(host: str, port: int) -> socket.socket:
-    """A bound UDP socket with a large receive buffer; port 0 picks a free port."""
+    """A bound UDP socket with a large receive buffer (RCVBUF_BYTES where the kernel allows it: beyond
+    net.core.rmem_max only with CAP_NET_ADMIN); port 0 picks a free port."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_RCVBUFFORCE, RCVBUF_BYTES)
+    except OSError:  # unprivileged: the kernel caps the request at rmem_max
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
     sock.bind((host, port))
     return sock
 
 
-# Linux: the kernel stamps each datagram on arrival (CLOCK_REALTIME, struct timespec of two int64).
+# Linux: the kernel stamps each datagram on arrival (CLOCK_REALTIME, struct timespec of two int64),
+# and with SO_RXQ_OVFL tells how many datagrams the socket dropped so far (its buffer full; u32).
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)
+_SO_RCVBUFFORCE = getattr(socket, "SO_RCVBUFFORCE", 33)
 _TIMESPEC = struct.Struct("qq")
+_CMSG_HEADER = 16  # cmsghdr on LP64: size_t cmsg_len, int level, int type
+_CONTROL = 64  # control bytes per datagram: a timespec cmsg (32) and a drop-count cmsg (24)
+_MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
 
 
 def _enable_kernel_stamps(sock: socket.socket) -> bool:
@@ -438,7 +565,164 @@ def _enable_kernel_stamps(sock: socket.socket) -> bool:
         sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
     except OSError:
         return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
+    except OSError:
+        pass
     return True
+
+
+class _Received:
+    """What one `receive()` read: `count` datagrams in `rows[:count]` (a preallocated ring of
+    RING_SLOTS rows, reused by the next receive), their lengths, kernel stamps (CLOCK_REALTIME ns, or
+    -1 where none), source addresses and ports, and the socket's drop count (-1: not told)."""
+
+    def __init__(self, slots: int):
+        self.rows = np.empty((slots, SLOT_SIZE), np.uint8)
+        self.size = MAX_DATAGRAM + AUTH_TAG_SIZE + 1  # one byte more than the largest valid datagram
+        self.count = 0
+        self.lengths: list[int] = []
+        self.stamps_ns = np.full(slots, -1, np.int64)
+        self.sources: list[str] = []
+        self.ports: list[int] = []
+        self.overflow = -1
+
+
+class _LoopReceiver(_Received):
+    """Any platform: `recvmsg_into` datagram after datagram into the ring, until the socket is empty."""
+
+    def __init__(self, sock: socket.socket, slots: int, stamps: bool):
+        super().__init__(slots)
+        self._recv = sock.recvmsg_into
+        self._views = [memoryview(row)[:self.size] for row in self.rows]
+        self._ancillary = 64 if stamps else 0
+
+    def receive(self) -> int:
+        lengths, sources, ports, stamps = [], [], [], self.stamps_ns
+        recv, ancillary, sol = self._recv, self._ancillary, socket.SOL_SOCKET
+        for view in self._views:
+            try:
+                nbytes, anc, _, addr = recv([view], ancillary)
+            except BlockingIOError:
+                break
+            stamp = -1
+            for level, kind, payload in anc:
+                if level != sol:
+                    continue
+                if kind == _SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(payload)
+                    stamp = sec * 1_000_000_000 + nsec
+                elif kind == _SO_RXQ_OVFL and len(payload) >= 4:
+                    self.overflow = max(self.overflow, int.from_bytes(payload[:4], sys.byteorder))
+            stamps[len(lengths)] = stamp
+            lengths.append(nbytes)
+            sources.append(addr[0])
+            ports.append(addr[1])
+        self.count, self.lengths, self.sources, self.ports = len(lengths), lengths, sources, ports
+        return self.count
+
+
+class _MmsgReceiver(_Received):
+    """Linux, IPv4: one `recvmmsg` system call reads up to RING_SLOTS datagrams into the ring (no Python
+    per datagram); lengths, stamps, drop counts and addresses are read with numpy from the message
+    headers, control buffers and sockaddr_in buffers."""
+
+    def __init__(self, sock: socket.socket, slots: int):
+        import ctypes
+
+        super().__init__(slots)
+        c = ctypes
+
+        class IoVec(c.Structure):
+            _fields_ = [("iov_base", c.c_void_p), ("iov_len", c.c_size_t)]
+
+        class MsgHdr(c.Structure):
+            _fields_ = [("msg_name", c.c_void_p), ("msg_namelen", c.c_uint32), ("msg_iov", c.c_void_p),
+                        ("msg_iovlen", c.c_size_t), ("msg_control", c.c_void_p),
+                        ("msg_controllen", c.c_size_t), ("msg_flags", c.c_int)]
+
+        class MMsgHdr(c.Structure):
+            _fields_ = [("msg_hdr", MsgHdr), ("msg_len", c.c_uint)]
+
+        libc = c.CDLL(None, use_errno=True)
+        self._fn = libc.recvmmsg
+        self._fn.argtypes = [c.c_int, c.c_void_p, c.c_uint, c.c_int, c.c_void_p]
+        self._fn.restype = c.c_int
+        self._errno = c.get_errno
+        self._fd, self._slots = sock.fileno(), slots
+        self._names = np.zeros((slots, 16), np.uint8)  # struct sockaddr_in
+        self._control = np.zeros((slots, _CONTROL), np.uint8)
+        self._iov = (IoVec * slots)()
+        self._msgs = (MMsgHdr * slots)()
+        for i in range(slots):
+            self._iov[i].iov_base = self.rows.ctypes.data + i * SLOT_SIZE
+            self._iov[i].iov_len = self.size
+            h = self._msgs[i].msg_hdr
+            h.msg_name = self._names.ctypes.data + 16 * i
+            h.msg_iov = c.addressof(self._iov) + i * c.sizeof(IoVec)
+            h.msg_iovlen = 1
+            h.msg_control = self._control.ctypes.data + _CONTROL * i
+        hdr = MMsgHdr.msg_hdr.offset
+        fields = np.dtype({"names": ["namelen", "controllen", "len"],
+                           "formats": ["u4", np.dtype(f"u{c.sizeof(c.c_size_t)}"), "u4"],
+                           "offsets": [hdr + MsgHdr.msg_namelen.offset, hdr + MsgHdr.msg_controllen.offset,
+                                       MMsgHdr.msg_len.offset], "itemsize": c.sizeof(MMsgHdr)})
+        self._fields = np.frombuffer(self._msgs, fields)
+        self._address_names: dict[int, str] = {}
+
+    def receive(self) -> int:
+        f = self._fields
+        f["namelen"] = 16
+        f["controllen"] = _CONTROL
+        r = self._fn(self._fd, self._msgs, self._slots, _MSG_DONTWAIT, None)
+        if r < 0:
+            err = self._errno()
+            if err in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EINTR):
+                r = 0
+            else:
+                raise OSError(err, os.strerror(err))
+        self.count = r
+        if not r:
+            self.lengths, self.sources, self.ports = [], [], []
+            return 0
+        self.lengths = f["len"][:r].tolist()
+        ctl = self._control[:r]
+        filled = f["controllen"][:r].astype(np.int64)
+        stamps = np.full(r, -1, np.int64)
+        for at in (0, 32):  # the kernel writes the stamp (32 bytes) first, then the drop count
+            head = ctl[:, at:at + _CMSG_HEADER].copy().view(np.int32)  # (r, 4): len (2 ints), level, type
+            here = (filled >= at + _CMSG_HEADER + 4) & (head[:, 2] == socket.SOL_SOCKET)
+            is_stamp = here & (head[:, 3] == _SO_TIMESTAMPNS) & (filled >= at + 32)
+            if is_stamp.any():
+                ts = ctl[:, at + 16:at + 32].copy().view(np.int64)
+                stamps = np.where(is_stamp, ts[:, 0] * 1_000_000_000 + ts[:, 1], stamps)
+            is_drops = here & (head[:, 3] == _SO_RXQ_OVFL)
+            if is_drops.any():
+                drops = ctl[:, at + 16:at + 20].copy().view(np.uint32)[:, 0]
+                self.overflow = max(self.overflow, int(drops[is_drops].max()))
+        self.stamps_ns[:r] = stamps
+        names = self._names[:r]
+        self.ports = (names[:, 2].astype(np.int64) * 256 + names[:, 3]).tolist()
+        known = self._address_names
+        out = []
+        for a in names[:, 4:8].copy().view(">u4")[:, 0].tolist():
+            name = known.get(a)
+            if name is None:
+                name = socket.inet_ntoa(a.to_bytes(4, "big"))
+                if len(known) < 4096:  # bounded under a flood of forged source addresses
+                    known[a] = name
+            out.append(name)
+        self.sources = out
+        return r
+
+
+def _receiver(sock: socket.socket, stamps: bool, slots: int = RING_SLOTS) -> _Received:
+    if sys.platform.startswith("linux") and sock.family == socket.AF_INET:
+        try:
+            return _MmsgReceiver(sock, slots)
+        except (OSError, AttributeError):  # no recvmmsg in this libc
+            pass
+    return _LoopReceiver(sock, slots, stamps)
 
 
 def serve(collector: Collector, sock: socket.socket, stop: threading.Event | None = None,
@@ -448,54 +732,47 @@ def serve(collector: Collector, sock: socket.socket, stop: threading.Event | Non
     """Receive on `sock` until `stop` is set, `frames` fused frames were written or `duration_s`
     passed. `on_status` is called about every `status_every_s` (the status line).
 
-    Arrival times are the kernel's receive stamps where available (Linux), so time spent queued in
-    the socket while a tick is being fused counts in the latency; they never go back before an
-    earlier arrival or poll, so a replay of the recorded arrivals takes the same decisions.
-    Ctrl-C propagates; the caller flushes and closes.
+    The socket is drained in batches: whatever it holds, up to RING_SLOTS datagrams, is read into a
+    preallocated ring (one `recvmmsg` call on Linux) and fed with `Collector.feed_batch`; `poll()`
+    waits only when the socket is empty. Arrival times are the kernel's receive stamps where available
+    (Linux), so time spent queued in the socket while a tick is being fused counts in the latency;
+    they never go back before an earlier arrival or poll, so a replay of the recorded arrivals takes
+    the same decisions. Datagrams the kernel dropped because the socket buffer was full are counted
+    (`CollectorStats.overflow`, Linux). Ctrl-C propagates; the caller flushes and closes.
     """
     stop = stop or threading.Event()
-    # Non-blocking: the socket is drained datagram after datagram without the poll() that a socket
-    # timeout costs before every recv; poll() waits only when it is empty.
     sock.setblocking(False)
     poller = select.poll()
     poller.register(sock, select.POLLIN)
     wait, poll_ms = poller.poll, max(1, round(poll_s * 1000))
-    stamps = _enable_kernel_stamps(sock)
+    rx = _receiver(sock, _enable_kernel_stamps(sock))
     offset_ns = time.time_ns() - time.monotonic_ns()
     start = last_status = time.monotonic()
     floor_us = 0
-    size = MAX_DATAGRAM + AUTH_TAG_SIZE + 1
-    recvmsg, recvfrom, feed, monotonic, monotonic_ns = (sock.recvmsg, sock.recvfrom, collector.feed,
-                                                        time.monotonic, time.monotonic_ns)
-    sol, kind_ns, unpack = socket.SOL_SOCKET, _SO_TIMESTAMPNS, _TIMESPEC.unpack_from
-    stamp_size = _TIMESPEC.size
+    receive, feed_batch = rx.receive, collector.feed_batch
+    monotonic, monotonic_ns = time.monotonic, time.monotonic_ns
     while not stop.is_set():
-        try:
-            if stamps:
-                data, ancillary, _, addr = recvmsg(size, 64)
-                arrival = monotonic_ns() // 1000  # now_us()
-                for level, kind, payload in ancillary:  # the kernel's stamp, if any
-                    if level == sol and kind == kind_ns and len(payload) >= stamp_size:
-                        sec, nsec = unpack(payload)
-                        arrival = min(arrival, (sec * 1_000_000_000 + nsec - offset_ns) // 1000)
-                        break
-            else:
-                data, addr = recvfrom(size)
-                arrival = monotonic_ns() // 1000
-            if arrival > floor_us:
-                floor_us = arrival
-            feed(data, floor_us, addr[0], addr[1])
-        except BlockingIOError:
-            if not wait(poll_ms):
-                floor_us = max(floor_us, int(monotonic() * 1e6))
-                collector.poll(floor_us * 1e-6)
+        n = receive()
+        if n:
+            now = monotonic_ns() // 1000  # now_us()
+            stamps = rx.stamps_ns[:n]
+            arrivals = np.where(stamps >= 0, np.minimum((stamps - offset_ns) // 1000, now), now)
+            arrivals[0] = max(arrivals[0], floor_us)
+            arrivals = np.maximum.accumulate(arrivals)
+            floor_us = int(arrivals[-1])
+            if rx.overflow > collector.overflow:
+                collector.overflow = rx.overflow
+            feed_batch(rx.rows, rx.lengths, arrivals.tolist(), rx.sources, rx.ports)
+        elif not wait(poll_ms):
+            floor_us = max(floor_us, int(monotonic() * 1e6))
+            collector.poll(floor_us * 1e-6)
         if frames is not None and collector.fused >= frames:
             return
-        now = monotonic()
-        if duration_s is not None and now - start >= duration_s:
+        now_s = monotonic()
+        if duration_s is not None and now_s - start >= duration_s:
             return
-        if now - last_status >= status_every_s:
-            last_status = now
+        if now_s - last_status >= status_every_s:
+            last_status = now_s
             offset_ns = time.time_ns() - time.monotonic_ns()  # follows NTP adjustments
             if on_status is not None:
                 on_status()

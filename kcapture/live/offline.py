@@ -64,10 +64,7 @@ def fuse_records(records: Iterable[tuple[int, bytes]], rig: Rig, fusion: str | N
     if wrap_fuser is not None:
         fuser = wrap_fuser(fuser)
     collector = Collector(rig, fuser, [*kept, *sinks], config or AlignerConfig())
-    last_us = None
-    for arrival_us, data in records:
-        collector.feed(data, arrival_us)
-        last_us = arrival_us
+    last_us = collector.feed_records(records)
     if last_us is not None:  # as live after the senders stop: the world clock ticks on until all are silent
         cfg = collector.config
         collector.poll(last_us * 1e-6 + cfg.inactive_after_s + cfg.latency_s + 1e-3)
