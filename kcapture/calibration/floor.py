@@ -8,7 +8,10 @@ Kinect's own axes, levelled. BVH files and robots assume this (floor at y = 0, +
 
 Points are (N, 3) metres in the world frame; transforms (4, 4) float64. `level_with_floor` is the stage
 on a session's clouds, cross-checked with each device's own floor plane where the capture saved it
-(`<sensor>/extrinsics/floor_plane.yaml`).
+(`<sensor>/extrinsics/floor_plane.yaml`, the Kinect's FloorClipPlane in its sensor frame): per sensor
+the angle between the normals and the difference of the sensor's height above each, logged; beyond
+FLOOR_AGREE_DEG or FLOOR_AGREE_M a warning naming the sensor; refused (CalibrationError) only when two
+or more devices agree with each other and all disagree with the depth (`devices_against_depth`).
 """
 
 from __future__ import annotations
