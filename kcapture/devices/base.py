@@ -93,7 +93,9 @@ class Device(ABC):
         """The next IR frame (if `ir`) and `n_depth` consecutive depth frames."""
 
     def floor_plane(self) -> np.ndarray | None:
-        """The latest floor plane (4,) in the sensor frame, or None."""
+        """The device's latest floor plane (4,) in the sensor frame, (a, b, c) the unit normal up and d
+        the sensor's height (the Kinect's FloorClipPlane), or None while it has not found the floor.
+        `capture extrinsics` saves it as `<sensor>/extrinsics/floor_plane.yaml`."""
         return None
 
     def cue(self, cue: Cue) -> str:

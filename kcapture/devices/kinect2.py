@@ -15,7 +15,7 @@ Floor: the body frame's `FloorClipPlane` (kinect-next `FrameSet.floor_clip_plane
 (x, y, z, w) copied from `IBodyFrame::get_FloorClipPlane`) is a plane in the same camera space:
 x X + y Y + z Z + w = 0 for floor points, (x, y, z) the unit normal up, w the sensor's height. Like the
 joints it maps to the sensor frame as is (`floor_plane_of`); all zeros (the SDK has not found the
-floor) is None, and the device keeps the last plane it saw.
+floor) is None. `floor_plane()` is the last body frame's (a frame set without a body frame keeps it).
 """
 
 from __future__ import annotations
@@ -181,9 +181,8 @@ class Kinect2Device(Device):  # pragma: no cover - the I/O half needs Windows an
             frameset = self._kinect.wait_for_frames(int(timeout_s * 1000))
         except KinectTimeoutError:
             return None
-        plane = floor_plane_of(frameset)
-        if plane is not None:
-            self._plane = plane
+        if frameset.floor_clip_plane is not None:  # a body frame came: its plane, None for zeros
+            self._plane = floor_plane_of(frameset)
         return frameset
 
     def read_bodies(self, timeout_s: float = 1.0) -> tuple[Frame, float] | None:
