@@ -4,6 +4,7 @@ named, a depth floor on a table top refused when the devices agree with each oth
 
 from __future__ import annotations
 
+import logging
 import re
 import shutil
 
@@ -107,3 +108,22 @@ def test_floor_plane_file_round_trip_and_refusals(tmp_path):
     with pytest.raises(FormatError, match="floor_plane.yaml.*floor_clip_plane"):
         read_device_floor(path)
     assert FLOOR_AGREE_DEG == 2.0 and FLOOR_AGREE_M == 0.05  # the documented limits (calibration.md)
+
+
+def test_capture_writes_the_agents_floor_plane_and_refuses_a_malformed_one(tmp_path, caplog):
+    from kcapture.errors import KcaptureError
+    from kcapture.studio.capture import _write_device_floor
+    from kcapture.studio.staging import Stage
+
+    caplog.set_level(logging.INFO, logger="kcapture.studio.capture")
+    stage = Stage(tmp_path / "session")
+    stage.replace("k0/extrinsics")
+    plane = floor_clip_plane(make_transform(rotation_from_axis_angle(X, 0.2), [0.0, 0.9, 0.0]))
+    assert _write_device_floor(stage, "k0", plane.tolist()) == "device floor plane"
+    assert _write_device_floor(stage, "k1", None) == "no device floor plane"
+    with pytest.raises(KcaptureError, match="agent k2 returned a bad floor plane"):
+        _write_device_floor(stage, "k2", [0.0, 1.0, "up", 1.0])
+    stage.commit()
+    np.testing.assert_allclose(read_device_floor(tmp_path / "session/k0/extrinsics/floor_plane.yaml"), plane)
+    assert not (tmp_path / "session" / "k1").exists()
+    assert "k1: the device reports no floor plane" in caplog.text
