@@ -166,11 +166,12 @@ def floor_from_device(plane_sensor: Sequence[float],
 
 
 DEVICE_FLOOR_FILE: Final = "floor_plane.yaml"  # optional: the device's floor plane at capture time
-# The device's floor plane and the depth's disagree beyond these. The depth floor is within 0.1 deg and
-# a few mm of the truth on the simulator (benchmarks.md, Robust calibration) and the marker rig within
-# about 0.5 deg and 1 cm; the SDK's plane is its body tracker's estimate from the same depth, of
-# unpublished accuracy: 2 deg and 5 cm leave room for both and still catch a wrong plane or a sensor
-# whose pose is off (a table top is 0.7 m up; a 10 deg error moves a point 3 m away by 0.5 m).
+# The device's floor plane and the depth's disagree beyond these. On the simulator, where the device's
+# plane is the true floor, the depth floor through the marker rig is within 0.02 deg and 2.2 mm of it
+# (worst sensor of 30 sessions, benchmarks/floor_check.py); the SDK's plane is its body tracker's own
+# fit to one sensor's depth, of unpublished accuracy: 2 deg and 5 cm leave room for it and still catch
+# a wrong plane or a sensor whose pose is off (a table top is 0.7 m up; 2 deg tilts a floor point 3 m
+# away by 10 cm).
 FLOOR_AGREE_DEG: Final = 2.0
 FLOOR_AGREE_M: Final = 0.05
 
