@@ -11,6 +11,7 @@ while a well-seen wrist barely moves.
 
 from __future__ import annotations
 
+import functools
 from typing import Final
 
 import numpy as np
@@ -25,6 +26,8 @@ ITERATIONS: Final = 3  # Jacobi sweeps over the bones when enforcing
 
 
 _BONES: Final = np.asarray(BONES)
+_PARENTS: Final = _BONES[:, 0].copy()
+_CHILDREN: Final = _BONES[:, 1].copy()
 # (24, 25) incidence of each bone's parent and child joint, to sum per-bone corrections per joint.
 _PARENT_OF: Final = np.eye(N_JOINTS)[_BONES[:, 0]]
 _CHILD_OF: Final = np.eye(N_JOINTS)[_BONES[:, 1]]
@@ -56,15 +59,22 @@ class BoneModel:
     def observe_many(self, people, joints: np.ndarray, trusted: np.ndarray) -> None:
         """Learn from G people's (ids) joints (G, 25, 3) where `trusted` (G, 25) marks good joints."""
         rows = self.table.rows(people)
+        vec = np.take(joints, _CHILDREN, 1) - np.take(joints, _PARENTS, 1)
+        sample = np.sqrt(squared_norm(vec))  # NaN where a joint is missing
+        self._learn(rows, sample, np.isfinite(sample), trusted)
+
+    def _learn(self, rows: np.ndarray, sample: np.ndarray, has: np.ndarray, trusted: np.ndarray):
+        """Update the lengths of rows (G,) from bone lengths sample (G, 24), has (G, 24) where both
+        joints are known, trusted (G, 25); returns the new lengths and counts (G, 24)."""
         L, n = self.table.lengths[rows], self.table.counts[rows]
-        ok = trusted[:, _BONES[:, 0]] & trusted[:, _BONES[:, 1]]
-        vec = joints[:, _BONES[:, 1]] - joints[:, _BONES[:, 0]]
-        sample = np.sqrt(squared_norm(vec))
+        ok = np.take(trusted, _PARENTS, 1) & np.take(trusted, _CHILDREN, 1)
         off = np.abs(sample - L) > self.outlier_frac * L  # False where L is unknown (NaN)
-        ok &= np.isfinite(sample) & ~((n >= WARMUP) & off)
+        ok &= has & ~((n >= WARMUP) & off)
         gain = np.where(n < WARMUP, 1.0 / (n + 1), self.rate)
         L = np.where(ok, np.where(n == 0, sample, L + gain * (sample - L)), L)
-        self.table.lengths[rows], self.table.counts[rows] = L, n + ok
+        n = n + ok
+        self.table.lengths[rows], self.table.counts[rows] = L, n
+        return L, n
 
     def forget(self, keep: set[int]) -> None:
         """Drop the people not in `keep`."""
@@ -77,35 +87,87 @@ class BoneModel:
             return joints.copy()
         return self.enforce_many([person], joints[None], mobility[None])[0]
 
-    def enforce_many(self, people, joints: np.ndarray, mobility: np.ndarray) -> np.ndarray:
+    def enforce_many(self, people, joints: np.ndarray, mobility: np.ndarray,
+                     finite: np.ndarray | None = None) -> np.ndarray:
         """G people's joints (G, 25, 3) with the learnt bones' lengths restored softly; a copy.
 
         mobility (G, 25) in [0, 1]: how freely a joint may move (small for a well-seen joint). Each
         bone's length error is corrected by the larger mobility of its two joints, shared between
         them in proportion to their mobilities (a distance constraint of position-based dynamics),
         over ITERATIONS Jacobi sweeps. Bones not yet learnt (or of a person never observed), or with
-        a missing joint, are left alone.
+        a missing joint, are left alone. finite (G, 25): `finite_points(joints)` if the caller has it.
         """
+        if finite is None:
+            finite = finite_points(joints)  # (G, 25); enforcing keeps a joint finite or missing
         rows = self.table.find(people)
         known = rows >= 0
         L = np.where(known[:, None], self.table.lengths[np.maximum(rows, 0)], np.nan)
         ready = known[:, None] & (self.table.counts[np.maximum(rows, 0)] >= MIN_SAMPLES)  # (G, 24)
-        m_p, m_c = mobility[:, _BONES[:, 0]], mobility[:, _BONES[:, 1]]
-        total = np.maximum(m_p + m_c, MIN_TOTAL_MOBILITY)
-        strength = np.maximum(m_p, m_c)
-        # per bone, its correction's share at the parent (+) and at the child (-): (G, 48)
-        share = np.concatenate([strength * m_p / total, -strength * m_c / total], axis=1)[..., None]
-        finite = finite_points(joints)  # (G, 25); enforcing keeps a joint finite or missing
-        ready &= finite[:, _BONES[:, 0]] & finite[:, _BONES[:, 1]]
-        target = np.where(ready, L, 0.0)
+        ready &= np.take(finite, _PARENTS, 1) & np.take(finite, _CHILDREN, 1)
         out = np.where(finite[..., None], joints, 0.0)
-        for _ in range(ITERATIONS):
-            vec = _ALONG @ out  # (G, 24, 3) child - parent
-            length = np.sqrt(squared_norm(vec))
-            ok = ready & (length > MIN_LENGTH_M)
-            stretch = np.where(ok, (length - target) / np.where(ok, length, 1.0), 0.0)
+        return np.where(finite[..., None], _enforce(out, ready, L, mobility), np.nan)
+
+    def observe_enforce(self, people, joints: np.ndarray, trusted: np.ndarray, mobility: np.ndarray,
+                        finite: np.ndarray | None = None) -> np.ndarray:
+        """`observe_many(people, joints, trusted)` then `enforce_many(people, joints, mobility,
+        finite)`, the same numbers with the rows and the bone vectors gathered once."""
+        if finite is None:
+            finite = finite_points(joints)
+        rows = self.table.rows(people)
+        out = np.where(finite[..., None], joints, 0.0)
+        vec = _ALONG @ out  # (G, 24, 3) child - parent; where both joints are known, as observe's
+        length = np.sqrt(squared_norm(vec))
+        has = np.take(finite, _PARENTS, 1) & np.take(finite, _CHILDREN, 1)
+        L, n = self._learn(rows, np.where(has, length, np.nan), has, trusted)
+        ready = (n >= MIN_SAMPLES) & has
+        return np.where(finite[..., None], _enforce(out, ready, L, mobility, vec, length), np.nan)
+
+
+@functools.lru_cache(maxsize=4)
+def _shares(mobility: bytes, G: int) -> np.ndarray:
+    """Per bone, its correction's share at the parent (+) and at the child (-), (G, 48, 1), from the
+    mobility (G, 25) float64 given as bytes (it changes only when a joint's sources change)."""
+    mobility = np.frombuffer(mobility, np.float64).reshape(G, N_JOINTS)
+    m_p, m_c = np.take(mobility, _PARENTS, 1), np.take(mobility, _CHILDREN, 1)
+    total = np.maximum(m_p + m_c, MIN_TOTAL_MOBILITY)
+    strength = np.maximum(m_p, m_c)
+    share = np.concatenate([strength * m_p / total, -strength * m_c / total], axis=1)[..., None]
+    share.flags.writeable = False
+    return share
+
+
+@functools.lru_cache(maxsize=4)
+def _counts(ready: bytes, G: int) -> np.ndarray:
+    """(G, 25, 1) the bones enforced at each joint (at least 1) of ready (G, 24) bool as bytes."""
+    ready = np.frombuffer(ready, np.bool_).reshape(G, len(BONES))
+    counts = np.maximum(ready.astype(np.float64) @ _TOUCH, 1)[..., None]
+    counts.flags.writeable = False
+    return counts
+
+
+def _enforce(out: np.ndarray, ready: np.ndarray, L: np.ndarray, mobility: np.ndarray,
+             vec: np.ndarray | None = None, length: np.ndarray | None = None) -> np.ndarray:
+    """`enforce_many`'s sweeps: out (G, 25, 3) the joints, 0 where missing; ready (G, 24) the bones
+    to enforce, L (G, 24) their lengths; mobility (G, 25); vec (G, 24, 3) and length (G, 24) out's
+    bones if the caller has them. Returns the moved joints (G, 25, 3)."""
+    G = len(out)
+    share = _shares(np.ascontiguousarray(mobility, np.float64).tobytes(), G)
+    target = np.where(ready, L, 0.0)
+    # bones enforced at each joint, while no enforced bone is shorter than MIN_LENGTH_M
+    ready_counts = _counts(np.ascontiguousarray(ready).tobytes(), G)
+    with np.errstate(invalid="ignore", divide="ignore"):  # stretch of a bone not enforced: dropped
+        for i in range(ITERATIONS):
+            if i or vec is None:
+                vec = _ALONG @ out  # (G, 24, 3) child - parent
+                length = np.sqrt(squared_norm(vec))
+            long = length > MIN_LENGTH_M
+            if long.all():
+                ok, counts = ready, ready_counts
+            else:
+                ok = ready & long
+                counts = np.maximum(ok.astype(np.float64) @ _TOUCH, 1)[..., None]
+            stretch = np.where(ok, (length - target) / length, 0.0)
             step = vec * stretch[..., None]  # (G, 24, 3) the length error along the bone, 0 if not enforced
             delta = _SPREAD @ (np.concatenate([step, step], axis=1) * share)  # (G, 25, 3)
-            counts = ok.astype(np.float64) @ _TOUCH  # (G, 25) bones enforced at each joint
-            out = out + delta / np.maximum(counts, 1)[..., None]
-        return np.where(finite[..., None], out, np.nan)
+            out = out + delta / counts
+    return out

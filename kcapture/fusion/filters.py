@@ -52,8 +52,7 @@ class KalmanBank:
         tab = self.table
         rows = tab.rows(people)
         last = tab.t[rows]
-        with np.errstate(invalid="ignore"):
-            valid = np.isfinite(last) & ~(t - last > self.params.max_dt_s)
+        valid = np.isfinite(last) & ~(t - last > self.params.max_dt_s)  # (comparing NaN: False)
         dt = np.where(valid, t - np.where(valid, last, 0.0), np.nan)
         return tab.p[rows] + tab.v[rows] * dt[:, None, None]
 
@@ -63,8 +62,7 @@ class KalmanBank:
         tab = self.table
         rows = tab.rows(people)
         last = tab.t[rows]
-        with np.errstate(invalid="ignore"):
-            restart = ~np.isfinite(last) | (t - last > self.params.max_dt_s) | (t < last)
+        restart = ~np.isfinite(last) | (t - last > self.params.max_dt_s) | (t < last)
         dt = np.where(restart, 0.0, t - np.where(restart, 0.0, last))[:, None]  # (G, 1)
         p, v, cov, last_seen = tab.p[rows], tab.v[rows], tab.cov[rows], tab.last_seen[rows]
         if restart.any():
@@ -78,15 +76,16 @@ class KalmanBank:
         p01 = p01 + dt * p11 + q * dt**2 / 2
         p11 = p11 + q * dt
         seen = finite_points(z) & np.isfinite(var)
-        known = finite_points(p)
+        known = np.isfinite(p[..., 0])  # a position is known or NaN in all three coordinates
         new = seen & ~known
         upd = seen & known
         s = p00 + np.where(upd, var, 1.0)
         k0, k1 = np.where(upd, p00 / s, 0.0), np.where(upd, p01 / s, 0.0)
-        innov = np.where(upd[..., None], z - p, 0.0)
-        p = np.where(upd[..., None], p + k0[..., None] * innov, p)
-        v = np.where(upd[..., None], v + k1[..., None] * innov, v)
-        p00, p01, p11 = (1 - k0) * p00, (1 - k0) * p01, p11 - k1 * p01
+        innov = np.where(upd[..., None], z - p, 0.0)  # with k0, k1: 0 where no update
+        p = p + k0[..., None] * innov
+        v = v + k1[..., None] * innov
+        keep = 1 - k0
+        p00, p01, p11 = keep * p00, keep * p01, p11 - k1 * p01
         if new.any():
             p[new] = z[new]
             v[new] = 0.0
@@ -98,7 +97,9 @@ class KalmanBank:
             p[lost] = np.nan
             v[lost] = 0.0
         tab.p[rows], tab.v[rows], tab.last_seen[rows] = p, v, last_seen
-        tab.cov[rows] = np.stack([p00, p01, p11], axis=-1)
+        cov = np.empty(p.shape)  # (G, n, 3) p00, p01, p11
+        cov[..., 0], cov[..., 1], cov[..., 2] = p00, p01, p11
+        tab.cov[rows] = cov
         return p
 
 

@@ -4,6 +4,8 @@ numpy operation each instead of a loop over people.
 A `PersonTable` holds named columns (capacity, *shape), each with its fill value; `rows(ids)` gives
 each id its row (new ids get a free row, reset to the fill values), `forget(keep)` frees the rows of
 the ids not kept. Rows are gathered and scattered with fancy indexing: `table.facing[rows]`.
+`rows` and `find` remember the last ids asked and their rows (read-only arrays) until the table
+changes: the stages of a tick ask for the same people several times.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ class PersonTable:
         self._columns = dict(columns)
         self._row: dict[int, int] = {}
         self._free: list[int] = []
+        self._memo: dict[str, tuple[tuple, np.ndarray]] = {}  # rows / find: last ids -> rows
         self.capacity = INITIAL_ROWS
         self._free = list(range(INITIAL_ROWS - 1, -1, -1))
         for name, (shape, fill) in self._columns.items():
@@ -43,20 +46,35 @@ class PersonTable:
     def find(self, ids: Iterable[int]) -> np.ndarray:
         """(G,) int rows of ids, -1 for an id without a row (row 0 always exists, so
         `column[np.maximum(rows, 0)]` gathers safely before masking)."""
-        return np.array([self._row.get(int(i), -1) for i in ids], np.int64)
+        key = tuple(ids)
+        hit = self._memo.get("find")
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        out = np.array([self._row.get(int(i), -1) for i in key], np.int64)
+        out.flags.writeable = False
+        self._memo["find"] = (key, out)
+        return out
 
     def rows(self, ids: Iterable[int]) -> np.ndarray:
         """(G,) int rows of ids, giving new ids a fresh row (all columns at their fill value)."""
+        key = tuple(ids)
+        hit = self._memo.get("rows")
+        if hit is not None and hit[0] == key:
+            return hit[1]
         out = []
-        for person in ids:
+        for person in key:
             person = int(person)
             r = self._row.get(person)
             if r is None:
                 r = self._free.pop() if self._free else self._grow()
                 self._row[person] = r
+                self._memo.clear()
                 self.reset(r)
             out.append(r)
-        return np.array(out, np.int64)
+        rows = np.array(out, np.int64)
+        rows.flags.writeable = False
+        self._memo["rows"] = (key, rows)
+        return rows
 
     def reset(self, rows) -> None:
         """Put the columns of rows back to their fill values."""
@@ -76,6 +94,7 @@ class PersonTable:
         """Free the rows of the ids not in `keep`."""
         for person in [p for p in self._row if p not in keep]:
             self._free.append(self._row.pop(person))
+            self._memo.clear()
 
     def _grow(self) -> int:
         row = self.capacity

@@ -135,11 +135,9 @@ def reject_outliers(joints: np.ndarray, weights: np.ndarray, predicted: np.ndarr
     joints (S, G, 25, 3), weights (S, G, 25), predicted (G, 25, 3) NaN where none -> (S, G, 25)."""
     # Each reference lies in the box around the observations and the prediction, so no observation
     # of a joint whose box is within gate_m across can be dropped: only the others need the medians.
-    with np.errstate(invalid="ignore"):
-        hi = np.fmax(np.fmax.reduce(joints, axis=0), predicted)  # NaN ignored
-        lo = np.fmin(np.fmin.reduce(joints, axis=0), predicted)
-        span = hi - lo
-        candidate = squared_norm(span) > (SCREEN_MARGIN * gate_m) ** 2
+    hi = np.fmax(np.fmax.reduce(joints, axis=0), predicted)  # NaN ignored
+    lo = np.fmin(np.fmin.reduce(joints, axis=0), predicted)
+    candidate = squared_norm(hi - lo) > (SCREEN_MARGIN * gate_m) ** 2  # False where NaN
     if not candidate.any():
         return weights
     g, j = np.nonzero(candidate)
@@ -174,7 +172,8 @@ def border_weight(joints: np.ndarray, T_sensor_from_world: np.ndarray, intrinsic
     joints (S, G, 25, 3) world, T_sensor_from_world (S, 4, 4) -> (S, G, 25)."""
     T_cv = T_cv_from_sensor @ T_sensor_from_world
     p = np.einsum("sij,sgkj->sgki", T_cv[:, :3, :3], joints) + T_cv[:, None, None, :3, 3]
-    return _margin_weight(p, _camera_rows(intrinsics), border_px)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return _margin_weight(p, _margin_rows(_camera_rows(intrinsics)), border_px)
 
 
 def _camera_rows(intrinsics: list[Intrinsics]) -> np.ndarray:
@@ -182,17 +181,24 @@ def _camera_rows(intrinsics: list[Intrinsics]) -> np.ndarray:
     return np.array([[i.fx, i.fy, i.cx, i.cy, i.image_size[0], i.image_size[1]] for i in intrinsics])
 
 
+def _margin_rows(K: np.ndarray) -> np.ndarray:
+    """Cameras K (S, 6) of `_camera_rows` as `_margin_weight` takes them: (6, S, 1, 1) fx, fy, cx,
+    cy and the last pixel's u and v (width - 1, height - 1)."""
+    K = np.array(K, np.float64).T  # (6, S), a copy
+    K[4:] -= 1
+    return np.ascontiguousarray(K)[:, :, None, None]
+
+
 def _margin_weight(p_cv: np.ndarray, K: np.ndarray, border_px: float) -> np.ndarray:
     """border_weight of points p_cv (S, G, 25, 3) in each sensor's OpenCV camera frame, cameras K
-    (S, 6) as `_camera_rows` gives them."""
-    K = K[:, None, None, :]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        z = np.where(p_cv[..., 2] > MIN_DEPTH_M, p_cv[..., 2], np.nan)
-        u = K[..., 0] * p_cv[..., 0] / z + K[..., 2]
-        v = K[..., 1] * p_cv[..., 1] / z + K[..., 3]
-        margin = np.minimum(np.minimum(u, K[..., 4] - 1 - u), np.minimum(v, K[..., 5] - 1 - v))
-        w = np.clip(margin / border_px, 0.0, 1.0)
-    return np.where(np.isfinite(w), w, 0.0)
+    as `_margin_rows` gives them. Call it under np.errstate(invalid="ignore", divide="ignore")."""
+    fx, fy, cx, cy, u_last, v_last = K
+    x, y, z = np.moveaxis(p_cv, -1, 0).copy()  # contiguous coordinates: faster than strided views
+    z = np.where(z > MIN_DEPTH_M, z, np.nan)
+    u = fx * x / z + cx
+    v = fy * y / z + cy
+    margin = np.minimum(np.minimum(u, u_last - u), np.minimum(v, v_last - v))
+    return np.fmin(np.fmax(margin / border_px, 0.0), 1.0)  # clipped to [0, 1], NaN (unseen) to 0
 
 
 @dataclass(eq=False)
@@ -216,6 +222,7 @@ class Tick:
     T_world: np.ndarray
     up: np.ndarray
     predicted: np.ndarray | None = None
+    rig_key: tuple | None = None  # the views' sensor names and poses, for the per-rig caches
 
     @property
     def sensor_pos(self) -> np.ndarray:
@@ -254,6 +261,9 @@ class RobustFuser:
         self._offsets = PersonTable(offset=((N_JOINTS, 3), np.nan))  # last fused joint - parent
         self._kinect = Intrinsics.kinect_default()
         self._camera_cache: tuple | None = None
+        self._rig_cache: tuple | None = None  # (views' names and poses, up axis)
+        self._kept: set[int] | None = None  # the people kept at the last tick
+        self._tiled_cache: tuple | None = None  # sensor positions per joint (`_tiled_positions`)
 
     def _intrinsics(self, name: str) -> Intrinsics:
         return self.intrinsics.get(name) or self._kinect
@@ -265,34 +275,45 @@ class RobustFuser:
             return FusedFrame(frame, t, [])
         if o.leftright:
             self._correct_leftright(tick)
-        tick.predicted = self._predict(tick)
-        evidence, agree = self._weights(tick)
-        weights = self._reject(tick, evidence * agree) if o.outliers else evidence * agree
-        if o.limb_chains:
-            weights = self._limb_sources(tick, weights)
-        m = self._measure(tick, weights, evidence)
-        out = m.joints
-        if o.filter:
-            out = self._hold_unseen(tick, self._filter(tick, m), m.total <= 0)
-        state = np.where(finite_points(out), np.maximum(m.state, TrackingState.Inferred),
-                         TrackingState.NotTracked)
-        if o.bodymodel:
-            out = self._body_model(tick, out, state, m.n_tracked)
-        return FusedFrame(frame, t, self._bodies(tick, out, state, m))
+        # One error state for the stages: their NaN and 0 / 0 arithmetic is masked out where it
+        # arises (a joint nobody sees), so the stages set none of their own.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tick.predicted = self._predict(tick)
+            evidence, agree = self._weights(tick)
+            weights = evidence * agree
+            if o.outliers:
+                weights = self._reject(tick, weights)
+            if o.limb_chains:
+                weights = self._limb_sources(tick, weights)
+            m = self._measure(tick, weights, evidence)
+            if o.filter:
+                out, finite = self._hold_unseen(tick, self._filter(tick, m), m.total <= 0)
+            else:
+                out, finite = m.joints, finite_points(m.joints)
+            state = np.where(finite, np.maximum(m.state, TrackingState.Inferred), TrackingState.NotTracked)
+            if o.bodymodel:
+                out = self._body_model(tick, out, state, m.n_tracked, finite)
+            return FusedFrame(frame, t, self._bodies(tick, out, state, m))
 
     def _associate(self, t: float, views: list[SensorView]) -> Tick | None:
         """Group the views' bodies into people (stable ids), forget the people no longer tracked,
         and gather the observations as dense arrays; None when nobody is seen."""
         groups = self.associator.update(t, views)
         keep = self.associator.track_ids
-        for part in (self.kalman, self._offsets, self.leftright, self.bones):
-            part.forget(keep)
+        if keep != self._kept:  # the same people as last tick (and no other row since): nothing to forget
+            for part in (self.kalman, self._offsets, self.leftright, self.bones):
+                part.forget(keep)
+        ids = [g.id for g in groups]
+        self._kept = keep if keep.issuperset(ids) else None  # the parts get rows for these ids only
         if not groups:
             return None
         joints, states, _ = dense(views, groups)
-        T_world = np.stack([v.T_world_from_sensor for v in views])
-        return Tick(t, groups, views, [g.id for g in groups], joints, states, finite_points(joints),
-                    np.zeros(joints.shape[:2], bool), T_world, rig_up(T_world))
+        T_world = np.array([v.T_world_from_sensor for v in views], np.float64)  # (S, 4, 4)
+        key = (tuple(v.name for v in views), T_world.tobytes())
+        if self._rig_cache is None or self._rig_cache[0] != key:  # per-rig constants
+            self._rig_cache = (key, rig_up(T_world))
+        return Tick(t, groups, views, ids, joints, states, finite_points(joints),
+                    np.zeros(joints.shape[:2], bool), T_world, self._rig_cache[1], rig_key=self._rig_cache[0])
 
     def _correct_leftright(self, tick: Tick) -> None:
         """Swap the labels of the back views (in place on tick.joints, states, back)."""
@@ -312,21 +333,21 @@ class RobustFuser:
         and (S, G, 25) the agreement with the prediction (ones when that part is off)."""
         o = self.options
         joints, states, present = tick.joints, tick.states, tick.present
-        if o.weight_state:
+        if o.weight_state:  # (where no joint is present the last line sets 0, whatever comes between)
             w = _state_weight(o.inferred_weight)[states]
         else:
             w = (states > 0).astype(np.float64)
-        w = np.where(present, w, 0.0)
         sensor_pos = tick.sensor_pos
-        offset = joints - sensor_pos[:, None, None, :]  # (S, G, 25, 3) sensor to joint, world
+        offset = joints - self._tiled_positions(tick)  # (S, G, 25, 3) sensor to joint, world
         if o.weight_distance:
             d2 = np.einsum("sgjk,sgjk->sgj", offset, offset)  # NaN only where w is 0, and kept 0
             w = w / (1.0 + d2 / o.distance_ref_m**2) ** 2
         if o.weight_angle or o.leftright:
-            centre = np.stack([g.centre for g in tick.groups])  # (G, 3)
+            centre = np.array([g.centre for g in tick.groups])  # (G, 3)
             to_sensor = planar(sensor_pos[:, None, :] - centre[None], tick.up)
             to_sensor /= np.sqrt((to_sensor * to_sensor).sum(-1))[..., None]
-            cos = np.abs(np.einsum("sgk,sgk->sg", to_sensor, self._facing(tick)))
+            facing = self._facing(tick)  # (G, 3) or (S, G, 3)
+            cos = np.abs(np.einsum("sgk,gk->sg" if facing.ndim == 2 else "sgk,sgk->sg", to_sensor, facing))
             cos[np.isnan(cos)] = 1.0
             factor = np.where(tick.back, o.back_weight, 1.0)
             if o.weight_angle:
@@ -337,33 +358,45 @@ class RobustFuser:
             S = len(joints)
             p_cv = (offset.reshape(S, -1, 3) @ R_cv.transpose(0, 2, 1)).reshape(joints.shape)
             w = w * _margin_weight(p_cv, K, o.border_px)
-        agree = np.ones_like(w)
         if o.weight_prediction and o.filter:
             miss = joints - tick.predicted[None]
             e2 = np.einsum("sgjk,sgjk->sgj", miss, miss)
             agree = np.where(np.isfinite(e2),
                              np.exp(-0.5 * e2 / o.prediction_sigma_m**2) + PREDICTION_FLOOR, 1.0)
+        else:
+            agree = np.ones_like(w)
         return np.where(present, w, 0.0), agree
+
+    def _tiled_positions(self, tick: Tick) -> np.ndarray:
+        """(S, G, 25, 3) each view's sensor position repeated for every joint (subtracting it is
+        several times faster than broadcasting the (S, 3) positions), kept while the views' sensors,
+        their poses and the number of people do not change."""
+        key = (tick.rig_key, tick.joints.shape)
+        if tick.rig_key is None or self._tiled_cache is None or self._tiled_cache[0] != key:
+            tiled = np.broadcast_to(tick.sensor_pos[:, None, None, :], tick.joints.shape)
+            tiled = np.ascontiguousarray(tiled)
+            self._tiled_cache = (key, tiled)
+        return self._tiled_cache[1]
 
     def _cameras(self, tick: Tick) -> tuple[np.ndarray, np.ndarray]:
         """(S, 3, 3) rotations from world to each view's OpenCV camera frame and (S, 6) its camera
-        (`_camera_rows`), kept while the views' sensors and poses do not change."""
-        key = (tuple(v.name for v in tick.views), tick.T_world.tobytes())
+        (`_margin_rows`), kept while the views' sensors and poses do not change."""
+        key = tick.rig_key or (tuple(v.name for v in tick.views), tick.T_world.tobytes())
         if self._camera_cache is None or self._camera_cache[0] != key:
             R_cv = (T_cv_from_sensor @ invert(tick.T_world))[:, :3, :3]
-            K = _camera_rows([self._intrinsics(v.name) for v in tick.views])
+            K = _margin_rows(_camera_rows([self._intrinsics(v.name) for v in tick.views]))
             self._camera_cache = (key, (R_cv, K))
         return self._camera_cache[1]
 
     def _facing(self, tick: Tick) -> np.ndarray:
         """(S, G, 3) facing of each person as each sensor should weigh it: the tracked facing if
-        known, else each sensor's own torso normal."""
-        S, G = tick.joints.shape[:2]
+        known, else each sensor's own torso normal; (G, 3) when every person's facing is known
+        (the same for every sensor)."""
         if self.options.leftright:
             known = self.leftright.facings(tick.ids)  # (G, 3)
-            has = np.isfinite(known).all(-1)
-            if has.all():
-                return np.broadcast_to(known[None], (S, G, 3))
+            if np.isfinite(known).all():
+                return known
+            has = finite_points(known)
         own = planar(facing_direction(tick.joints), tick.up)
         if not self.options.leftright:
             return own
@@ -405,12 +438,12 @@ class RobustFuser:
     def _measure(self, tick: Tick, weights: np.ndarray, evidence: np.ndarray) -> Measurement:
         """The weighted mean of the observations and what it rests on."""
         total = weights.sum(0)
-        strength = np.where(weights > 0, evidence, 0.0).sum(0)  # (G, 25) strength of the measurement
-        n_tracked = ((weights > 0) & (tick.states == TrackingState.Tracked)).sum(0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            joints = np.einsum("sgj,sgjk->gjk", weights,
-                               np.where(tick.present[..., None], tick.joints, 0.0)) / total[..., None]
-        joints[total <= 0] = np.nan
+        used = weights > 0
+        strength = np.where(used, evidence, 0.0).sum(0)  # (G, 25) strength of the measurement
+        n_tracked = (used & (tick.states == TrackingState.Tracked)).sum(0)
+        # 0 / 0 = NaN where no weight (total 0: weights are >= 0); an unseen joint (NaN) weighs 0
+        joints = np.einsum("sgj,sgjk->gjk", weights,
+                           np.where(np.isnan(tick.joints), 0.0, tick.joints)) / total[..., None]
         state = np.where(n_tracked > 0, TrackingState.Tracked,
                          np.where(total > 0, TrackingState.Inferred, TrackingState.NotTracked))
         return Measurement(joints, total, strength, n_tracked, state)
@@ -422,17 +455,20 @@ class RobustFuser:
         var = np.where(m.total > 0, sigma2 / np.maximum(m.evidence, MIN_EVIDENCE), np.nan)
         return self.kalman.update(tick.ids, tick.t, m.joints, var)
 
-    def _hold_unseen(self, tick: Tick, joints: np.ndarray, unseen: np.ndarray) -> np.ndarray:
-        """joints (G, 25, 3) with each unseen (G, 25) joint placed at its parent plus its last offset.
+    def _hold_unseen(self, tick: Tick, joints: np.ndarray,
+                     unseen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """joints (G, 25, 3) with each unseen (G, 25) joint placed at its parent plus its last offset,
+        and (G, 25) which of them are finite.
 
         A noisy hand's velocity estimate, coasted alone, can carry it a metre off in ten frames;
         held on its parent it keeps the bone length and follows the body. Only while the filter
         still coasts the joint (max_coast_s), so holding ends too."""
         rows = self._offsets.rows(tick.ids)
         offsets = self._offsets.offset[rows]  # (G, 25, 3)
-        out = joints.copy()
+        out = joints
         finite = finite_points(out)  # holding keeps a joint finite or not
         if (unseen[:, 1:] & finite[:, 1:]).any():
+            out = joints.copy()
             finite_offset = finite_points(offsets)
             for parent, child in _BONE_LEVELS:  # parents are placed before their children
                 hold = unseen[:, child] & finite[:, child] & finite_offset[:, child] & finite[:, parent]
@@ -440,23 +476,23 @@ class RobustFuser:
         seen = ~unseen & finite
         seen[:, 0] = False  # the root has no parent
         self._offsets.offset[rows] = np.where(seen[..., None], out - out[:, PARENT], offsets)
-        return out
+        return out, finite
 
     def _body_model(self, tick: Tick, joints: np.ndarray, state: np.ndarray,
-                    n_tracked: np.ndarray) -> np.ndarray:
+                    n_tracked: np.ndarray, finite: np.ndarray) -> np.ndarray:
         """Learn bone lengths from the joints trusted (Tracked by TRUSTED_SOURCES sensors), then
-        restore them softly, moving the least-seen joints most."""
+        restore them softly, moving the least-seen joints most; finite (G, 25) the joints known."""
         trusted = (state == TrackingState.Tracked) & (n_tracked >= TRUSTED_SOURCES)
-        self.bones.observe_many(tick.ids, joints, trusted)
-        mobility = np.select([n_tracked >= 2, n_tracked == 1], MOBILITY[:2], MOBILITY[2])
-        return self.bones.enforce_many(tick.ids, joints, mobility)
+        mobility = np.where(n_tracked >= 2, MOBILITY[0], np.where(n_tracked == 1, MOBILITY[1], MOBILITY[2]))
+        return self.bones.observe_enforce(tick.ids, joints, trusted, mobility, finite)
 
     def _bodies(self, tick: Tick, joints: np.ndarray, state: np.ndarray, m: Measurement) -> list[FusedBody]:
         measured = np.where(m.total > 0, 1.0 - np.exp(-m.evidence), PREDICTED_CONFIDENCE)
         confidence = np.where(state > 0, measured, 0.0)
         state = state.astype(np.uint8)
+        sensor_ids = [v.sensor_id for v in tick.views]
         return [FusedBody(grp.id, joints[g], state[g], confidence[g],
-                          tuple(sorted({tick.views[s].sensor_id for s, _ in grp.members})))
+                          tuple(sorted({sensor_ids[s] for s, _ in grp.members})))
                 for g, grp in enumerate(tick.groups)]
 
 
