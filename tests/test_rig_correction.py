@@ -12,12 +12,20 @@ import yaml
 
 from kcapture.cli import main
 from kcapture.commands.eval import read_truth, truth_path
+from kcapture.errors import FormatError
 from kcapture.evaluation.metrics import evaluate, fused_arrays
+from kcapture.formats.fused import (
+    SensorRigCorrection,
+    frame_from_json,
+    frame_to_json,
+    last_rig_correction,
+    read_fused,
+)
 from kcapture.formats.protocol import Kind, decode, encode
 from kcapture.formats.recording import read_recording
 from kcapture.formats.rig import read_rig
 from kcapture.formats.session import read_session
-from kcapture.fusion.rigcorrection import RigCorrected, clamp_correction, correction_size
+from kcapture.fusion.rigcorrection import RigCorrected, clamp_correction, correction_size, with_rig_correction
 from kcapture.live.alignment import AlignerConfig
 from kcapture.live.offline import fuse_records, merge_records
 from kcapture.simulator import SimConfig
@@ -35,20 +43,20 @@ def session(request, tmp_path_factory):
     return root
 
 
-def _fuse(root, rig, records=None, corrected=True):
+def _fuse(root, rig, records=None, mode=None):
+    """(MPJPE, the RigCorrected stage or None, the fused frames) of a session's take fused with `rig`
+    through the offline path, the rig correction in `mode` (None: the default, auto)."""
     s = read_session(root)
     records = records or list(merge_records({n: s.recording(n, "take") for n in s.sensor_names}))
     stage = {}
 
-    def wrap(fuser):
-        if not corrected:
-            return fuser
-        stage["rc"] = RigCorrected(fuser, rig)
+    def wrap(fuser):  # make_fuser's own stage, in the mode asked for
+        stage["rc"] = with_rig_correction(fuser, rig, mode)
         return stage["rc"]
 
     frames, _ = fuse_records(records, rig, "robust", AlignerConfig(fps=s.fps), wrap_fuser=wrap)
     report = evaluate("fused", *fused_arrays(frames), *read_truth(truth_path(s, "take")))
-    return report.mpjpe.overall, stage.get("rc")
+    return report.mpjpe.overall, stage["rc"] if isinstance(stage["rc"], RigCorrected) else None, frames
 
 
 def _person_centre(root) -> np.ndarray:
@@ -66,9 +74,9 @@ def _residual(T_correction, T_error, centre) -> tuple[float, float]:
 def test_rig_2deg_50mm_off_costs_little_and_the_correction_recovers_it(session):
     true_rig = read_rig(session / "truth" / "rig.yaml")
     bad_rig = perturbed_rig(true_rig, 2.0, 0.050, seed=4)
-    reference, _ = _fuse(session, true_rig, corrected=False)
-    uncorrected, _ = _fuse(session, bad_rig, corrected=False)
-    corrected, stage = _fuse(session, bad_rig)
+    reference, *_ = _fuse(session, true_rig, mode="off")
+    uncorrected, *_ = _fuse(session, bad_rig, mode="off")
+    corrected, stage, frames = _fuse(session, bad_rig)  # the default: auto
     assert uncorrected > 1.4 * reference  # the error matters without the correction
     assert corrected <= 1.3 * reference, (reference, uncorrected, corrected)
     centre = _person_centre(session)
@@ -79,16 +87,28 @@ def test_rig_2deg_50mm_off_costs_little_and_the_correction_recovers_it(session):
         angle, at_people = _residual(c.T, T_error, centre)
         assert angle < 0.5 and at_people < 0.010, (name, angle, at_people)
         assert not c.clamped
+        assert c.status == "applied" and c.gate == "", (name, c.gate)  # auto's gate let it through
+    # the fused file's sensor report (its optional rig_correction key), written and read back
+    reported = [f for f in frames if f.rig_correction]
+    assert len(reported) > 0.05 * len(frames)  # on every refit tick
+    back = last_rig_correction(frame_from_json(frame_to_json(f)) for f in reported)
+    assert set(back) == set(stage.corrections)
+    for name, c in stage.corrections.items():
+        assert back[name].applied and back[name].warnings == ()
+        assert back[name].deg == pytest.approx(c.angle_deg, abs=1e-3)
+        assert back[name].mm == pytest.approx(c.shift_m * 1e3, abs=0.05)
 
 
 def test_true_rig_gets_no_correction_beyond_noise(session, caplog):
     true_rig = read_rig(session / "truth" / "rig.yaml")
-    plain, _ = _fuse(session, true_rig, corrected=False)
+    plain, *_ = _fuse(session, true_rig, mode="off")
     with caplog.at_level(logging.WARNING, logger="kcapture.fusion.rigcorrection"):
-        corrected, stage = _fuse(session, true_rig)
+        corrected, stage, frames = _fuse(session, true_rig)
     ours = [r.getMessage() for r in caplog.records if r.name == "kcapture.fusion.rigcorrection"]
     assert not ours, ours  # no false "moved" or "clamped"
     assert corrected == pytest.approx(plain, rel=0.02)
+    assert all(c.status == "monitored" for c in stage.corrections.values())  # auto: within noise
+    assert not any(c.applied for c in last_rig_correction(frames).values())
     centre = _person_centre(session)
     for name, c in stage.corrections.items():
         angle, at_people = _residual(c.T, np.eye(4), centre)
@@ -118,17 +138,18 @@ def test_a_sensor_bumped_mid_take_is_followed_within_3s(tmp_path, caplog):
             data = encode(replace(f, positions=apply(T_sensor_new_from_old, f.positions)))
         bumped.append((arrival, data))
     with caplog.at_level(logging.WARNING, logger="kcapture.fusion.rigcorrection"):
-        _, stage = _fuse(root, rig, records=bumped)
+        _, stage, _ = _fuse(root, rig, records=bumped)
     moved = [r.getMessage() for r in caplog.records
              if r.name == "kcapture.fusion.rigcorrection" and "moved" in r.getMessage()]
     assert moved and all(m.startswith("k1:") for m in moved)
     T_error = invert(E)  # world-mapped through the old pose, k1's points are off by E^-1
     world_bump = bump_t + rig.sensors["k1"].time_offset
-    after = [(t, Tc) for t, name, Tc in stage.history if name == "k1" and t >= world_bump + 3.0]
+    after = [(t, Tc, Ta) for t, name, Tc, Ta in stage.history if name == "k1" and t >= world_bump + 3.0]
     assert after, "no correction refit 3 s after the bump"
-    for t, Tc in after:  # where the people are, the bump is undone 3 s after it (Tc ~ E there)
-        _, at_people = _residual(Tc, T_error, centre)
-        assert at_people < 0.015, (t - world_bump, at_people)
+    for t, Tc, Ta in after:  # where the people are, the bump is undone 3 s after it (Tc ~ E there)
+        for T in (Tc, Ta):  # as estimated, and as applied (auto: the gate passed, eased in)
+            _, at_people = _residual(T, T_error, centre)
+            assert at_people < 0.015, (t - world_bump, at_people)
 
 
 def test_clamp_bounds_a_correction():
@@ -153,3 +174,28 @@ def test_simulate_rig_error_writes_a_perturbed_rig_of_that_size(tmp_path):
         assert correction_size(T_error)[0] == pytest.approx(2.0, abs=1e-6)
         assert np.linalg.norm((T_error @ centre - centre)[:3]) == pytest.approx(0.050, abs=1e-9)
     assert main(["simulate", "--out", str(tmp_path / "x"), "--rig-error", "2"]) == 2
+
+
+def test_fuse_rig_correction_modes_and_the_fused_files_report(tmp_path, capsys):
+    """`--rig-correction monitor` reports each sensor's correction (in the fused file and at the end)
+    without applying it; `--no-rig-correction` estimates nothing; a bad report is a FormatError."""
+    session, out = tmp_path / "s", tmp_path / "f.jsonl"
+    assert main(["simulate", "--out", str(session), "--sensors", "2", "--duration", "3",
+                 "--calib-duration", "2", "--no-images", "--quiet", "--rig-error", "3,80"]) == 0
+    rig = str(session / "truth" / "rig_perturbed.yaml")
+    assert main(["fuse", "--session", str(session), "--rig", rig, "--rig-correction", "monitor",
+                 "--out", str(out)]) == 0
+    report = last_rig_correction(read_fused(out))
+    assert list(report) == ["k1"] and not report["k1"].applied and 1.5 < report["k1"].deg < 4.5
+    assert "k1: rig correction" in capsys.readouterr().err
+    assert main(["fuse", "--session", str(session), "--rig", rig, "--no-rig-correction",
+                 "--out", str(out)]) == 0
+    assert not last_rig_correction(read_fused(out)) and "rig correction" not in capsys.readouterr().err
+    line = '{"frame": 1, "t": 0.5, "bodies": [], "rig_correction": %s}'
+    assert frame_from_json(line % '{"k1": {"deg": 2.0, "mm": 46.5, "applied": true}}').rig_correction == {
+        "k1": SensorRigCorrection(2.0, 46.5, True)}
+    for bad in ('[1]', '{"k1": {"deg": 2.0}}', '{"k1": {"deg": -1, "mm": 0, "applied": true}}',
+                '{"k1": {"deg": 1, "mm": 0, "applied": 1}}',
+                '{"k1": {"deg": 1, "mm": 0, "applied": true, "warnings": [3]}}'):
+        with pytest.raises(FormatError, match="rig_correction"):
+            frame_from_json(line % bad, "f.jsonl:1")

@@ -34,6 +34,17 @@ def bounded_float(low: float, high: float):
     return parse
 
 
+def rig_error(text: str) -> tuple[float, float]:
+    """An argparse type: `DEG,MM`, a rig error of 0-30 degrees and 0-1000 millimetres."""
+    try:
+        deg, mm = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DEG,MM such as 2,50, got {text[:40]!r}") from None
+    if not (0 <= deg <= 30 and 0 <= mm <= 1000):
+        raise argparse.ArgumentTypeError(f"expected 0-30 degrees and 0-1000 mm, got {text[:40]}")
+    return deg, mm
+
+
 MAX_FPS: Final = 240.0  # above any depth sensor's body-tracking rate; bounds the ticks per second
 MAX_LATENCY_MS: Final = 10_000.0
 
@@ -44,9 +55,15 @@ def add_alignment_args(p: argparse.ArgumentParser) -> None:
                    help="robust fusion: take each arm and leg from one view where the views disagree "
                         "by more than 0.15 m (steadier bones on real rigs; slightly less accurate "
                         "where views agree)")
-    p.add_argument("--rig-correction", action="store_true",
-                   help="correct each sensor's pose online from the skeletons (a rig a few cm off; "
-                        "bounded at 5 deg / 200 mm, reported at the end)")
+    p.add_argument("--rig-correction", nargs="?", const="on", default="auto",
+                   choices=("off", "monitor", "auto", "on"), metavar="MODE",
+                   help="each sensor's pose error estimated online from the skeletons and reported "
+                        "(live and at the end; bounded at 5 deg / 200 mm, beyond: recalibrate). "
+                        "auto (default): applied only while it explains the disagreement and is stable; "
+                        "on (--rig-correction alone): always applied; monitor: reported, never applied; "
+                        "off: not estimated")
+    p.add_argument("--no-rig-correction", dest="rig_correction", action="store_const", const="off",
+                   help="the same as --rig-correction off")
     p.add_argument("--latency-ms", type=bounded_float(0.0, MAX_LATENCY_MS), default=50.0,
                    help="how long a tick waits for late sensors (default 50)")
     p.add_argument("--fps", type=bounded_float(1.0, MAX_FPS), default=30.0,

@@ -26,14 +26,15 @@ class Outputs:
     rotations: bool = False
     sinks: list = field(default_factory=list)
     rerun: object = None  # the RerunSink, which also records what each sensor saw
-    rig: object = None  # the rig to correct online (--rig-correction), else None
-    corrected: object = None  # the RigCorrected stage once `wrap` made it
+    rig: object = None  # the rig the fuser fuses
+    rig_correction: str = "auto"  # --rig-correction's mode
+    corrected: object = None  # the RigCorrected stage once `wrap` set its mode (None: off)
 
     def wrap(self, fuser):
-        if self.rig is not None:
-            from kcapture.fusion.rigcorrection import RigCorrected
+        from kcapture.fusion.rigcorrection import find_rig_correction, with_rig_correction
 
-            fuser = self.corrected = RigCorrected(fuser, self.rig)
+        fuser = with_rig_correction(fuser, self.rig, self.rig_correction)
+        self.corrected = find_rig_correction(fuser)
         if self.rotations:
             from kcapture.export.rotations import WithRotations
 
@@ -41,12 +42,13 @@ class Outputs:
         return self.rerun.wrap(fuser) if self.rerun is not None else fuser
 
     def status(self) -> str:
-        """The live status line's part: each corrected sensor's correction so far, or ''."""
+        """The live status line's part: each estimated sensor's correction so far (`*` applied,
+        `!` beyond the bound), or ''."""
         if self.corrected is None:
             return ""
-        return "rig " + " ".join(
-            f"{name} {c.angle_deg:.1f}deg/{c.shift_m * 1e3:.0f}mm{'!' if c.clamped else ''}"
-            for name, c in self.corrected.corrections.items() if c.updates)
+        shown = [f"{name} {c.angle_deg:.1f}deg/{c.shift_m * 1e3:.0f}mm{'*' if c.applied > 0 else ''}"
+                 f"{'!' if c.clamped else ''}" for name, c in self.corrected.corrections.items() if c.updates]
+        return "rig " + " ".join(shown) if shown else ""
 
     def report(self) -> str:
         """Lines for the final report (the rig correction's), or ''."""
@@ -61,7 +63,7 @@ class Outputs:
 def make_outputs(args, rig, *, fps: float, latency_s: float, replay: bool = False) -> Outputs:
     """The outputs of `add_output_args`' flags for `rig`. A replay (`fuse`) waits a few seconds
     for an LSL inlet before pushing."""
-    out = Outputs(rotations=args.rotations, rig=rig if args.rig_correction else None)
+    out = Outputs(rotations=args.rotations, rig=rig, rig_correction=args.rig_correction)
     if args.out_lsl:
         from kcapture.export.lsl import LslSink
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from kcapture.commands.args import DEFAULT_HOST, DEFAULT_PORT, add_alignment_args, host_port
+from kcapture.commands.args import DEFAULT_HOST, DEFAULT_PORT, add_alignment_args, host_port, rig_error
 from kcapture.commands.outputs import add_output_args, make_outputs
 from kcapture.errors import UsageError
 
@@ -47,6 +47,9 @@ def register(sub) -> None:
     sim.add_argument("--layout", default="front-back", help="front-back, ring or arc")
     sim.add_argument("--loss", type=float, default=0.0, help="datagram loss probability")
     sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--rig-error", type=rig_error, metavar="DEG,MM",
+                     help="give the collector a rig with each non-main sensor off by DEG degrees and MM "
+                          "millimetres (seeded; as simulate --rig-error): the rig correction at work")
     sim.add_argument("--save-rig", metavar="FILE", help="write the simulated rig used (for kcapture fuse)")
     p.set_defaults(func=run)
 
@@ -114,13 +117,18 @@ def run(args: argparse.Namespace) -> int:
                                                n_people=args.people, duration=duration, seed=args.seed,
                                                loss=args.loss, fps=args.fps), duration)
         rig = simulated.rig
+        if args.rig_error is not None:
+            from kcapture.simulator.layout import perturbed_rig
+
+            rig = perturbed_rig(rig, args.rig_error[0], args.rig_error[1] * 1e-3, seed=args.seed)
         if args.save_rig:
             from kcapture.formats.rig import write_rig
 
             write_rig(args.save_rig, rig)
         print(f"kcapture run: no --rig: simulating {len(rig.sensors)} sensors ({args.layout}, "
               f"{args.people} {'person' if args.people == 1 else 'people'}, loss {args.loss:g}); "
-              "the collector uses the simulator's TRUE rig",
+              + ("the collector uses the simulator's TRUE rig" if args.rig_error is None else
+                 f"the collector's rig is off by {args.rig_error[0]:g} deg / {args.rig_error[1]:g} mm"),
               file=sys.stderr)
     fusion = resolve_fusion(args.fusion)
     fuser = make_fuser(fusion, rig, limb_chains=args.limb_chains)

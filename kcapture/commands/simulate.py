@@ -7,6 +7,8 @@ import sys
 import time
 from pathlib import Path
 
+from kcapture.commands.args import rig_error
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -31,23 +33,13 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--loss", type=float, default=0.0, metavar="P",
                    help="probability that a datagram is lost (default 0)")
-    p.add_argument("--rig-error", type=_rig_error, metavar="DEG,MM",
+    p.add_argument("--rig-error", type=rig_error, metavar="DEG,MM",
                    help="also write truth/rig_perturbed.yaml: each non-main sensor off by DEG degrees "
                         "and MM millimetres in a random (seeded) direction, a realistic calibration")
     p.add_argument("--no-images", action="store_true", help="skip board views and depth frames")
     p.add_argument("--force", action="store_true", help="replace an existing non-empty --out")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
-
-
-def _rig_error(text: str) -> tuple[float, float]:
-    try:
-        deg, mm = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected DEG,MM such as 2,50, got {text[:40]!r}") from None
-    if not (0 <= deg <= 30 and 0 <= mm <= 1000):
-        raise argparse.ArgumentTypeError(f"expected 0-30 degrees and 0-1000 mm, got {text[:40]}")
-    return deg, mm
 
 
 def run(args: argparse.Namespace) -> int:

@@ -77,8 +77,7 @@ class WithRotations:
                            for b in fused.bodies])
         offsets = np.stack([self._rest_offsets(int(b.id), J) for b, J in zip(fused.bodies, joints)])
         rotations = local_quaternions(BvhSkeleton(offsets, np.zeros_like(offsets)), joints)  # one solve
-        return FusedFrame(fused.frame, fused.t,
-                          [replace(b, rotations=q) for b, q in zip(fused.bodies, rotations)])
+        return replace(fused, bodies=[replace(b, rotations=q) for b, q in zip(fused.bodies, rotations)])
 
     def _rest_offsets(self, body_id: int, joints: np.ndarray) -> np.ndarray:
         """The rest offsets (25, 3) for this body's frame `joints` (25, 3), NaN where missing."""

@@ -35,11 +35,27 @@ class FusedBody:
     rotations: np.ndarray | None = None
 
 
+@dataclass(frozen=True)
+class SensorRigCorrection:
+    """One sensor's online rig correction as a fused frame reports it (docs/formats.md, the optional
+    `rig_correction` key): deg its rotation, mm the sensor's own displacement, applied whether it is
+    applied to the sensor's joints (else only estimated, monitored), warnings (e.g. beyond the bound)."""
+
+    deg: float
+    mm: float
+    applied: bool
+    warnings: tuple[str, ...] = ()
+
+
 @dataclass(frozen=True, eq=False)
 class FusedFrame:
+    """rig_correction: sensor name -> its correction, on the frames where the rig correction
+    refitted (optional; None elsewhere)."""
+
     frame: int
     t: float  # world seconds
     bodies: list[FusedBody] = field(default_factory=list)
+    rig_correction: dict[str, SensorRigCorrection] | None = None
 
 
 def _round(v: float, digits: int) -> float | None:
@@ -66,8 +82,12 @@ def frame_to_json(frame: FusedFrame) -> str:
         if b.rotations is not None:
             bodies[-1]["rotations"] = [None if not np.all(np.isfinite(q)) else [round(float(v), 6) for v in q]
                                        for q in b.rotations]
-    return json.dumps({"frame": int(frame.frame), "t": round(float(frame.t), 6), "bodies": bodies},
-                      allow_nan=False, separators=(",", ":"))
+    out = {"frame": int(frame.frame), "t": round(float(frame.t), 6), "bodies": bodies}
+    if frame.rig_correction is not None:
+        out["rig_correction"] = {name: {"deg": round(float(c.deg), 3), "mm": round(float(c.mm), 1),
+                                        "applied": bool(c.applied), "warnings": list(c.warnings)}
+                                 for name, c in frame.rig_correction.items()}
+    return json.dumps(out, allow_nan=False, separators=(",", ":"))
 
 
 MAX_LINE_BYTES: Final = 1 << 20  # a frame of 6 bodies is about 10 KB
@@ -145,6 +165,30 @@ def _body(b, j: int) -> FusedBody:
                      rotations)
 
 
+MAX_REPORTED_SENSORS: Final = 256
+
+
+def _rig_correction(value) -> dict[str, SensorRigCorrection]:
+    """The optional `rig_correction` object: sensor name -> {deg, mm, applied, warnings}."""
+    if not isinstance(value, dict) or len(value) > MAX_REPORTED_SENSORS:
+        raise _Bad(f"rig_correction: expected an object of at most {MAX_REPORTED_SENSORS} sensors")
+    out = {}
+    for name, c in value.items():
+        what = f"rig_correction.{quote(name, 30)}"
+        if not isinstance(c, dict) or not {"deg", "mm", "applied"} <= set(c):
+            raise _Bad(f"{what}: expected an object with deg, mm and applied")
+        if not (_is_number(c["deg"]) and _is_number(c["mm"]) and c["deg"] >= 0 and c["mm"] >= 0):
+            raise _Bad(f"{what}: deg and mm must be non-negative numbers")
+        if type(c["applied"]) is not bool:
+            raise _Bad(f"{what}.applied: expected true or false, got {quote(c['applied'], 30)}")
+        warnings = _list(c.get("warnings", []), None, f"{what}.warnings")[:16]
+        if not all(isinstance(w, str) for w in warnings):
+            raise _Bad(f"{what}.warnings: expected a list of strings")
+        out[name] = SensorRigCorrection(float(c["deg"]), float(c["mm"]), c["applied"],
+                                        tuple(w[:200] for w in warnings))
+    return out
+
+
 def frame_from_json(line: str, where: str = "fused") -> FusedFrame:
     """Parse one JSON line; errors name `where` (file:line) and what is wrong.
 
@@ -172,9 +216,19 @@ def frame_from_json(line: str, where: str = "fused") -> FusedFrame:
         if len(raw) > MAX_BODIES_PER_FRAME:
             raise _Bad(f"bodies: {len(raw)} bodies, at most {MAX_BODIES_PER_FRAME}")
         bodies = [_body(b, j) for j, b in enumerate(raw)]
+        rig = None if d.get("rig_correction") is None else _rig_correction(d["rig_correction"])
     except _Bad as e:
         raise FormatError(f"{where}: {e}") from None
-    return FusedFrame(frame, float(d["t"]), bodies)
+    return FusedFrame(frame, float(d["t"]), bodies, rig)
+
+
+def last_rig_correction(frames: Iterable[FusedFrame]) -> dict[str, SensorRigCorrection]:
+    """Each sensor's latest reported rig correction over fused frames (empty when none reported)."""
+    out: dict[str, SensorRigCorrection] = {}
+    for f in frames:
+        if f.rig_correction:
+            out.update(f.rig_correction)
+    return out
 
 
 def read_fused(path: str | os.PathLike) -> Iterator[FusedFrame]:

@@ -77,8 +77,12 @@ class CollectorProbe:
     """
 
     def __init__(self, collector, nominal_fps: float):
+        from kcapture.fusion.rigcorrection import find_rig_correction
+
         self.collector = collector
         self.nominal_fps = nominal_fps
+        stage = find_rig_correction(collector.fuser)
+        self._rig = stage.corrections if stage is not None else {}  # sensor -> SensorCorrection
         self._last = (time.monotonic(), {}, 0, 0)
         self._late: dict[str, int] = {}
         self._lags: dict[str, list[float]] = {n: [] for n in collector.rig.sensors}
@@ -110,6 +114,10 @@ class CollectorProbe:
                 clock = dict(offset_s=tr.clock.offset_s, offset_change_s=tr.clock.time_offset_change_s,
                              drift_ppm=tr.clock.drift_ppm if math.isfinite(tr.clock.drift_ppm) else None,
                              arrival_lag_ms=(tr.clock.lag_s - main_lag) * 1e3, clock_state=tr.clock.state)
+            rig = self._rig.get(name)
+            if rig is not None and rig.updates:  # the online rig correction of this sensor
+                clock.update(rig_deg=rig.angle_deg, rig_mm=rig.shift_m * 1e3, rig_status=rig.status,
+                             rig_gate=rig.gate, rig_clamped=rig.clamped)
             sensors.append(SensorHealth(**{
                 "name": name, "fps": (received.get(name, 0) - received0.get(name, 0)) / dt,
                 "received": received.get(name, 0), "used": tr.used,

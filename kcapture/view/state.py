@@ -189,6 +189,13 @@ class SensorHealth:
     # arrival minus world time (the least of the last seconds) against the main sensor's: network
     # delay and offset error relative to the main sensor (the clocks' epochs cancel)
     arrival_lag_ms: float = math.nan
+    # the online rig correction (kcapture.fusion.rigcorrection): its size (NaN: not estimated, e.g.
+    # the main sensor), applied / easing / monitored, why auto holds it back, beyond the bound
+    rig_deg: float = math.nan
+    rig_mm: float = math.nan
+    rig_status: str = ""
+    rig_gate: str = ""
+    rig_clamped: bool = False
 
     @property
     def warnings(self) -> list[str]:
@@ -210,6 +217,9 @@ class SensorHealth:
             out.append(f"clock re-synchronised {self.resyncs} times")
         if self.late_recent:
             out.append(f"{self.late_recent} frames arrived too late to be fused just now")
+        if self.rig_clamped:
+            out.append(f"rig correction beyond the bound ({self.rig_deg:.1f} deg, {self.rig_mm:.0f} mm): "
+                       "recalibrate the rig")
         return out
 
 
@@ -225,6 +235,9 @@ def panel_markdown(h: SensorHealth) -> str:
               f"arrival lag vs main {arrival} · timing vs fused tick {lag}",
               f"clock {h.clock_state}: offset {h.offset_s * 1e3:+.1f} ms · drift {drift} · "
               f"re-syncs {h.resyncs}"]
+    if not math.isnan(h.rig_deg):
+        held = f" ({h.rig_gate})" if h.rig_gate and h.rig_status != "applied" else ""
+        lines.append(f"rig correction {h.rig_deg:.2f} deg · {h.rig_mm:.0f} mm · {h.rig_status}{held}")
     return "  \n".join(lines)
 
 
