@@ -10,6 +10,9 @@ by the author's simple calibration): bone-length std (mean over bones, lower is 
 jitter (mean second difference, mm per frame^2) of each view and of robust fusion alone, with the
 rig correction, and with limb-consistent sources.
 Run: .venv/bin/python benchmarks/rig_error.py [--seeds 0] [--layouts front-back,ring,arc]
+     .venv/bin/python benchmarks/rig_error.py --worst-case MODE [worst_case.py's options]: issue 20's
+     worst-case benchmark (benchmarks/worst_case.py, the true rig) with the rig correction in MODE
+     (off, monitor, auto, on) around its robust fuser: the correction's cost where there is no error.
 """
 
 from __future__ import annotations
@@ -102,7 +105,26 @@ def real() -> None:
             print(f"{label + ', ' + name:28s}" + "".join(f"{c:>16}" for c in cells))
 
 
+def worst_case(mode: str, argv: list[str]) -> int:
+    """benchmarks/worst_case.py's main with its RobustFuser wrapped in the rig correction (`mode`)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import worst_case as wc
+
+    from kcapture.fusion.rigcorrection import with_rig_correction
+    from kcapture.fusion.robust import RobustFuser
+
+    def corrected(rig, *args, **kwargs):
+        return with_rig_correction(RobustFuser(rig, *args, **kwargs), rig, mode)
+
+    wc.RobustFuser = corrected
+    sys.argv = [sys.argv[0], *argv]
+    print(f"worst case with the rig correction {mode}")
+    return wc.main()
+
+
 def main() -> int:
+    if len(sys.argv) > 2 and sys.argv[1] == "--worst-case":
+        return worst_case(sys.argv[2], sys.argv[3:])
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
     parser.add_argument("--layouts", default="front-back,ring,arc")

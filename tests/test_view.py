@@ -182,13 +182,16 @@ def test_live_page_holds_the_fused_json_lines_and_pauses(browser, tmp_path):
 
     out = tmp_path / "live.jsonl"  # the JSON lines on stdout, which the view must leave clean
     with open(out, "w") as stdout:
-        proc, url = start(["run", "--view", "127.0.0.1:0", "--duration", "40", "--seed", "3"],
+        proc, url = start(["run", "--view", "127.0.0.1:0", "--duration", "40", "--seed", "3",
+                           "--rig-error", "2,50"],  # k1's pose 2 deg / 50 mm off: the rig correction
                           stdout=stdout)  # stopped by Ctrl-C below, once the page has seen enough
     try:
         page = open_view(browser, url)
         assert page.evaluate("window.kcaptureScene.connected")
         dismiss_notifications(page)
         page.wait_for_function("window.kcaptureScene.history.length >= 10", timeout=60_000)
+        page.wait_for_function("document.body.innerText.includes('rig correction')", timeout=60_000)
+        rig_panel = page.evaluate("document.body.innerText")
         # dispatched clicks: the live panels re-render twice a second under the pointer
         page.get_by_role("button", name="Pause view").dispatch_event("click")
         page.wait_for_function("document.body.innerText.includes('view paused')", timeout=20_000)
@@ -210,6 +213,9 @@ def test_live_page_holds_the_fused_json_lines_and_pauses(browser, tmp_path):
         proc.send_signal(signal.SIGINT)  # as a user's Ctrl-C: the output is flushed
         assert proc.wait(timeout=60) == 0
     lines = read_lines(out)
+    found = re.search(r"rig correction ([\d.]+) deg · (\d+) mm · (\w+)", rig_panel)
+    assert found and 0.5 < float(found.group(1)) < 4.0, rig_panel  # k1's panel: the correction estimated
+    assert any(line.get("rig_correction", {}).get("k1", {}).get("applied") for line in lines.values())
     shown = [(caption_frame(s), s) for s in seen if caption_frame(s) is not None]
     assert len(shown) >= 20
     paused_frames = [n for n, _ in shown[frozen - 1:frozen + 1]]
