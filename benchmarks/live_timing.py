@@ -43,25 +43,15 @@ FPS = 30.0
 CASES = ("pause", "stall", "jump", "offset", "restart", "drift", "forged", "silent")
 
 
-class ProbeCollector(Collector):
-    def __post_init__(self):
-        super().__post_init__()
-        self.ticks = []
-
-    def _handle(self, ticks):
-        self.ticks += ticks
-        return super()._handle(ticks)
-
-
 def feed(rig, records, config=None):
-    """The offline path (`fuse_records`) with the ticks kept."""
+    """The offline path (`fuse_records`) with the ticks kept: (collector, ticks)."""
     config = config or AlignerConfig(fps=FPS)
-    c = ProbeCollector(rig, make_fuser("mean", rig), [], config)
-    for arrival_us, data in records:
-        c.feed(data, arrival_us)
+    ticks = []
+    c = Collector(rig, make_fuser("mean", rig), [], config, on_tick=ticks.append)
+    c.feed_records(records)
     c.poll(records[-1][0] * 1e-6 + config.inactive_after_s + config.latency_s + 1e-3)
     c.flush()
-    return c
+    return c, ticks
 
 
 def simulated(seed, duration, faults=(), n_sensors=2):
@@ -80,8 +70,8 @@ def records_of(events):
     return sorted(((round(t * 1e6), encode(f)) for t, _, f in events), key=lambda r: r[0])
 
 
-def figures(c, truth, after, sensor="k1"):
-    ticks = c.ticks
+def figures(fed, truth, after, sensor="k1"):
+    c, ticks = fed
     inside = [t for t in ticks if "k0" in t.frames]
     stats = c.stats()
     later = [t for t in ticks if t.t >= after]
@@ -111,8 +101,8 @@ def case(name, seed):
         rig, ev, truth = simulated(seed, 10.0)
         sensors = dict(rig.sensors)
         sensors["k1"] = replace(sensors["k1"], time_offset=sensors["k1"].time_offset + 3600.0)
-        c = feed(Rig(rig.world, sensors), records_of(ev))
-        return figures(c, truth, c.ticks[0].t)
+        fed = feed(Rig(rig.world, sensors), records_of(ev))
+        return figures(fed, truth, fed[1][0].t)
     if name == "restart":
         rig, ev, truth = simulated(seed, 10.0, (Restart("k1", 5.0, clock_s=0.0, fps=FPS),))
         return figures(feed(rig, records_of(ev)), truth, 5.0)
@@ -157,12 +147,13 @@ def drift(seed):
     out = {}
     for label, config in (("estimated", AlignerConfig(fps=FPS)),
                           ("constant", AlignerConfig(fps=FPS, drift_min_span_s=1e6))):
-        c = feed(rig, records_of(events), config)
-        pairs = [(t.frames["k0"].timestamp_us, t.frames["k1"].timestamp_us) for t in c.ticks
+        fed = feed(rig, records_of(events), config)
+        ticks = fed[1]
+        pairs = [(t.frames["k0"].timestamp_us, t.frames["k1"].timestamp_us) for t in ticks
                  if "k0" in t.frames and "k1" in t.frames]
         good = sum(abs(truth[("k1", b)] - truth[("k0", a)]) < period / 2 + 1.5e-3 for a, b in pairs)
-        main = sum(1 for t in c.ticks if "k0" in t.frames)
-        fig = figures(c, truth, TAKE_START_S + 30.0)
+        main = sum(1 for t in ticks if "k0" in t.frames)
+        fig = figures(fed, truth, TAKE_START_S + 30.0)
         out[label] = {"matched_share": good / main, "max_err_ms": fig["max_err_ms"],
                       "drift_ppm": fig["drift_ppm"], "dropped": fig["dropped"]}
     return out

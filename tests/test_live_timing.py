@@ -42,18 +42,6 @@ LATENCY_MS = 200.0  # generous: the senders are threads of a loaded test machine
 CONFIG = AlignerConfig(fps=FPS, latency_s=LATENCY_MS * 1e-3)  # what `fuse --latency-ms 200` uses
 
 
-class ProbeCollector(Collector):
-    """The real collector, keeping the ticks it fused (to check them against the truth)."""
-
-    def __post_init__(self):
-        super().__post_init__()
-        self.ticks = []
-
-    def _handle(self, ticks):
-        self.ticks += ticks
-        return super()._handle(ticks)
-
-
 class LiveRun:
     """Simulated senders -> UDP -> collector (recording what it receives) in a thread."""
 
@@ -64,8 +52,9 @@ class LiveRun:
         self.tmp_path = tmp_path
         self.sink = ListSink()
         self.recorder = PacketRecorder(tmp_path / "rx.kcrec")
-        self.collector = ProbeCollector(self.rig, make_fuser("mean", self.rig), [self.sink], CONFIG,
-                                        clock=time.monotonic, recorder=self.recorder)
+        self.ticks = []  # the ticks the collector fused, to check them against the truth
+        self.collector = Collector(self.rig, make_fuser("mean", self.rig), [self.sink], CONFIG,
+                                   clock=time.monotonic, recorder=self.recorder, on_tick=self.ticks.append)
         self.sock = open_socket("127.0.0.1", 0)
         self.address = self.sock.getsockname()
 
@@ -134,7 +123,7 @@ def test_pause_of_both_senders_and_a_stall_of_one_keep_the_mapping(tmp_path):
     live = LiveRun(tmp_path, duration=4.8, faults=faults)
     stats = live.run()
     truth = true_times(live.sim, original(4.8))
-    ticks = live.collector.ticks
+    ticks = live.ticks
     for name in ("k0", "k1"):
         r = stats.sensors[name]
         assert r.dropped["late"] == 0 and r.dropped["implausible"] == 0, (name, r.dropped)
@@ -161,8 +150,8 @@ def test_clock_jump_of_5s_in_timestamps_only_resyncs_once(tmp_path, caplog):
     k1 = stats.sensors["k1"].clock
     assert k1.resyncs == 1 and k1.restarts == 0 and stats.sensors["k0"].clock.resyncs == 0
     truth = true_times(live.sim, original(2.5))
-    assert check_true_times(live.collector.ticks, truth) > 0  # exact from seq: within 1 ms
-    after = [t for t in live.collector.ticks if 2.1 < t.t < 3.4]
+    assert check_true_times(live.ticks, truth) > 0  # exact from seq: within 1 ms
+    after = [t for t in live.ticks if 2.1 < t.t < 3.4]
     assert after and all("k1" in t.frames for t in after)
     live.offline_equals_live()
 
@@ -179,7 +168,7 @@ def test_offset_off_by_an_hour_warns_and_keeps_the_main_rate(tmp_path, caplog):
     assert abs(size + 3600.0) < PERIOD
     k1 = stats.sensors["k1"].clock
     assert k1.reestimates == 1 and k1.resyncs == 0 and abs(k1.time_offset_change_s + 3600.0) < PERIOD
-    ticks = live.collector.ticks
+    ticks = live.ticks
     times = np.array([t.t for t in ticks])
     # The main sensor's rate: one tick per main frame, never a burst (the take and 1 s of tail).
     assert np.all(np.diff(times) > PERIOD / 2) and len(ticks) <= (times[-1] - times[0]) * FPS + 2
@@ -200,7 +189,7 @@ def test_sender_restart_rebases_from_arrivals(tmp_path, caplog):
     k1 = stats.sensors["k1"].clock
     assert k1.restarts == 1 and k1.resyncs == 0 and stats.sensors["k0"].clock.restarts == 0
     truth = true_times(live.sim, original(2.5))
-    ticks = live.collector.ticks
+    ticks = live.ticks
     assert check_true_times(ticks, truth, tol=1e-3, only=lambda t: t < 1.95) > 0
     assert check_true_times(ticks, truth, tol=PERIOD / 2, only=lambda t: t > 1.95) > 0
     after = [t for t in ticks if 2.3 < t.t < 3.4]
@@ -242,7 +231,7 @@ def test_spoofed_random_seq_datagrams_put_no_ghost_and_keep_the_main_sensor(tmp_
     for f in frames:
         for b in f.bodies:
             assert np.nanmax(np.abs(b.joints[:, 0])) < 2.5  # no joint near the ghost at x = 4 m
-    main_t = [t.t for t in live.collector.ticks if "k0" in t.frames]
+    main_t = [t.t for t in live.ticks if "k0" in t.frames]
     assert len(main_t) >= len([1 for _, n, _ in live.sim.events if n == "k0"]) - 6
     live.offline_equals_live()
 

@@ -167,8 +167,9 @@ _MAGIC_U32: Final = int.from_bytes(MAGIC, "little")
 
 class RowBatch(NamedTuple):
     """`decode_rows` of N ring rows: frames[k] the Frame of row k or None (refused); tagged[k]: row k
-    carries an auth tag; sensor_id (N,) uint16; positions (N, 6, 25, 3) float64 and states (N, 6, 25)
-    uint8 of every row's six body slots (meaningful for a frame's first body_count bodies)."""
+    carries an auth tag; sensor_id (N,) uint16; positions (N, 6, 25, 4) float64, homogeneous (x, y,
+    z, 1), and states (N, 6, 25) uint8 of every row's six body slots (meaningful for a frame's first
+    body_count bodies)."""
 
     frames: list[Frame | None]
     tagged: list[bool]
@@ -184,7 +185,7 @@ def decode_rows(rows: np.ndarray, lengths) -> RowBatch:
     frames[k] is the Frame `decode` gives for row k (a tagged row judged without its tag, as
     `split_tag` gives it), or None where `decode` would refuse it (`decode` names the reason). The
     frames' arrays are views of arrays allocated for this batch (never of `rows`, which the caller
-    may reuse at once).
+    may reuse at once); `positions` is a view of the homogeneous (x, y, z, 1) array.
     """
     lengths = np.asarray(lengths, np.int64)
     view = rows.view(_ROW_DTYPE)[:, 0]
@@ -197,8 +198,10 @@ def decode_rows(rows: np.ndarray, lengths) -> RowBatch:
           & (n <= MAX_BODIES) & (size == HEADER_SIZE + n * BODY_SIZE))
     bodies = view["bodies"]
     states = bodies["states"].copy()
+    homogeneous = np.ones((len(rows), MAX_BODIES, N_JOINTS, 4))  # (x, y, z, 1): one matmul maps them
+    positions = homogeneous[..., :3]
     with np.errstate(invalid="ignore"):  # the unused bodies of a row are stale bytes, NaN patterns included
-        positions = bodies["positions"].astype(np.float64)
+        positions[...] = bodies["positions"]
     used = np.arange(MAX_BODIES) < n[:, None]  # (N, 6): the bodies a row carries
     bad = (states > 2).any(axis=2) | ~np.isfinite(positions).all(axis=(2, 3))
     ok &= ~(bad & used).any(axis=1)
@@ -223,7 +226,7 @@ def decode_rows(rows: np.ndarray, lengths) -> RowBatch:
                                   tracking_ids=np.zeros(0, np.uint64), positions=np.zeros((0, N_JOINTS, 3)),
                                   states=np.zeros((0, N_JOINTS), np.uint8))
         append(frame)
-    return RowBatch(frames, tagged.tolist(), view["sensor_id"], positions, states)
+    return RowBatch(frames, tagged.tolist(), view["sensor_id"], homogeneous, states)
 
 
 def heartbeat(sensor_id: int, seq: int, timestamp_us: int) -> Frame:

@@ -163,6 +163,9 @@ class Aligner:
         self._tracks = {name: _Track(name, s.time_offset, self.config)
                         for name, s in self.rig.sensors.items()}
         self.main = self.rig.world if self.rig.world in self.rig.sensors else next(iter(self.rig.sensors))
+        self._tracks_reversed = list(self._tracks.values())[::-1]
+        self._fill_limit = round(MAX_FILL_S * self.config.fps)  # ticks one _materialise adds at most
+        self._blocker: _Track | None = None  # a sensor the first pending tick lacked (a hint only)
         self._pending: deque[float] = deque()
         self._last_t: float | None = None  # world time of the last tick materialised
         self._last_emitted: float | None = None
@@ -524,17 +527,28 @@ class Aligner:
         main = self._tracks[self.main]
         clock = now - self._lag_est - self.config.latency_s
         if self._active(main, now):  # the common case, without a pass over every sensor
-            self._materialise(max(main.latest_t, clock))
+            horizon = max(main.latest_t, clock)
+            cached = self._next_cache  # _materialise would stop at once: the next tick is beyond
+            if (self._restart or cached is None or cached[0] != self._last_t or cached[1] <= horizon + EPS_S
+                    or not self._fill_limit):
+                self._materialise(horizon)
             if not self._pending:
                 return []
             # The per-datagram case of a studio rig: the first tick still lacks an active sensor and
-            # its deadline has not come, so the loop below would break at once (one early-exit pass).
+            # its deadline has not come, so the loop below would break at once (one early-exit pass,
+            # starting with the sensor found lacking last time, then from the last sensor: in
+            # round-robin arrival it is the one that sends last).
             t = self._pending[0]
             if not self._expected and not now >= t + self._lag_est + self.config.latency_s:
                 floor, inactive_after = t - self.config.period / 2, self.config.inactive_after_s
-                for tr in self._tracks.values():
+                tr = self._blocker
+                if (tr is not None and not tr.latest_t >= floor and not tr.dropped
+                        and tr.last_arrival is not None and now <= tr.last_arrival + inactive_after):
+                    return []
+                for tr in self._tracks_reversed:
                     if (not tr.latest_t >= floor and not tr.dropped and tr.last_arrival is not None
                             and now <= tr.last_arrival + inactive_after):  # lacking, and as _active()
+                        self._blocker = tr
                         return []
         inactive_after = self.config.inactive_after_s
         active = [tr for tr in self._tracks.values() if not tr.dropped and tr.last_arrival is not None
@@ -580,8 +594,7 @@ class Aligner:
             self._restart = False
             self._pending.append(first)
             self._last_t = first
-        limit = round(MAX_FILL_S * self.config.fps)
-        for _ in range(limit):
+        for _ in range(self._fill_limit):
             if self._next_cache is None or self._next_cache[0] != self._last_t:
                 self._next_cache = (self._last_t, self._next_tick_time(self._last_t))
             t = self._next_cache[1]

@@ -87,26 +87,19 @@ def tick_views(tick: Tick, rig: Rig, poses: RigPoses | None = None) -> list[Sens
     """The tick's frames as SensorViews in the world frame, in rig order; NotTracked joints are NaN.
 
     Frames decoded by `Collector.feed_batch` carry their world-frame joints already (mapped for the
-    whole batch at once, `_WORLD`); the others are mapped here, all sensors' bodies in one batch
-    (B_total, 25, 3), with the same arithmetic (`RigPoses.to_world`). `poses`: `RigPoses(rig)`,
-    computed once by a caller that maps many ticks.
+    whole batch at once); the others are mapped here with the same arithmetic (`RigPoses.to_world`).
+    `poses`: `RigPoses(rig)`, computed once by a caller that maps many ticks.
     """
     frames = tick.frames
     if not frames:
         return []
     poses = poses or RigPoses(rig)
-    names = list(frames)
-    fs = list(frames.values())
-    mapped = [f.__dict__.get(_WORLD) for f in fs]
-    if any(m is None for m in mapped):
-        counts = [len(f.tracking_ids) for f in fs]
-        rows = np.repeat([poses.index[n] for n in names], counts)
-        joints = poses.to_world(np.concatenate([f.positions for f in fs]),
-                                np.concatenate([f.states for f in fs]), rows)
-        mapped = np.split(joints, np.cumsum(counts)[:-1])
     views = []
     frame_t, sensors = tick.frame_t, poses.sensors
-    for name, frame, joints in zip(names, fs, mapped):
+    for name, frame in frames.items():
+        joints = frame.__dict__.get(_WORLD)
+        if joints is None:
+            joints = poses.frame_world(name, frame)
         s = sensors[name]
         view = _new(SensorView)  # SensorView(...) without the frozen dataclass __init__: the same fields
         view.__dict__.update(sensor_id=s.sensor_id, name=name, t=frame_t[name],
@@ -121,30 +114,42 @@ _WORLD: Final = "_joints_world"  # the Frame attribute (outside its fields) of i
 
 class RigPoses:
     """The rig's sensor poses for mapping joints to the world frame: `index` name -> row in rig order,
-    `sensors` name -> SensorCalib, and per row the rotation's transpose and the translation."""
+    `sensors` name -> SensorCalib, `by_id` sensor_id -> row, and per row `H`, the pose as one
+    homogeneous product."""
 
     def __init__(self, rig: Rig):
         self.sensors = dict(rig.sensors)
         self.index = {name: i for i, name in enumerate(self.sensors)}
         T = np.stack([s.T_world_from_sensor for s in self.sensors.values()])
-        self.RT = np.ascontiguousarray(np.swapaxes(T[:, :3, :3], 1, 2))  # (S, 3, 3): x_world = x @ RT + t
-        self.t = T[:, :3, 3].copy()  # (S, 3)
+        # (S, 4, 3): (x, y, z, 1) @ H = the world point, rotation and translation in one product
+        self.H = np.concatenate([np.swapaxes(T[:, :3, :3], 1, 2), T[:, None, :3, 3]], axis=1)
         self.by_id = np.zeros(65536, np.intp)  # sensor_id -> row (0 for ids not in the rig)
         for name, s in self.sensors.items():
             self.by_id[s.sensor_id] = self.index[name]
 
     def to_world(self, positions: np.ndarray, states: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """positions (B, 25, 3) sensor metres of bodies seen by sensors `rows` (B,) -> world metres
-        (B, 25, 3), NaN where `states` (B, 25) is NotTracked.
+        """positions (N, 6, 25, 4) homogeneous sensor metres (x, y, z, 1), the six body slots of N
+        datagrams of sensors `rows` (N,) -> world metres (N, 6, 25, 3), NaN where `states`
+        (N, 6, 25) is NotTracked.
 
-        One stacked matmul of every body's (25, 3) by its sensor's (3, 3): a body's result is that of
-        its own product, whatever else is in the stack, so a batch of datagrams mapped at once gives
-        the same joints as a tick mapped on its own (tests/test_collector.py checks it).
+        One (150, 4) x (4, 3) product per datagram (a stacked matmul): a datagram's result is its
+        own product's, whatever else is in the batch, so the joints do not depend on the batch
+        boundaries (tests/test_collector.py checks it).
         """
-        with np.errstate(all="ignore"):  # a batch's unused body slots hold stale bytes
-            joints = positions @ self.RT[rows] + self.t[rows][:, None]
+        n = len(rows)
+        with np.errstate(all="ignore"):  # the unused body slots hold stale bytes
+            joints = positions.reshape(n, -1, 4) @ self.H[rows]
+        joints = joints.reshape(*positions.shape[:-1], 3)
         joints[states == TrackingState.NotTracked] = np.nan
         return joints
+
+    def frame_world(self, name: str, frame) -> np.ndarray:
+        """One Frame's world-frame joints (B, 25, 3), as `to_world` maps them in a batch."""
+        n = len(frame.tracking_ids)
+        positions = np.ones((1, MAX_BODIES, N_JOINTS, 4))
+        states = np.zeros((1, MAX_BODIES, N_JOINTS), np.uint8)
+        positions[0, :n, :, :3], states[0, :n] = frame.positions, frame.states
+        return self.to_world(positions, states, np.array([self.index[name]]))[0, :n]
 
 
 _new = object.__new__
@@ -267,10 +272,12 @@ class Collector:
     # (source IP, source port) to its sensor id, another id from there is refused ("agent").
     auth_key: bytes | None = None
     agents: dict[tuple[str, int], int] | None = None
+    on_tick: Callable[[Tick], None] | None = None  # a probe: called with every tick before it is fused
 
     def __post_init__(self):
         self.aligner = Aligner(self.rig, self.config)
         self._poses = RigPoses(self.rig)
+        self._one_row = np.empty((1, SLOT_SIZE), np.uint8)  # feed()'s batch of one
         self._by_id = {s.sensor_id: s for s in self.rig.sensors.values()}
         self._allowed_any = (set().union(*(s.address for s in self.rig.sensors.values()))
                              if all(s.address for s in self.rig.sensors.values()) else None)
@@ -293,8 +300,18 @@ class Collector:
 
     def feed(self, data: bytes, arrival_us: int, source: str | None = None, port: int | None = None) -> int:
         """One datagram that arrived at `arrival_us` (collector clock, microseconds) from address
-        `source` (None: no address check, as offline) and UDP `port`. Returns the number of fused
-        frames written."""
+        `source` (None: no address check, as offline) and UDP `port`: `feed_batch` of one. Returns
+        the number of fused frames written."""
+        if len(data) > SLOT_SIZE:  # longer than a receive reads: malformed, the general path
+            return self._feed_one(data, arrival_us, source, port)
+        row = self._one_row
+        row[0, :len(data)] = np.frombuffer(data, np.uint8)
+        return self.feed_batch(row, [len(data)], [arrival_us], None if source is None else [source],
+                               None if port is None else [port])
+
+    def _feed_one(self, data: bytes, arrival_us: int, source: str | None, port: int | None) -> int:
+        """One datagram that `decode_rows` refused (malformed) or of an unknown sensor id: `decode`
+        names the reason."""
         if len(data) > AUTH_FLAG_OFFSET and data[AUTH_FLAG_OFFSET] & AUTH_FLAG:
             body, tag = split_tag(data)
         else:  # what split_tag returns for an untagged datagram, without the call
@@ -318,10 +335,7 @@ class Collector:
         rows = rows[:count]
         frames, tagged, sensor_ids, positions, states = decode_rows(rows, lengths)
         # every row's bodies in the world frame at once (the rows refused or of unknown ids are not used)
-        bodies = (count * MAX_BODIES, N_JOINTS)
-        sensor_rows = np.repeat(self._poses.by_id[sensor_ids], MAX_BODIES)
-        world = self._poses.to_world(positions.reshape(*bodies, 3), states.reshape(bodies),
-                                     sensor_rows).reshape(positions.shape)
+        world = self._poses.to_world(positions, states, self._poses.by_id[sensor_ids])
         world.flags.writeable = False  # shared by the frame's views: a fuser must not write into them
         for frame, w in zip(frames, world):
             if frame is not None:
@@ -334,7 +348,7 @@ class Collector:
             source = sources[k] if sources is not None else None
             port = ports[k] if ports is not None else None
             if frame is None or frame.sensor_id not in by_id:  # malformed or unknown: the general path
-                written += self.feed(rows[k, :lengths[k]].tobytes(), arrivals[k], source, port)
+                written += self._feed_one(rows[k, :lengths[k]].tobytes(), arrivals[k], source, port)
                 continue
             if need_data:
                 data = rows[k, :lengths[k]].tobytes()
@@ -396,7 +410,7 @@ class Collector:
             if size > SLOT_SIZE:  # longer than any datagram a live receive reads: the general path
                 self.feed_batch(rows, lengths, arrivals)
                 lengths, arrivals = [], []
-                self.feed(data, arrival_us)
+                self._feed_one(data, arrival_us, None, None)
                 continue
             rows[len(lengths), :size] = np.frombuffer(data, np.uint8)
             lengths.append(size)
@@ -452,6 +466,8 @@ class Collector:
         if self.max_frames is not None:
             ticks = ticks[:max(0, self.max_frames - self.fused)]
         for tick in ticks:
+            if self.on_tick is not None:
+                self.on_tick(tick)
             fused = self.fuser.step(tick.index, tick.t, tick_views(tick, self.rig, self._poses))
             self._write(fused)
             self.fused += 1
