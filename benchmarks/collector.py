@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/collector.py [--duration 30] [--fusion mean] [--rates 5000,10000,...]
         [--repeat 3]
 
-0. CPU per datagram by part (thread time): decode, alignment, tick assembly and the rest of
-   `Collector.feed`, offline on the rate schedule, against a bare recvfrom loop on the same datagrams,
-   as ratios; median and spread over --repeat runs.
+0. CPU per datagram by part (thread time): decode, the world-frame mapping, alignment, tick
+   assembly and the rest of `Collector.feed_batch`, offline on the rate schedule in the receive
+   loop's batches, against a bare recvfrom loop on the same datagrams, as ratios; median and spread
+   over --repeat runs.
 
 1. Studio: 10 sensors x 6 bodies at 30 Hz for --duration s, sent in real time by another process
    (with 2-15 ms latency jitter): drops by the collector itself (sent - received), fused frames,
@@ -15,7 +16,10 @@
    rates, each for 2 s; sustained = nothing dropped and the backlog drained within 0.2 s of the last
    send. Receivers: the baseline (a bare recvfrom loop that only counts) and the collector (decode,
    checks, duplicates, alignment; a no-op fuser, since fusion runs once per tick, not per datagram).
-   Ratios collector / baseline are printed, one per run of the series (--repeat runs).
+   Ratios collector / baseline are printed, one per run of the series (--repeat runs), with their
+   spread and the load average, and what one free core would sustain at the collector's CPU per
+   datagram. The collector's receive loop: `recvmmsg` into a preallocated ring of 128 rows on Linux,
+   `Collector.feed_batch` per batch.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import multiprocessing as mp
 import os
+import select
 import socket
 import sys
 import threading
@@ -190,6 +195,25 @@ def _bare_loop(sock, stop, count):
             pass
 
 
+def _ring_loop(sock, stop, count):
+    """The collector's receive alone: what `serve` does before `feed_batch` (recvmmsg into the ring,
+    the arrival times), counting."""
+    from kcapture.live.collector import _enable_kernel_stamps, _receiver
+
+    sock.setblocking(False)
+    poller = select.poll()
+    poller.register(sock, select.POLLIN)
+    rx = _receiver(sock, _enable_kernel_stamps(sock))
+    offset_ns, floor_us = time.time_ns() - time.monotonic_ns(), 0
+    while not stop.is_set():
+        n = rx.receive()
+        if n:
+            floor_us = rx.arrivals(time.monotonic_ns() // 1000, offset_ns, floor_us)[-1]
+            count[0] += n
+        else:
+            poller.poll(2)
+
+
 def _cpu_timed(target, cpu, *args):
     """Run target(*args) and store the CPU seconds its thread used in cpu[0] (independent of the
     other jobs on the machine, unlike wall time)."""
@@ -203,8 +227,9 @@ def run_rate(rate: float, receiver: str, seconds: float = 2.0) -> dict:
     proc, result, _ = _start_sender(sock.getsockname(), "rate", rate, seconds)
     stop = threading.Event()
     count, cpu = [0], [0.0]
-    if receiver == "bare":
-        th = threading.Thread(target=_cpu_timed, args=(_bare_loop, cpu, sock, stop, count))
+    if receiver in ("bare", "ring"):
+        loop = _bare_loop if receiver == "bare" else _ring_loop
+        th = threading.Thread(target=_cpu_timed, args=(loop, cpu, sock, stop, count))
         got = lambda: count[0]  # noqa: E731
     else:
         rig = studio_rig()
@@ -229,40 +254,61 @@ def run_rate(rate: float, receiver: str, seconds: float = 2.0) -> dict:
 
 def cpu_parts(rate: float = 20000.0, seconds: float = 2.0) -> dict:
     """CPU per datagram (us, thread time) of the collector's parts, offline on the rate schedule (the
-    datagrams `run_rate` sends, arrivals 1 ms after their send time): `decode` alone, the aligner alone
-    (`Aligner.push` of the decoded frames), the ticks' assembly (`tick_views`, per datagram) and the
-    whole `Collector.feed`; the rest (checks, duplicates, counters, dispatch) is feed minus those."""
-    from kcapture.formats.protocol import decode
+    datagrams `run_rate` sends, arrivals 1 ms after their send time), in batches of RING_SLOTS rows
+    as the receive loop reads them: `decode` (`decode_rows`), `world` (`RigPoses.attach`, the
+    world-frame mapping of a batch), `alignment` (`Aligner.push` of the decoded frames), `ticks`
+    (`tick_views`, per datagram) and the whole `Collector.feed_batch`; the rest (checks, duplicates,
+    counters, dispatch) is feed minus those."""
+    from kcapture.formats.protocol import SLOT_SIZE, decode_rows
     from kcapture.live.alignment import Aligner
-    from kcapture.live.collector import tick_views
+    from kcapture.live.collector import RING_SLOTS, RigPoses, tick_views
 
     rig, config = studio_rig(), AlignerConfig(fps=rate / N_SENSORS, latency_s=0.05)
     schedule = [(round(t * 1e6) + 1000, d) for t, d in rate_schedule(rate, seconds)]
     n = len(schedule)
+    batches = []  # (ring rows, lengths, arrivals): what one receive reads
+    for i in range(0, n, RING_SLOTS):
+        part = schedule[i:i + RING_SLOTS]
+        rows = np.zeros((RING_SLOTS, SLOT_SIZE), np.uint8)
+        for k, (_, d) in enumerate(part):
+            rows[k, :len(d)] = np.frombuffer(d, np.uint8)
+        batches.append((rows, [len(d) for _, d in part], [a for a, _ in part]))
     names = {s.sensor_id: s.name for s in rig.sensors.values()}
-    t0 = time.thread_time()
-    frames = [decode(d) for _, d in schedule]
-    t1 = time.thread_time()
-    aligner, ticks = Aligner(rig, config), []
-    for (a, _), f in zip(schedule, frames):
-        ticks += aligner.push(names[f.sensor_id], f, a * 1e-6)
-    t2 = time.thread_time()
-    for tick in ticks:
-        tick_views(tick, rig)
-    t3 = time.thread_time()
+    poses = RigPoses(rig)
+    aligner = Aligner(rig, config)
+    spent = dict.fromkeys(("decode", "world", "alignment", "ticks"), 0.0)
+    clock = time.thread_time
+    for rows, lengths, arrivals in batches:  # part after part on each batch, as feed_batch goes
+        t0 = clock()
+        d = decode_rows(rows[:len(lengths)], lengths)
+        t1 = clock()
+        poses.attach(d.frames, d.positions, d.states, d.sensor_id)
+        t2 = clock()
+        ticks = []
+        for a, f in zip(arrivals, d.frames):
+            ticks += aligner.push(names[f.sensor_id], f, a * 1e-6)
+        t3 = clock()
+        for tick in ticks:
+            tick_views(tick, rig, poses)
+        t4 = clock()
+        for key, dt in zip(spent, (t1 - t0, t2 - t1, t3 - t2, t4 - t3)):
+            spent[key] += dt
+    del d, ticks
     collector = Collector(rig, _NullFuser(), [], config)
-    for a, d in schedule:
-        collector.feed(d, a, "127.0.0.1", 5000)
-    t4 = time.thread_time()
-    us = {"decode": (t1 - t0) / n * 1e6, "alignment": (t2 - t1) / n * 1e6, "ticks": (t3 - t2) / n * 1e6,
-          "feed": (t4 - t3) / n * 1e6}
-    us["rest"] = us["feed"] - us["decode"] - us["alignment"] - us["ticks"]
+    t4 = clock()
+    for rows, lengths, arrivals in batches:
+        collector.feed_batch(rows, lengths, arrivals, ["127.0.0.1"] * len(lengths), [5000] * len(lengths))
+    t5 = clock()
+    us = {key: dt / n * 1e6 for key, dt in spent.items()}
+    us["feed"] = (t5 - t4) / n * 1e6
+    us["rest"] = us["feed"] - us["decode"] - us["world"] - us["alignment"] - us["ticks"]
     return us
 
 
-def _recv_cpu(seconds: float = 2.0, rate: float = 20000.0) -> float:
-    """CPU us per datagram of a bare recvfrom loop on the same datagrams (a sender at `rate`)."""
-    return run_rate(rate, "bare", seconds)["cpu_us"]
+def _recv_cpu(seconds: float = 2.0, rate: float = 20000.0, receiver: str = "bare") -> float:
+    """CPU us per datagram of a bare recvfrom loop (or the collector's receive alone, "ring") on the
+    same datagrams (a sender at `rate`)."""
+    return run_rate(rate, receiver, seconds)["cpu_us"]
 
 
 def main(argv=None) -> int:
@@ -270,7 +316,7 @@ def main(argv=None) -> int:
     p.add_argument("--duration", type=float, default=30.0,
                    help="studio run length, s (default 30; 0 skips it)")
     p.add_argument("--fusion", default="mean", help="fusion mode for the studio run (default mean)")
-    p.add_argument("--rates", default="5000,10000,20000,30000,40000,60000",
+    p.add_argument("--rates", default="5000,10000,20000,30000,40000,45000,50000,60000",
                    help="datagram rates to try, comma-separated")
     p.add_argument("--repeat", type=int, default=3,
                    help="runs of the rate series and of the per-part CPU measurement (default 3)")
@@ -285,24 +331,28 @@ def main(argv=None) -> int:
 
 
 def parts(args) -> None:
-    print(f"\n0. CPU per datagram by part (thread time, us; offline feed of the 20,000/s rate schedule, "
-          f"2 s = 40,000 datagrams; the baseline: a bare recvfrom loop on the same datagrams over "
-          f"loopback); {args.repeat} runs, median [min-max]")
+    print(f"\n0. CPU per datagram by part (thread time, us; offline feed_batch of the 20,000/s rate "
+          f"schedule in ring batches, 2 s = 40,000 datagrams; the baseline: a bare recvfrom loop on the "
+          f"same datagrams over loopback); {args.repeat} runs, median [min-max]")
     runs = []
     for _ in range(args.repeat):
         r = cpu_parts()
         r["recvfrom"] = _recv_cpu()
+        r["receive"] = _recv_cpu(receiver="ring")
+        r["serve"] = r["receive"] + r["feed"]
         runs.append(r)
 
     def show(k):
         v = [r[k] for r in runs]
         return f"{np.median(v):6.1f} [{min(v):.1f}-{max(v):.1f}]"
 
-    for k in ("recvfrom", "decode", "alignment", "ticks", "rest", "feed"):
+    for k in ("recvfrom", "receive", "decode", "world", "alignment", "ticks", "rest", "feed", "serve"):
         ratio = np.median([r[k] / r["recvfrom"] for r in runs])
         print(f"   {k:>9} {show(k)} us, {ratio:5.2f}x the bare recvfrom", flush=True)
-    print("   (ticks: tick_views, the world-frame mapping of a tick, per datagram; rest: checks, "
-          "duplicates, counters and dispatch; feed = all of them)")
+    print("   (receive: the collector's receive alone over loopback, recvmmsg into the ring and the "
+          "arrival times; decode: decode_rows of a ring batch; world: the batch's world-frame mapping; "
+          "ticks: tick_views per datagram; rest: checks, duplicates, counters and dispatch; feed = "
+          "Collector.feed_batch, all of them; serve = receive + feed)")
 
 
 def studio(args) -> None:
@@ -326,30 +376,38 @@ def rates(args) -> None:
     print("\n2. highest sustained datagram rate (6-body datagrams, 10 sensors, 2 s per rate)")
     print(f"   {'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} "
           f"{'CPU us/dgram':>12} sustained")
-    ratios = []
+    ratios, loads, bests = [], [], []
+    cpu: dict[str, list[float]] = {"bare": [], "collector": []}
     for run in range(args.repeat):
         best = {"bare": 0.0, "collector": 0.0}
-        cpu: dict[str, list[float]] = {"bare": [], "collector": []}
         for rate in (float(r) for r in args.rates.split(",")):
             for receiver in ("bare", "collector"):
                 r = run_rate(rate, receiver)
                 print(f"   {rate:8.0f} {receiver:>9} {r['sent_rate']:8.0f} {r['dropped']:8d} "
                       f"{r['drain_s']:8.3f} {r['cpu_us']:12.1f} {'yes' if r['sustained'] else 'no'}",
                       flush=True)
+                cpu[receiver].append(r["cpu_us"])
                 if r["sustained"]:
                     best[receiver] = max(best[receiver], rate)
-                    cpu[receiver].append(r["cpu_us"])
         ratio = best["collector"] / best["bare"] if best["bare"] else float("nan")
         ratios.append(ratio)
+        bests.append(best)
+        loads.append(os.getloadavg()[0])
         print(f"   run {run + 1}: highest sustained: baseline (bare recvfrom) {best['bare']:.0f}/s, "
-              f"collector {best['collector']:.0f}/s, ratio {ratio:.2f}; load average "
-              f"{os.getloadavg()[0]:.1f}", flush=True)
+              f"collector {best['collector']:.0f}/s, ratio {ratio:.2f}; load average {loads[-1]:.1f}",
+              flush=True)
     print(f"\n   sustained-rate ratio collector / bare recvfrom over {args.repeat} runs: "
-          f"{', '.join(f'{r:.2f}' for r in ratios)}")
-    if cpu["bare"] and cpu["collector"]:
-        b, c = float(np.median(cpu["bare"])), float(np.median(cpu["collector"]))
-        print(f"   CPU per datagram (median of the sustained runs): baseline {b:.1f} us, collector "
-              f"{c:.1f} us (ratio {c / b:.1f}); one free core would sustain about {1e6 / c:,.0f} datagrams/s")
+          f"{', '.join(f'{r:.2f}' for r in ratios)} (median {np.nanmedian(ratios):.2f}, spread "
+          f"{np.nanmin(ratios):.2f}-{np.nanmax(ratios):.2f}; load average "
+          f"{min(loads):.1f}-{max(loads):.1f}); "
+          f"target 0.7: {'met' if np.nanmedian(ratios) >= 0.7 else 'not met'}")
+    b, c = float(np.median(cpu["bare"])), float(np.median(cpu["collector"]))
+    bare_best = max(x["bare"] for x in bests)
+    free = 1e6 / c
+    print(f"   CPU per datagram in the receive loop (thread time, median of every run): baseline {b:.1f} us, "
+          f"collector {c:.1f} us (ratio {c / b:.1f}); one free core would sustain about {free:,.0f} "
+          f"datagrams/s, {min(free, bare_best) / bare_best:.2f}x the baseline's highest sustained "
+          f"{bare_best:,.0f}/s")
 
 
 if __name__ == "__main__":

@@ -162,14 +162,17 @@ _ROW_DTYPE: Final = np.dtype({
               "bodies"],
     "formats": ["<u4", "u1", "u1", "<u2", "<u4", "<u8", "u1", "u1", (BODY_DTYPE, (MAX_BODIES,))],
     "offsets": [0, 4, 5, 6, 8, 12, 20, 21, HEADER_SIZE], "itemsize": SLOT_SIZE})
+_HEADER_DTYPE: Final = np.dtype({"names": _ROW_DTYPE.names[:-1],
+                                  "formats": [_ROW_DTYPE.fields[k][0] for k in _ROW_DTYPE.names[:-1]],
+                                  "offsets": [_ROW_DTYPE.fields[k][1] for k in _ROW_DTYPE.names[:-1]],
+                                  "itemsize": HEADER_SIZE})  # the header fields of a row alone
 _MAGIC_U32: Final = int.from_bytes(MAGIC, "little")
 
 
 class RowBatch(NamedTuple):
     """`decode_rows` of N ring rows: frames[k] the Frame of row k or None (refused); tagged[k]: row k
-    carries an auth tag; sensor_id (N,) uint16; positions (N, 6, 25, 4) float64, homogeneous (x, y,
-    z, 1), and states (N, 6, 25) uint8 of every row's six body slots (meaningful for a frame's first
-    body_count bodies)."""
+    carries an auth tag; sensor_id (N,) uint16; positions (N, 6, 25, 3) float64 and states (N, 6, 25)
+    uint8 of every row's six body slots (meaningful for a frame's first body_count bodies)."""
 
     frames: list[Frame | None]
     tagged: list[bool]
@@ -185,31 +188,31 @@ def decode_rows(rows: np.ndarray, lengths) -> RowBatch:
     frames[k] is the Frame `decode` gives for row k (a tagged row judged without its tag, as
     `split_tag` gives it), or None where `decode` would refuse it (`decode` names the reason). The
     frames' arrays are views of arrays allocated for this batch (never of `rows`, which the caller
-    may reuse at once); `positions` is a view of the homogeneous (x, y, z, 1) array.
+    may reuse at once).
     """
     lengths = np.asarray(lengths, np.int64)
-    view = rows.view(_ROW_DTYPE)[:, 0]
-    tagged = ((view["flags"] & AUTH_FLAG) != 0) & (lengths >= HEADER_SIZE + AUTH_TAG_SIZE)
+    head = rows[:, :HEADER_SIZE].copy().view(_HEADER_DTYPE)[:, 0]  # the headers, contiguous: quick fields
+    tagged = ((head["flags"] & AUTH_FLAG) != 0) & (lengths >= HEADER_SIZE + AUTH_TAG_SIZE)
     size = lengths - AUTH_TAG_SIZE * tagged
-    n = view["body_count"].astype(np.int64)
-    kind = view["kind"]
-    ok = ((size >= HEADER_SIZE) & (view["magic"] == _MAGIC_U32) & (view["version"] == VERSION)
+    n = head["body_count"].astype(np.int64)
+    kind = head["kind"]
+    ok = ((size >= HEADER_SIZE) & (head["magic"] == _MAGIC_U32) & (head["version"] == VERSION)
           & ((kind == Kind.BODY_FRAME) | ((kind == Kind.HEARTBEAT) & (n == 0)))
           & (n <= MAX_BODIES) & (size == HEADER_SIZE + n * BODY_SIZE))
-    bodies = view["bodies"]
+    bodies = rows.view(_ROW_DTYPE)[:, 0]["bodies"]
     states = bodies["states"].copy()
-    homogeneous = np.ones((len(rows), MAX_BODIES, N_JOINTS, 4))  # (x, y, z, 1): one matmul maps them
-    positions = homogeneous[..., :3]
-    with np.errstate(invalid="ignore"):  # the unused bodies of a row are stale bytes, NaN patterns included
-        positions[...] = bodies["positions"]
+    with np.errstate(all="ignore"):  # the unused bodies of a row are stale bytes, NaN patterns included
+        positions = bodies["positions"].astype(np.float64)
+        # finite exactly when the sum of a body's 75 coordinates is (float32 values cannot overflow it)
+        sums = positions.reshape(-1, N_JOINTS * 3) @ _ONES[:N_JOINTS * 3]
     used = np.arange(MAX_BODIES) < n[:, None]  # (N, 6): the bodies a row carries
-    bad = (states > 2).any(axis=2) | ~np.isfinite(positions).all(axis=(2, 3))
+    bad = (states > 2).any(axis=2) | ~np.isfinite(sums).reshape(-1, MAX_BODIES)
     ok &= ~(bad & used).any(axis=1)
     ids = bodies["tracking_id"].copy()
     frames: list[Frame | None] = []
     append = frames.append
     for good, sensor_id, seq, ts, k, count, i, p, st in zip(
-            ok.tolist(), view["sensor_id"].tolist(), view["seq"].tolist(), view["timestamp_us"].tolist(),
+            ok.tolist(), head["sensor_id"].tolist(), head["seq"].tolist(), head["timestamp_us"].tolist(),
             kind.tolist(), n.tolist(), ids, positions, states):
         if not good:
             append(None)
@@ -226,7 +229,7 @@ def decode_rows(rows: np.ndarray, lengths) -> RowBatch:
                                   tracking_ids=np.zeros(0, np.uint64), positions=np.zeros((0, N_JOINTS, 3)),
                                   states=np.zeros((0, N_JOINTS), np.uint8))
         append(frame)
-    return RowBatch(frames, tagged.tolist(), view["sensor_id"], homogeneous, states)
+    return RowBatch(frames, tagged.tolist(), head["sensor_id"], positions, states)
 
 
 def heartbeat(sensor_id: int, seq: int, timestamp_us: int) -> Frame:

@@ -52,8 +52,10 @@ log = logging.getLogger(__name__)
 RECENT_LATENCIES: Final = 100_000  # latencies kept for the percentiles: the last hour at 30 Hz
 
 DUP_WINDOW = 1024  # seq numbers remembered per sensor for duplicate detection
-RCVBUF_BYTES = 32 * 1024 * 1024  # asked of the kernel; absorbs bursts while a tick is fused (or the
-# collector is descheduled): about 5 s of a studio's 300 datagrams/s, 0.2 s at 60,000/s
+# Asked of the kernel (the kernel doubles it, for its bookkeeping): absorbs bursts while a tick is
+# fused or the collector is descheduled. Granted whole with CAP_NET_ADMIN (64 MB: 15,000 datagrams
+# of 2 kB, 0.25 s at 60,000/s), else up to net.core.rmem_max.
+RCVBUF_BYTES = 32 * 1024 * 1024
 RING_SLOTS = 128  # datagrams read from the socket per receive at most, and fed as one batch
 # Per-source counters are bounded: a flood from forged source addresses (or sensor ids) counts the
 # first MAX_COUNTED_KEYS by name and the rest in one "other" bucket; a report line names at most
@@ -114,41 +116,52 @@ _WORLD: Final = "_joints_world"  # the Frame attribute (outside its fields) of i
 
 class RigPoses:
     """The rig's sensor poses for mapping joints to the world frame: `index` name -> row in rig order,
-    `sensors` name -> SensorCalib, `by_id` sensor_id -> row, and per row `H`, the pose as one
-    homogeneous product."""
+    `sensors` name -> SensorCalib, `by_id` sensor_id -> row, and per row the rotation's transpose
+    and the translation."""
 
     def __init__(self, rig: Rig):
         self.sensors = dict(rig.sensors)
         self.index = {name: i for i, name in enumerate(self.sensors)}
         T = np.stack([s.T_world_from_sensor for s in self.sensors.values()])
-        # (S, 4, 3): (x, y, z, 1) @ H = the world point, rotation and translation in one product
-        self.H = np.concatenate([np.swapaxes(T[:, :3, :3], 1, 2), T[:, None, :3, 3]], axis=1)
+        self.RT = np.ascontiguousarray(np.swapaxes(T[:, :3, :3], 1, 2))  # (S, 3, 3): x_world = x @ RT + t
+        # (S, 6 * 25 * 3): the translation once per coordinate of a datagram's six body slots, so
+        # that it is added with long rows (a (3,) broadcast per joint is slow in numpy)
+        self.t_slots = np.tile(T[:, :3, 3], MAX_BODIES * N_JOINTS)
         self.by_id = np.zeros(65536, np.intp)  # sensor_id -> row (0 for ids not in the rig)
         for name, s in self.sensors.items():
             self.by_id[s.sensor_id] = self.index[name]
 
     def to_world(self, positions: np.ndarray, states: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        """positions (N, 6, 25, 4) homogeneous sensor metres (x, y, z, 1), the six body slots of N
-        datagrams of sensors `rows` (N,) -> world metres (N, 6, 25, 3), NaN where `states`
-        (N, 6, 25) is NotTracked.
+        """positions (N, 6, 25, 3) sensor metres, the six body slots of N datagrams of sensors `rows`
+        (N,) -> world metres (N, 6, 25, 3), NaN where `states` (N, 6, 25) is NotTracked.
 
-        One (150, 4) x (4, 3) product per datagram (a stacked matmul): a datagram's result is its
-        own product's, whatever else is in the batch, so the joints do not depend on the batch
-        boundaries (tests/test_collector.py checks it).
+        One (150, 3) x (3, 3) product per datagram (a stacked matmul), then the translation
+        elementwise: a datagram's result is its own product's, whatever else is in the batch, so
+        the joints do not depend on the batch boundaries (tests/test_collector.py checks it).
         """
         n = len(rows)
         with np.errstate(all="ignore"):  # the unused body slots hold stale bytes
-            joints = positions.reshape(n, -1, 4) @ self.H[rows]
-        joints = joints.reshape(*positions.shape[:-1], 3)
+            joints = positions.reshape(n, -1, 3) @ self.RT[rows]
+            joints = (joints.reshape(n, -1) + self.t_slots[rows]).reshape(positions.shape)
         joints[states == TrackingState.NotTracked] = np.nan
         return joints
+
+    def attach(self, frames: list, positions: np.ndarray, states: np.ndarray, sensor_ids: np.ndarray) -> None:
+        """Map a `decode_rows` batch to the world frame (`to_world`) and give each of its frames
+        (None: a refused row) its joints, read-only: a frame's views share them, a fuser must not
+        write into them."""
+        world = self.to_world(positions, states, self.by_id[sensor_ids])
+        world.flags.writeable = False
+        for frame, w in zip(frames, world):
+            if frame is not None:
+                frame.__dict__[_WORLD] = w[:len(frame.tracking_ids)]
 
     def frame_world(self, name: str, frame) -> np.ndarray:
         """One Frame's world-frame joints (B, 25, 3), as `to_world` maps them in a batch."""
         n = len(frame.tracking_ids)
-        positions = np.ones((1, MAX_BODIES, N_JOINTS, 4))
+        positions = np.zeros((1, MAX_BODIES, N_JOINTS, 3))
         states = np.zeros((1, MAX_BODIES, N_JOINTS), np.uint8)
-        positions[0, :n, :, :3], states[0, :n] = frame.positions, frame.states
+        positions[0, :n], states[0, :n] = frame.positions, frame.states
         return self.to_world(positions, states, np.array([self.index[name]]))[0, :n]
 
 
@@ -335,11 +348,7 @@ class Collector:
         rows = rows[:count]
         frames, tagged, sensor_ids, positions, states = decode_rows(rows, lengths)
         # every row's bodies in the world frame at once (the rows refused or of unknown ids are not used)
-        world = self._poses.to_world(positions, states, self._poses.by_id[sensor_ids])
-        world.flags.writeable = False  # shared by the frame's views: a fuser must not write into them
-        for frame, w in zip(frames, world):
-            if frame is not None:
-                frame.__dict__[_WORLD] = w[:len(frame.tracking_ids)]
+        self._poses.attach(frames, positions, states, sensor_ids)
         lengths = list(lengths)
         arrivals = [int(a) for a in arrivals_us]
         need_data = self.recorder is not None or bool(self.agents) or self.auth_key is not None
@@ -604,6 +613,16 @@ class _Received:
         self.overflow = -1
 
 
+    def arrivals(self, now_us: int, offset_ns: int, floor_us: int) -> list[int]:
+        """The arrival times (collector clock, us) of what the last receive read, at `now_us` just
+        after it: each the kernel's stamp (realtime, `offset_ns` = realtime - monotonic) where there
+        is one and not after now, else now; never before `floor_us` or an earlier arrival."""
+        stamps = self.stamps_ns[:self.count]
+        arrivals = np.where(stamps >= 0, np.minimum((stamps - offset_ns) // 1000, now_us), now_us)
+        arrivals[0] = max(arrivals[0], floor_us)
+        return np.maximum.accumulate(arrivals).tolist()
+
+
 class _LoopReceiver(_Received):
     """Any platform: `recvmsg_into` datagram after datagram into the ring, until the socket is empty."""
 
@@ -770,15 +789,11 @@ def serve(collector: Collector, sock: socket.socket, stop: threading.Event | Non
     while not stop.is_set():
         n = receive()
         if n:
-            now = monotonic_ns() // 1000  # now_us()
-            stamps = rx.stamps_ns[:n]
-            arrivals = np.where(stamps >= 0, np.minimum((stamps - offset_ns) // 1000, now), now)
-            arrivals[0] = max(arrivals[0], floor_us)
-            arrivals = np.maximum.accumulate(arrivals)
-            floor_us = int(arrivals[-1])
+            arrivals = rx.arrivals(monotonic_ns() // 1000, offset_ns, floor_us)
+            floor_us = arrivals[-1]
             if rx.overflow > collector.overflow:
                 collector.overflow = rx.overflow
-            feed_batch(rx.rows, rx.lengths, arrivals.tolist(), rx.sources, rx.ports)
+            feed_batch(rx.rows, rx.lengths, arrivals, rx.sources, rx.ports)
         elif not wait(poll_ms):
             floor_us = max(floor_us, int(monotonic() * 1e6))
             collector.poll(floor_us * 1e-6)
