@@ -51,6 +51,7 @@ _JOINTS: Final = [Joint.ShoulderLeft, Joint.ShoulderRight, Joint.SpineShoulder,
                   Joint.HipLeft, Joint.HipRight, Joint.SpineBase,
                   Joint.AnkleLeft, Joint.FootLeft, Joint.AnkleRight, Joint.FootRight]
 _N_TORSO: Final = 6  # the first _N_TORSO of _JOINTS
+_COORDS: Final = (np.array(_JOINTS)[:, None] * 3 + np.arange(3)).ravel()  # of joints flattened (75,)
 # Differences a - b within _JOINTS: the six left-to-right torso axes (shoulders: left - right,
 # left - spine, spine - right; the hips alike), then each foot - its ankle.
 _DIFF_A: Final = np.array([0, 0, 2, 3, 3, 5, 7, 9])
@@ -123,9 +124,10 @@ def torso_cues(joints: np.ndarray, states: np.ndarray, present: np.ndarray, basi
     S, G = joints.shape[:2]
     if matrix is None:
         matrix = _cue_matrix(basis)
-    pres = present[:, :, _JOINTS]  # (S, G, 10)
-    st = states[:, :, _JOINTS]
-    out = np.where(pres[..., None], joints[:, :, _JOINTS], 0.0).reshape(S * G, -1) @ matrix
+    pres = present.reshape(S * G, -1)[:, _JOINTS].reshape(S, G, -1)  # (S, G, 10)
+    st = states.reshape(S * G, -1)[:, _JOINTS].reshape(S, G, -1)
+    x = joints.reshape(S * G, -1)[:, _COORDS]  # (S G, 30)
+    out = np.where(x == x, x, 0.0) @ matrix  # NaN (not present) as 0: masked below
     diff = out[:, :-2].reshape(S, G, -1, 2)  # (S, G, 8, 2), meaningless where not ok
     ok = pres[:, :, _DIFF_A] & pres[:, :, _DIFF_B]
     low = np.minimum(st[:, :, _DIFF_A], st[:, :, _DIFF_B])
