@@ -9,9 +9,12 @@ Run: .venv/bin/python benchmarks/intrinsics.py [--seeds 3] [--skip-hd] [--strays
    6 corners, no rejection. Both read the images with kcapture's load_gray, so the comparison isolates the
    robust rejection. Prints the focal-length errors against the truth and their ratio.
 2. Speed: detection plus calibration of 30 views at 512 x 424 and at 1920 x 1080, both pipelines.
-3. --strays S: over S seeds, 30 good simulated views plus 3 tilted (>= 20 deg) views of a camera with a
-   3, 6 and 10 % longer focal length: strays rejected, good views rejected by influence, and the fx
-   error of kcapture and of plain OpenCV on the same detections.
+3. --strays S [--first-seed F] [--frontal]: over S seeds, 30 good simulated views plus 3 whole-board views
+   tilted >= 20 deg (board normal to optical axis; --frontal: < 10 deg) of a camera with a 3, 6 and
+   10 % longer focal length: strays rejected, good views rejected by influence (also on the clean
+   30), the fx error of kcapture (against the truth and the clean set's) and of plain OpenCV on the
+   same detections, and for every stray kept its own focal evidence (z against the true intrinsics)
+   and the fx shift it causes.
 4. --memory: peak resident memory and time of OpenCV's calibrateCameraExtended against kcapture's
    linear-memory fit (kcapture.calibration.zhang) on 100 to 800 synthetic views, each in a fresh
    subprocess (ru_maxrss), and the ratio of the two at each size.
@@ -155,27 +158,55 @@ def _detect(images: dict) -> dict:
     return out
 
 
-def strays(seeds: int) -> None:
-    from kcapture.transforms import rotation_angle_deg
+def tilt_deg(T: np.ndarray) -> float:
+    """Angle between the board's normal and the optical axis (0 = frontal), degrees."""
+    return float(np.degrees(np.arccos(min(1.0, abs(T[2, 2])))))
 
-    print("\n3. 30 good views + 3 tilted views of a camera with a longer focal length (512 x 424)")
+
+def whole_board(T: np.ndarray, intr: Intrinsics) -> bool:
+    """Every inner corner inside the image with a 2 % margin (not one of the sampler's partial views)."""
+    from kcapture.formats.camera import project
+    from kcapture.transforms import apply
+
+    uv = project(intr, apply(T, BOARD.corner_points()))
+    m = 0.02 * intr.image_size[0]
+    return bool(np.all((uv >= m) & (uv <= np.array(intr.image_size) - 1 - m)))
+
+
+def stray_poses(intr: Intrinsics, rng: np.random.Generator, n: int, tilted: bool) -> list[np.ndarray]:
+    """n whole-board poses tilted at least 20 deg (the sampler's tilts reach 35), or within 10 deg of
+    frontal (tilted=False)."""
+    out: list[np.ndarray] = []
+    while len(out) < n:
+        out += [T for T in sample_intrinsic_views(BOARD, intr, 9, rng)
+                if T is not None and whole_board(T, intr)
+                and (tilt_deg(T) >= 20 if tilted else tilt_deg(T) < 10)][:n - len(out)]
+    return out
+
+
+def strays(seeds: int, first: int = 0, frontal: bool = False) -> None:
+    from kcapture.calibration.zhang import focal_offsets
+
+    kind = "frontal (< 10 deg)" if frontal else "tilted (>= 20 deg)"
+    print(f"\n3. 30 good views + 3 whole-board {kind} views of a camera with a longer focal length "
+          f"(512 x 424), seeds {first}..{first + seeds - 1}")
     print(f"{'seed':>4} {'longer':>6} {'strays rejected':>16} {'good rejected':>14} {'kcapture fx %':>14} "
-          f"{'plain fx %':>11}")
-    worst = {}
-    for seed in range(seeds):
+          f"{'vs clean %':>11} {'plain fx %':>11}  missed strays: own z against the truth, fx shift")
+    worst: dict = {}
+    clean_bad = []
+    for seed in range(first, first + seeds):
         rng = np.random.default_rng(seed)
         poses = [T for T in sample_intrinsic_views(BOARD, IR, 40, rng) if T is not None][:30]
         good = _detect({f"g{i:02d}": render_board_image(BOARD, IR, T, rng, supersample=2)
                         for i, T in enumerate(poses)})
+        clean = calibrate(good, IR.image_size, BOARD)
+        clean_bad += [f"{seed}:{n}" for n, r in clean.views_rejected.items() if r.startswith("influence")]
         for pct in (3, 6, 10):
             other = IR.with_(fx=IR.fx * (1 + pct / 100), fy=IR.fy * (1 + pct / 100))
-            r2 = np.random.default_rng(1000 * seed + pct)
-            tilted = []
-            while len(tilted) < 3:
-                tilted += [T for T in sample_intrinsic_views(BOARD, other, 9, r2)
-                           if T is not None and rotation_angle_deg(T[:3, :3]) >= 20][:3 - len(tilted)]
-            views = {**good, **_detect({f"s{i}": render_board_image(BOARD, other, T, r2, supersample=2)
-                                        for i, T in enumerate(tilted)})}
+            r2 = np.random.default_rng(1000 * seed + pct + (500 if frontal else 0))
+            found = _detect({f"s{i}": render_board_image(BOARD, other, T, r2, supersample=2)
+                             for i, T in enumerate(stray_poses(other, r2, 3, not frontal))})
+            views = {**good, **found}
             result = calibrate(views, IR.image_size, BOARD)
             dets = [v for v in views.values() if not isinstance(v, str)]
             _, K, _, _, _ = cv2.calibrateCamera([d.object_points.astype(np.float32) for d in dets],
@@ -185,12 +216,34 @@ def strays(seeds: int) -> None:
             n_g = sum(n.startswith("g") and r.startswith("influence")
                       for n, r in result.views_rejected.items())
             e_k, e_p = 100 * (result.intrinsics.fx / IR.fx - 1), 100 * (K[0, 0] / IR.fx - 1)
-            w = worst.setdefault(pct, [3, 0, 0.0, 0.0])
-            worst[pct] = [min(w[0], n_s), max(w[1], n_g), max(w[2], abs(e_k)), max(w[3], abs(e_p))]
-            print(f"{seed:>4} {pct:>5}% {n_s:>14}/3 {n_g:>14} {e_k:14.3f} {e_p:11.3f}", flush=True)
-    for pct, (n_s, n_g, e_k, e_p) in worst.items():
-        print(f"worst over {seeds} seeds, {pct} %: fewest strays rejected {n_s}/3, most good views rejected "
-              f"{n_g}, largest |fx error| kcapture {e_k:.3f} %, plain OpenCV {e_p:.3f} %")
+            e_c = 100 * (result.intrinsics.fx / clean.intrinsics.fx - 1)
+            missed = [n for n in result.views_used if n.startswith("s")]
+            kept = []  # (name, own z against the truth, offset, sigma, fx shift it causes)
+            if missed:  # how much focal information each kept stray carries, and what it does to fx
+                o, sg = focal_offsets([views[n].object_points for n in missed],
+                                      [views[n].image_points for n in missed], IR.K, np.array(IR.dist), 0.0)
+                for n, oi, si in zip(missed, o, sg):
+                    without = calibrate({k: v for k, v in views.items() if k != n}, IR.image_size, BOARD)
+                    shift = 100 * (result.intrinsics.fx / without.intrinsics.fx - 1)
+                    kept.append((n, oi / si, oi, si, shift))
+            w = worst.setdefault(pct, {"fewest": 3, "good": 0, "k": 0.0, "c": 0.0, "p": 0.0, "sets_missed": 0,
+                                       "missed_z": 0.0, "missed_shift": 0.0, "n": 0})
+            w.update(fewest=min(w["fewest"], n_s), good=max(w["good"], n_g), k=max(w["k"], abs(e_k)),
+                     c=max(w["c"], abs(e_c)), p=max(w["p"], abs(e_p)), n=w["n"] + 1,
+                     sets_missed=w["sets_missed"] + bool(missed),
+                     missed_z=max([w["missed_z"]] + [k[1] for k in kept]),
+                     missed_shift=max([w["missed_shift"]] + [abs(k[4]) for k in kept]))
+            print(f"{seed:>4} {pct:>5}% {n_s:>14}/3 {n_g:>14} {e_k:14.3f} {e_c:11.3f} {e_p:11.3f}  "
+                  + "; ".join(f"{n} z {z:.1f} ({100 * oi:+.1f} % +- {100 * si:.1f}), fx {sh:+.3f} %"
+                              for n, z, oi, si, sh in kept), flush=True)
+    print(f"clean sets (30 good views): good views rejected by influence {len(clean_bad)} in {seeds} sets "
+          f"{clean_bad}")
+    for pct, w in worst.items():
+        print(f"worst over {w['n']} seeds, {pct} % {kind}: fewest strays rejected {w['fewest']}/3 "
+              f"(sets with a stray kept: {w['sets_missed']}; largest own z of a kept stray "
+              f"{w['missed_z']:.1f}, largest fx shift it causes {w['missed_shift']:.3f} %), most good views "
+              f"rejected {w['good']}, largest |fx error| kcapture {w['k']:.3f} % (against the clean set's "
+              f"{w['c']:.3f} %), plain OpenCV {w['p']:.3f} %")
 
 
 _MEMORY_CHILD = """
@@ -257,6 +310,8 @@ def main() -> int:
     parser.add_argument("--seeds", type=int, default=3)
     parser.add_argument("--skip-hd", action="store_true", help="time 512 x 424 only")
     parser.add_argument("--strays", type=int, default=0, metavar="SEEDS", help="run part 3 over SEEDS seeds")
+    parser.add_argument("--first-seed", type=int, default=0, help="part 3 starts at this seed")
+    parser.add_argument("--frontal", action="store_true", help="part 3 with near-frontal strays")
     parser.add_argument("--memory", action="store_true", help="run part 4")
     parser.add_argument("--only-new", action="store_true", help="parts 3 and 4 only")
     args = parser.parse_args()
@@ -264,7 +319,7 @@ def main() -> int:
         accuracy(args.seeds)
         speed(args.skip_hd)
     if args.strays:
-        strays(args.strays)
+        strays(args.strays, args.first_seed, args.frontal)
     if args.memory:
         memory()
     return 0

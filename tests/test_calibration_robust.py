@@ -19,7 +19,7 @@ from kcapture.formats.images import read_image
 from kcapture.formats.rig import read_rig
 from kcapture.simulator import scene
 from kcapture.simulator.boards import render_board_image, sample_intrinsic_views
-from kcapture.transforms import invert, rotation_angle_deg, transform_difference
+from kcapture.transforms import invert, transform_difference
 
 BOARD = Board()
 IR = Intrinsics((512, 424), 366.1, 365.2, 256.3, 207.9, (0.088, -0.262, 0.0004, -0.0002, 0.091), "k0_ir")
@@ -132,15 +132,17 @@ def test_inverted_and_mirrored_copies_of_real_sets(shared_data, name):
     h, w = next(iter(grays.values())).shape
     # The detector is on trial here, not the rejection rules (the influence rule has its own test below).
     original = calibrate(views, (w, h), board, min_views=min_views, influence=False, **kw)
-    # A chessboard is its own mirror image: its mirrored copy is the photo set of a mirror camera, which
-    # no detector can undo, and OpenCV's chessboard corners are not mirror-symmetric (measured in
-    # docs/calibration.md), so only ChArUco sets are held to the mirrored copy.
-    variants = ("inverted", "mirrored") if board.has_markers else ("inverted",)
-    for variant in variants:
+    for variant in ("inverted", "mirrored"):
         copy = detect_all({n: VARIANTS[variant](g) for n, g in grays.items()}, board)
         found = calibrate(copy, (w, h), board, min_views=min_views, influence=False, **kw)
         assert set(found.views_used) == set(original.views_used), variant
-        assert_same_intrinsics(found.intrinsics, original.intrinsics)
+        want = original.intrinsics
+        if variant == "mirrored" and not board.has_markers:
+            # A chessboard is its own mirror image: its mirrored copy is the photo set of the mirror
+            # camera (cx' = w - 1 - cx; p2 changes sign), which the copy must calibrate to
+            want = want.with_(cx=(w - 1) - want.cx)
+            assert found.intrinsics.dist[3] == pytest.approx(-want.dist[3], abs=2e-4)
+        assert_same_intrinsics(found.intrinsics, want)
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=[pytest.mark.slow] if "pose2sim" in n else [])
@@ -156,11 +158,18 @@ def test_influence_rule_rejects_no_good_view_of_the_real_sets(shared_data, name)
 # -- stray views from another camera ------------------------------------------------------------------------
 
 def tilted_poses(intr: Intrinsics, n: int, rng: np.random.Generator, min_tilt_deg: float = 20.0) -> list:
-    """n full-board poses tilted at least `min_tilt_deg` (a near-frontal view carries no focal length)."""
+    """n whole-board poses whose normal is at least `min_tilt_deg` off the optical axis (a near-frontal
+    view carries no focal length; a partial one little)."""
+    from kcapture.formats.camera import project
+    from kcapture.transforms import apply
+
     out = []
     while len(out) < n:
         for T in sample_intrinsic_views(BOARD, intr, 3 * n, rng):
-            if T is not None and rotation_angle_deg(T[:3, :3]) >= min_tilt_deg and len(out) < n:
+            if T is None or np.degrees(np.arccos(abs(T[2, 2]))) < min_tilt_deg or len(out) == n:
+                continue
+            uv = project(intr, apply(T, BOARD.corner_points()))
+            if np.all((uv >= 10) & (uv <= np.array(intr.image_size) - 11)):
                 out.append(T)
     return out
 
@@ -184,14 +193,14 @@ def test_stray_views_of_a_longer_focal_length_are_rejected_by_influence(good_vie
     assert sum(not isinstance(views[n], str) for n in strays) == 3
     result = calibrate(views, IR.image_size, BOARD)
     rejected = {n for n in result.views_rejected if n.startswith("stray")}
-    # A stray view's own focal length is known to 1-3 % only (one tilted board), so a 3 % stray can hide
-    # among good views; what holds over every seed measured (benchmarks/intrinsics.py --strays,
-    # docs/benchmarks.md): fx within 0.3 %, all 3 strays of 10 % and at least 2 of 6 % rejected.
-    assert len(rejected) >= {3: 0, 6: 2, 10: 3}[percent], result.views_rejected
+    # A stray whose own focal length is known to less than about 1/3 of its offset (a far board: 1-3 %)
+    # can hide among good views, in a few sets of 60 (benchmarks/intrinsics.py --strays,
+    # docs/benchmarks.md); these strays are not of that kind.
+    assert len(rejected) == 3, result.views_rejected
     assert all(result.views_rejected[n].startswith(("influence", "outlier")) for n in rejected)
     good_rejected = [n for n, r in result.views_rejected.items()
                      if n.startswith("g") and r.startswith("influence")]
-    assert len(good_rejected) <= 1, result.views_rejected
+    assert not good_rejected, result.views_rejected
     assert abs(result.intrinsics.fx / IR.fx - 1) < 0.003
     assert abs(result.intrinsics.fy / IR.fy - 1) < 0.003
 

@@ -13,6 +13,7 @@ maps them back to the file's own pixels (the board's back face, same board frame
 
 from __future__ import annotations
 
+import logging
 import os
 from dataclasses import dataclass, replace
 from functools import lru_cache, singledispatch
@@ -24,6 +25,8 @@ from kcapture.errors import KcaptureError
 from kcapture.formats.board import Board, CharucoBoard, Chessboard
 from kcapture.formats.images import read_image
 
+log = logging.getLogger(__name__)
+
 MIN_CORNERS: Final = 6          # fewest corners for a view to constrain a homography robustly
 CLIP_PERCENTILES: Final = (0.5, 99.5)  # contrast stretch that ignores glints and dead pixels
 IR_GAMMA: Final = 0.5           # brightens dark IR; square root also evens out shot noise
@@ -31,6 +34,7 @@ IMAGE_SUFFIXES: Final = (".png", ".jpg", ".jpeg")
 CONSISTENCY_PX: Final = 0.3    # a ChArUco corner this far from its neighbours' homography is dropped ...
 CONSISTENCY_FACTOR: Final = 3.5  # ... when it is also this many times the view's median residual
 CHESSBOARD_MAX_SIDE_PX: Final = 1000  # findChessboardCornersSB runs on a copy no larger than this
+CHESSBOARD_GRID_FACTOR: Final = 0.2   # a chessboard corner this far (in squares) from its neighbours' grid
 VARIANTS: Final = ("normal", "inverted", "mirrored", "inverted-mirrored")  # the order they are tried
 
 
@@ -181,14 +185,9 @@ def _(board: Chessboard, gray: np.ndarray) -> Detection:
     return _detect_chessboard(gray, board)
 
 
-def _drop_inconsistent(det: Detection, board: Board) -> Detection:
-    """Drop ChArUco corners that disagree with the homography of their 3 x 3 neighbourhood.
-
-    With the board seen at a slant, the black border of a marker can come within the cornerSubPix
-    window and pull a corner by up to a pixel; its neighbours then predict it far better than that.
-    A corner goes when its residual exceeds both CONSISTENCY_PX and CONSISTENCY_FACTOR times the
-    view's median residual (real photos, with their noise and lens distortion, have a higher median).
-    """
+def _neighbour_residuals(det: Detection, board: Board) -> np.ndarray:
+    """(N,) px: each corner's distance from the homography of its 3 x 3 grid neighbourhood (NaN where
+    fewer than 5 neighbours were found)."""
     import cv2
 
     nx, ny = board.inner_corners
@@ -204,6 +203,18 @@ def _drop_inconsistent(det: Detection, board: Board) -> Detection:
         if H is not None:
             p = H @ np.array([det.object_points[i, 0], det.object_points[i, 1], 1.0])
             residual[i] = np.linalg.norm(p[:2] / p[2] - det.image_points[i])
+    return residual
+
+
+def _drop_inconsistent(det: Detection, board: Board) -> Detection:
+    """Drop ChArUco corners that disagree with the homography of their 3 x 3 neighbourhood.
+
+    With the board seen at a slant, the black border of a marker can come within the cornerSubPix
+    window and pull a corner by up to a pixel; its neighbours then predict it far better than that.
+    A corner goes when its residual exceeds both CONSISTENCY_PX and CONSISTENCY_FACTOR times the
+    view's median residual (real photos, with their noise and lens distortion, have a higher median).
+    """
+    residual = _neighbour_residuals(det, board)
     if np.all(np.isnan(residual)):
         return det
     limit = max(CONSISTENCY_PX, CONSISTENCY_FACTOR * float(np.nanmedian(residual)))
@@ -244,31 +255,68 @@ def _detect_charuco(gray: np.ndarray, board: Board) -> Detection:
 
 
 def _detect_chessboard(gray: np.ndarray, board: Board) -> Detection:
-    """findChessboardCornersSB; on a large image it runs on a reduced copy (it is slow, about 1 s per
-    megapixel) and the corners are then refined at full resolution with cornerSubPix."""
+    """findChessboardCornersSB (on a copy no larger than CHESSBOARD_MAX_SIDE_PX: it is slow, about 1 s
+    per megapixel), then cornerSubPix at full resolution, which is mirror-symmetric (the mirrored photo
+    gives the mirrored corners to 0.001 px; SB's own sub-pixel corners differ by up to 0.06 px on
+    average per view). A grid whose corners disagree with their neighbours' homography by more than
+    CHESSBOARD_GRID_FACTOR of a square (SB can join a row to the wrong neighbours, e.g. with the board
+    at the image edge) is refused and the search repeated without normalisation, then on the mirrored
+    image (its corners mapped back, columns reversed so the grid keeps its handedness)."""
     import cv2
 
     nx, ny = board.inner_corners
-    flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    exhaustive = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    # OpenCV's histogram equalisation rescues some photos but loses a small board on a dark frame
+    flag_sets = (exhaustive | cv2.CALIB_CB_NORMALIZE_IMAGE, exhaustive)
+    inconsistent = False
+    for flip in (False, True):
+        if flip and not inconsistent:  # the mirrored image only when a grid was found but refused
+            break
+        image = np.ascontiguousarray(gray[:, ::-1]) if flip else gray
+        for flags in flag_sets:
+            pts = _chessboard_corners(image, (nx, ny), flags)
+            if pts is None:
+                continue
+            inconsistent = True
+            if flip:
+                pts = pts.reshape(ny, nx, 2)[:, ::-1].reshape(-1, 2)
+                pts[:, 0] = (gray.shape[1] - 1) - pts[:, 0]
+            det = Detection(np.arange(nx * ny), pts, board.corner_points())
+            if _grid_consistent(det, board):
+                return det
+            log.info("chessboard grid inconsistent with its neighbours (flags %d, mirrored %s): retrying",
+                     flags, flip)
+    return Detection(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)))
+
+
+def _chessboard_corners(gray: np.ndarray, pattern: tuple[int, int], flags: int) -> np.ndarray | None:
+    """(nx * ny, 2) corners of findChessboardCornersSB refined by cornerSubPix at full size, or None."""
+    import cv2
+
+    nx, ny = pattern
     scale = min(1.0, CHESSBOARD_MAX_SIDE_PX / max(gray.shape))
     small = gray if scale == 1.0 else cv2.resize(gray, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    # OpenCV's histogram equalisation rescues some photos but loses a small board on a dark frame
-    found, corners = cv2.findChessboardCornersSB(small, (nx, ny), flags=flags | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    found, corners = cv2.findChessboardCornersSB(small, pattern, flags=flags)
     if not found:
-        found, corners = cv2.findChessboardCornersSB(small, (nx, ny), flags=flags)
-    if not found:
-        return Detection(np.zeros(0, int), np.zeros((0, 2)), np.zeros((0, 3)))
-    pts = corners.reshape(-1, 2).astype(np.float64)
-    if scale < 1.0:
-        pts = (pts + 0.5) / scale - 0.5
-        grid = pts.reshape(ny, nx, 2)
-        spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
-                      np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
-        half = int(np.clip(0.25 * spacing, 3, 15))
-        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-3)
-        pts = cv2.cornerSubPix(gray, pts.astype(np.float32).reshape(-1, 1, 2), (half, half), (-1, -1),
-                               criteria).reshape(-1, 2).astype(np.float64)
-    return Detection(np.arange(nx * ny), pts, board.corner_points())
+        return None
+    pts = (corners.reshape(-1, 2).astype(np.float64) + 0.5) / scale - 0.5
+    grid = pts.reshape(ny, nx, 2)
+    spacing = min(np.linalg.norm(np.diff(grid, axis=0), axis=2).min(),
+                  np.linalg.norm(np.diff(grid, axis=1), axis=2).min())
+    half = int(np.clip(0.25 * spacing, 3, 15))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    return cv2.cornerSubPix(gray, pts.astype(np.float32).reshape(-1, 1, 2), (half, half), (-1, -1),
+                            criteria).reshape(-1, 2).astype(np.float64)
+
+
+def _grid_consistent(det: Detection, board: Board) -> bool:
+    """Every corner within CHESSBOARD_GRID_FACTOR of the median square side of its neighbours'
+    homography (a wrongly joined grid is off by about a square)."""
+    grid = det.image_points.reshape(board.inner_corners[1], board.inner_corners[0], 2)
+    side = float(np.median(np.concatenate([np.linalg.norm(np.diff(grid, axis=0), axis=2).ravel(),
+                                           np.linalg.norm(np.diff(grid, axis=1), axis=2).ravel()])))
+    residual = _neighbour_residuals(det, board)
+    return not bool(np.any(residual > CHESSBOARD_GRID_FACTOR * side))
 
 
 __all__ = ["BoardNotFound", "Detection", "load_gray", "read_image", "detect_board", "normalize_contrast",

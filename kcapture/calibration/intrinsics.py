@@ -37,7 +37,9 @@ OUTLIER_MARGIN_PX: Final = 0.2  # ... and at least 0.2 px above the median (so s
 # standard deviations off (and this many times the views' median) pulls the intrinsics on its own:
 # another camera's view, a moved zoom or focus. Its pose absorbs most of its residual, so the residual
 # rule misses it; a near-frontal view carries no focal information and is neither caught nor harmful.
-INFLUENCE_MIN_SIGMA: Final = 4.0
+# 4.5: on 60 clean simulated sets of 30 views, 4.0 rejected 3 good views and 4.5 one, with the same
+# strays caught (docs/decisions.md, "Intrinsics: a stray view's sigma from its own focal fit").
+INFLUENCE_MIN_SIGMA: Final = 4.5
 INFLUENCE_FACTOR: Final = 4.0
 # Once views are rejected by influence, a kept view whose focal length is better explained by theirs
 # (their weighted mean) than by the kept views' goes too when the log-likelihood ratio of the two,
@@ -95,7 +97,7 @@ def _same_camera_as_rejected(f, kept: list[str], dets: dict, rejected: dict[str,
     if not group:
         return 0, None
     o, s = focal_offsets([dets[n].object_points for n in group], [dets[n].image_points for n in group],
-                         f.K, f.dist, f.rms)
+                         f.K, f.dist, f.noise_px)
     w = 1.0 / s ** 2
     o_g = float(np.sum(w * o) / np.sum(w))
     lr = (f.focal_offset ** 2 - (f.focal_offset - o_g) ** 2) / f.focal_sigma ** 2
@@ -126,7 +128,7 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
 
     views : {name: Detection, or the reason the view has no usable board}, in input order.
     After each fit the worst view is dropped while its RMS exceeds max(3 x median, median + 0.2 px),
-    or else while its focal length, fitted with the other views' intrinsics, is more than max(4, 4 x
+    or else while its focal length, fitted with the other views' intrinsics, is more than max(4.5, 4 x
     the median) of its standard deviations off (its influence), or else while a view's focal length
     fits that of the views so rejected better than the others' (`_same_camera_as_rejected`), and at
     least `min_views` remain (`influence=False` leaves both influence rules out). Raises

@@ -41,8 +41,11 @@ class ZhangFit:
     influence : (N, 4) change of fx, fy, cx, cy (px) if the view were left out.
     focal_offset : (N,) the relative focal length (fx and fy scaled together) that fits each view best
         with the other views' intrinsics and its own pose: 0.06 for a camera with a 6 % longer focal.
-    focal_sigma : (N,) its standard deviation from the view's corners and pixel noise (the fit's RMS,
-        or the view's own where larger: a far or blurred board has noisier corners).
+    focal_sigma : (N,) its standard deviation from the view's corners and pixel noise (the fit's, or the
+        view's own where larger: a far or blurred board has noisier corners; the view's own is its
+        residual with its own focal scale, so a stray view's focal error is not taken for noise), plus
+        that of the other views' focal length.
+    noise_px : the corner noise the fit implies, per image axis (px).
     """
 
     rms: float
@@ -55,6 +58,7 @@ class ZhangFit:
     influence: np.ndarray
     focal_offset: np.ndarray
     focal_sigma: np.ndarray
+    noise_px: float = 0.0
 
     @property
     def focal_z(self) -> np.ndarray:
@@ -212,26 +216,38 @@ def fit(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
     n_points = sum(len(o) for o in obj)
     sigma2 = sq.sum() / max(2 * n_points - (M.shape[1] + 6 * n), 1)
     cov = M @ np.linalg.inv(S) @ M.T * sigma2
-    steps = [np.linalg.solve(S - S_i, g_i) for S_i, g_i in zip(S_views, g_views)]
+    loo_inv = [np.linalg.inv(S - S_i) for S_i in S_views]
+    steps = [inv @ g_i for inv, g_i in zip(loo_inv, g_views)]
     influence = np.array([(M @ dq)[:4] for dq in steps])
     # the focal scale direction in q: d p / d s = (fx, fy, 0, ...)
     u = np.linalg.lstsq(M, np.concatenate([[K[0, 0], K[1, 1]], np.zeros(M.shape[0] - 2)]), rcond=None)[0]
-    a = np.array([u @ S_i @ u for S_i in S_views])
+    a = np.maximum(np.array([u @ S_i @ u for S_i in S_views]), 1e-300)
     b = np.array([u @ (g_i + S_i @ dq) for S_i, g_i, dq in zip(S_views, g_views, steps)])
-    per_view = np.sqrt(sq / np.array([len(o) for o in obj]))
-    noise2 = sigma2 * np.maximum(1.0, per_view ** 2 / max(sq.sum() / n_points, 1e-300))
-    focal_offset = -b / np.maximum(a, 1e-300)
-    focal_sigma = np.sqrt(noise2 / np.maximum(a, 1e-300))
+    n_corners = np.array([len(o) for o in obj])
+    per_view = np.sqrt(sq / n_corners)
+    # each view's own corner noise: its residual at the other views' intrinsics (one Gauss-Newton step)
+    # with its own pose and focal scale; its residual in this fit would count a stray view's focal error
+    # as noise (and so hide it)
+    own = np.array([s + 2 * g_i @ dq + dq @ S_i @ dq for s, S_i, g_i, dq in zip(sq, S_views, g_views, steps)])
+    own2 = np.maximum(own - b ** 2 / a, 0.0) / np.maximum(2 * n_corners - 7, 1)
+    focal_offset = -b / a
+    # variance: the view's corner noise (the fit's, or its own where larger) plus that of the other
+    # views' relative focal length (fx and fy averaged)
+    w = M.T @ np.concatenate([[0.5 / K[0, 0], 0.5 / K[1, 1]], np.zeros(M.shape[0] - 2)])
+    noise2 = np.maximum(sigma2, own2)
+    focal_sigma = np.sqrt(noise2 / a + sigma2 * np.array([w @ inv @ w for inv in loo_inv]))
     return ZhangFit(float(np.sqrt(sq.sum() / n_points)), K, dist,
                     tuple(np.ravel(r) for r in rvecs), tuple(np.ravel(t) for t in tvecs),
-                    per_view, np.sqrt(np.clip(np.diag(cov), 0.0, None)), influence, focal_offset, focal_sigma)
+                    per_view, np.sqrt(np.clip(np.diag(cov), 0.0, None)), influence, focal_offset, focal_sigma,
+                    float(np.sqrt(sigma2)))
 
 
 def focal_offsets(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray], K: np.ndarray,
                   dist: np.ndarray, noise_px: float) -> tuple[np.ndarray, np.ndarray]:
     """For views not in a fit: the relative focal length (fx, fy scaled together) that fits each view
     best with intrinsics K (3, 3), dist and its own pose, and its standard deviation for corner noise
-    `noise_px` (or the view's own RMS where larger). Returns (offset (N,), sigma (N,))."""
+    `noise_px` per image axis (or the view's own where larger: its residual with its own pose and focal
+    scale). Returns (offset (N,), sigma (N,))."""
     M = np.eye(4 + len(dist))
     u = np.concatenate([[K[0, 0], K[1, 1]], np.zeros(M.shape[0] - 2)])
     offsets, sigmas = [], []
@@ -242,9 +258,10 @@ def focal_offsets(object_points: Sequence[np.ndarray], image_points: Sequence[np
         terms = [_view_terms(o, i, K, dist, rvec, tvec, M)]
         _, _, (S_i,), (g_i,) = _reduced(terms)
         a = max(float(u @ S_i @ u), 1e-300)
-        rms = float(np.sqrt(terms[0][0] @ terms[0][0] / len(o)))
-        offsets.append(-float(u @ g_i) / a)
-        sigmas.append(max(noise_px, rms) / np.sqrt(a))
+        b = float(u @ g_i)
+        own2 = max(float(terms[0][0] @ terms[0][0]) - b * b / a, 0.0) / max(2 * len(o) - 7, 1)
+        offsets.append(-b / a)
+        sigmas.append(np.sqrt(max(noise_px ** 2, own2) / a))
     return np.array(offsets), np.array(sigmas)
 
 
