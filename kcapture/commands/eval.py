@@ -40,24 +40,15 @@ def truth_path(session, take: str) -> Path:
     return session.truth_dir / name
 
 
+CHUNK_FRAMES = 1024  # frames per chunk of a streamed source: memory flat in the take's length
+
+
 def read_truth(path: Path):
-    """t (T,), joints (T, P, 25, 3), present (T, P) from a truth npz (formats.md section 6)."""
-    import numpy as np
+    """t (T,), joints (T, P, 25, 3), present (T, P) from a truth npz (formats.md section 6), whole."""
+    from kcapture.formats.truth import TruthFile
 
-    from kcapture.errors import FormatError
-
-    if not path.is_file():
-        raise FormatError(f"{path}: no ground truth (eval needs a simulated session)")
-    with np.load(path) as z:
-        missing = {"t", "joints", "present"} - set(z.files)
-        if missing:
-            raise FormatError(f"{path}: missing array(s) {', '.join(sorted(missing))}")
-        t, joints, present = z["t"].astype(np.float64), z["joints"].astype(np.float64), z["present"]
-    if joints.ndim != 4 or joints.shape[0] != len(t) or joints.shape[2:] != (25, 3) \
-            or present.shape != joints.shape[:2]:
-        raise FormatError(f"{path}: expected t (T,), joints (T, P, 25, 3), present (T, P); got "
-                          f"{t.shape}, {joints.shape}, {present.shape}")
-    return t, joints, present.astype(bool)
+    with TruthFile(path) as truth:
+        return truth.whole()
 
 
 def sensor_arrays(track, calib):
@@ -71,11 +62,66 @@ def sensor_arrays(track, calib):
     return track.t + calib.time_offset, ids, joints, track.states
 
 
+def sensor_chunks(path: Path, calib, chunk: int | None = None):
+    """A sensor's recording as evaluation arrays (`sensor_arrays` of its `read_track`) in chunks of
+    frames, the recording read twice instead of held (formats.recording.iter_body_frames)."""
+    from kcapture.calibration.sync import track_from_frames
+    from kcapture.formats.recording import iter_body_frames
+
+    for part in iter_body_frames(path, chunk or CHUNK_FRAMES):
+        frames, arrivals = zip(*part)
+        yield sensor_arrays(track_from_frames(frames, arrivals), calib)
+
+
+def fused_chunks(frames, chunk: int | None = None):
+    """Fused frames as evaluation arrays in chunks of `chunk` frames (see FusedArrays)."""
+    sink = ChunkSink(chunk)
+    for frame in frames:
+        sink.write(frame)
+        yield from sink.take()
+    sink.close()
+    yield from sink.take()
+
+
+class ChunkSink:
+    """A fusion sink that stacks the fused frames into evaluation arrays `chunk` frames at a time;
+    `take()` hands over the chunks complete so far (all, after `close()`)."""
+
+    def __init__(self, chunk: int | None = None, evaluation=None):
+        self.chunk = chunk or CHUNK_FRAMES
+        self.evaluation = evaluation  # if given, each chunk goes to evaluation.add instead
+        self._ready: list = []
+        self._new()
+
+    def _new(self) -> None:
+        from kcapture.formats.fused import FusedArrays
+
+        self._stack, self._n = FusedArrays(self.chunk), 0
+
+    def write(self, frame) -> None:
+        self._stack.add(frame)
+        self._n += 1
+        if self._n == self.chunk:
+            self._flush()
+
+    def _flush(self) -> None:
+        if self._n:
+            arrays = self._stack.arrays()
+            if self.evaluation is not None:
+                self.evaluation.add(*arrays)
+            else:
+                self._ready.append(arrays)
+            self._new()
+
+    def take(self) -> list:
+        ready, self._ready = self._ready, []
+        return ready
+
+    def close(self) -> None:
+        self._flush()
+
+
 def run(args: argparse.Namespace) -> int:
-    from kcapture.calibration.sync_session import read_track
-    from kcapture.errors import KcaptureError
-    from kcapture.evaluation.metrics import evaluate, view_stats
-    from kcapture.formats.fused import FusedArrays, read_fused
     from kcapture.formats.rig import read_rig
     from kcapture.formats.session import read_session
 
@@ -83,43 +129,94 @@ def run(args: argparse.Namespace) -> int:
     if args.fused is None and not modes and (args.no_sensors or not args.across_views):
         raise UsageError("nothing to evaluate: give --fused FILE or --compare MODES")
     session = read_session(args.session)
-    truth = None if args.across_views else read_truth(truth_path(session, args.take))
     need_rig = modes or not args.no_sensors
     rig = read_rig(args.rig or session.truth_dir / "rig.yaml") if need_rig else None
-    sources = []  # (name, (t, ids, joints, states))
-    if not args.no_sensors:
-        for name, calib in rig.sensors.items():
-            path = session.recording(name, args.take)
-            if not path.is_file():
-                print(f"{name}: no recording {path}, skipped", file=sys.stderr)
-                continue
-            track, _ = read_track(path)
-            sources.append((name, sensor_arrays(track, calib)))
-    if args.fused is not None:
-        sources.append((args.fused.stem, stacked(read_fused(args.fused))))
-    if modes:
-        try:
-            from kcapture.live.offline import fuse_session
-        except ImportError as e:
-            raise KcaptureError(f"--compare needs the offline fuser ({e})") from e
-        for mode in modes:
-            print(f"fusing {args.take} with {mode} ...", file=sys.stderr)
-            stack = FusedArrays()  # streamed: the fused frames are stacked, not kept
-            fuse_session(session, rig, take=args.take, fusion=mode, sinks=[stack], keep=False)
-            sources.append((mode, stack.arrays()))
     if args.across_views:
-        stats = [view_stats(name, *arrays) for name, arrays in sources]
-        print(format_across_views(stats, sources, 1.0 / session.fps))
-        if args.json:
-            write_json(args.json, [{k: v for k, v in vars(st).items()} for st in stats])
-        return 0
-    reports = [evaluate(name, *arrays, *truth) for name, arrays in sources]
+        return _across_views(args, session, rig, modes)
+    reports = _against_truth(args, session, rig, modes)
     print(format_table(reports))
     if args.per_joint:
         print()
         print(format_per_joint(reports))
     if args.json:
         write_json(args.json, [report_to_dict(r) for r in reports])
+    return 0
+
+
+def _recordings(args, session, rig):
+    """(name, path, calib) of each rig sensor's recording of the take; a missing one is skipped."""
+    for name, calib in rig.sensors.items():
+        path = session.recording(name, args.take)
+        if not path.is_file():
+            print(f"{name}: no recording {path}, skipped", file=sys.stderr)
+            continue
+        yield name, path, calib
+
+
+def _fuse(args, session, rig, mode: str, sink) -> None:
+    from kcapture.errors import KcaptureError
+
+    try:
+        from kcapture.live.offline import fuse_session
+    except ImportError as e:
+        raise KcaptureError(f"--compare needs the offline fuser ({e})") from e
+    print(f"fusing {args.take} with {mode} ...", file=sys.stderr)
+    fuse_session(session, rig, take=args.take, fusion=mode, sinks=[sink], keep=False)
+    sink.close()
+
+
+def _against_truth(args, session, rig, modes: list[str]) -> list:
+    """The SourceReport of each source against the truth, every source streamed in chunks of
+    frames and the truth read in windows (memory flat in the take's length)."""
+    from kcapture.evaluation.metrics import SourceEvaluation
+    from kcapture.formats.fused import read_fused
+    from kcapture.formats.truth import TruthFile
+
+    reports = []
+    with TruthFile(truth_path(session, args.take)) as truth:
+        def evaluation(name: str) -> SourceEvaluation:
+            return SourceEvaluation(name, truth.t, truth.present, truth.rows)
+
+        if not args.no_sensors:
+            for name, path, calib in _recordings(args, session, rig):
+                ev = evaluation(name)
+                for arrays in sensor_chunks(path, calib):
+                    ev.add(*arrays)
+                reports.append(ev.report())
+        if args.fused is not None:
+            ev = evaluation(args.fused.stem)
+            for arrays in fused_chunks(read_fused(args.fused)):
+                ev.add(*arrays)
+            reports.append(ev.report())
+        for mode in modes:
+            ev = evaluation(mode)
+            _fuse(args, session, rig, mode, ChunkSink(evaluation=ev))  # the fused frames are not kept
+            reports.append(ev.report())
+    return reports
+
+
+def _across_views(args, session, rig, modes: list[str]) -> int:
+    """--across-views: the sources' agreement with each other (whole arrays: pairing two sources'
+    frames by time needs both)."""
+    from kcapture.calibration.sync_session import read_track
+    from kcapture.evaluation.metrics import view_stats
+    from kcapture.formats.fused import FusedArrays, read_fused
+
+    sources = []  # (name, (t, ids, joints, states))
+    if not args.no_sensors:
+        for name, path, calib in _recordings(args, session, rig):
+            track, _ = read_track(path)
+            sources.append((name, sensor_arrays(track, calib)))
+    if args.fused is not None:
+        sources.append((args.fused.stem, stacked(read_fused(args.fused))))
+    for mode in modes:
+        stack = FusedArrays()  # streamed: the fused frames are stacked, not kept
+        _fuse(args, session, rig, mode, stack)
+        sources.append((mode, stack.arrays()))
+    stats = [view_stats(name, *arrays) for name, arrays in sources]
+    print(format_across_views(stats, sources, 1.0 / session.fps))
+    if args.json:
+        write_json(args.json, [{k: v for k, v in vars(st).items()} for st in stats])
     return 0
 
 

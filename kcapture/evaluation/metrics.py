@@ -59,11 +59,24 @@ def interpolate_truth(truth_t: np.ndarray, truth_joints: np.ndarray, truth_prese
     truth_joints = check_shape(truth_joints, (len(truth_t), None, N_JOINTS, 3), "truth_joints")
     truth_present = np.asarray(truth_present, bool)
     check_shape(truth_present, truth_joints.shape[:2], "truth_present")
+    return interpolate_truth_rows(truth_t, lambda i0, i1: truth_joints[i0:i1], truth_present, t)
+
+
+def interpolate_truth_rows(truth_t: np.ndarray, rows, truth_present: np.ndarray,
+                           t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`interpolate_truth` with the truth's joints read by `rows(i0, i1)` -> (i1 - i0, P, 25, 3),
+    samples i0 to i1 - 1 (only the window around the times t is read: a long take's truth in pieces,
+    `formats.truth.TruthFile.rows`)."""
     t = np.asarray(t, np.float64)
     hi = np.clip(np.searchsorted(truth_t, t), 1, len(truth_t) - 1)
     lo = hi - 1
+    if len(truth_t):
+        lo, hi = lo % len(truth_t), hi % len(truth_t)  # (one sample: index -1 is the last)
+    i0 = int(min(lo.min(), hi.min())) if len(t) else 0
+    i1 = int(max(lo.max(), hi.max())) + 1 if len(t) else 0
+    window = rows(i0, i1)
     w = np.clip((t - truth_t[lo]) / (truth_t[hi] - truth_t[lo]), 0.0, 1.0)[:, None, None, None]
-    joints = (1 - w) * truth_joints[lo] + w * truth_joints[hi]
+    joints = (1 - w) * window[lo - i0] + w * window[hi - i0]
     inside = (t >= truth_t[0]) & (t <= truth_t[-1])
     present = truth_present[lo] & truth_present[hi] & inside[:, None]
     return np.where(present[..., None, None], joints, np.nan), present
@@ -268,6 +281,136 @@ def _finite_mean(values) -> float:
     a = np.asarray(values, np.float64)
     a = a[np.isfinite(a)]
     return float(a.mean()) if a.size else float("nan")
+
+
+class SourceEvaluation:
+    """`evaluate` of a source given in chunks of frames, the truth read in windows: memory holds one
+    chunk, the truth samples around it and, per frame, its time and per person the sums of jitter
+    (`jitter`'s gap test needs the whole take's median step), not the take's arrays.
+
+    truth_t (T,), truth_present (T, P) and truth_rows(i0, i1) -> joints (i1 - i0, P, 25, 3) of
+    samples i0 to i1 - 1 (`formats.truth.TruthFile.rows`, or slices of an array). `add(t, ids,
+    joints, states)` per chunk (shapes as in the module docstring; chunks in the source's order, B
+    may change between them), then `report()`: the figures `evaluate` gives for the whole source,
+    up to the order in which sums are taken (about 1e-15 relative)."""
+
+    def __init__(self, name: str, truth_t: np.ndarray, truth_present: np.ndarray, truth_rows):
+        self.name = name
+        self._truth_t = check_shape(truth_t, (None,), "truth_t")
+        self._truth_present = np.asarray(truth_present, bool)
+        check_shape(self._truth_present, (len(self._truth_t), None), "truth_present")
+        self._truth_rows = truth_rows
+        P = self._truth_present.shape[1]
+        self._t: list[np.ndarray] = []
+        self._tracked = self._lost = self._swaps = self._judged = self._count = 0
+        self._err_total = self._end_total = 0.0
+        self._end_count = 0
+        self._err_sum, self._err_n = np.zeros(N_JOINTS), np.zeros(N_JOINTS, np.int64)
+        self._last_id = np.full(P, -1, np.int64)
+        self._switches = np.zeros(P, np.int64)
+        self._persons = np.zeros(P, bool)
+        self._bones = (np.zeros((P, len(BONES))), np.zeros((P, len(BONES))), np.zeros((P, len(BONES))))
+        self._jitter: list[tuple[np.ndarray, ...]] = []  # per triple of frames: sums, counts (P,)
+        self._tail: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # last 2 frames
+
+    def add(self, t: np.ndarray, ids: np.ndarray, joints: np.ndarray, states: np.ndarray) -> None:
+        t = check_shape(t, (None,), "t")
+        joints = check_shape(joints, (len(t), None, N_JOINTS, 3), "joints")
+        check_shape(ids, joints.shape[:2], "ids")
+        check_shape(states, joints.shape[:3], "states")
+        if not len(t):
+            return
+        truth, present = interpolate_truth_rows(self._truth_t, self._truth_rows, self._truth_present, t)
+        matching = match_bodies(ids, joints, truth, present)
+        pj, ps = person_tracks(matching, joints, states)
+        pj = np.where((ps > 0)[..., None], pj, np.nan)
+        self._t.append(t)
+        count = tracking_count(ps, present)
+        self._tracked, self._lost = self._tracked + count.tracked, self._lost + count.lost
+        err = np.linalg.norm(pj[present] - truth[present], axis=-1)  # (n, 25), as `mpjpe`
+        ok = np.isfinite(err)
+        self._err_total += float(err[ok].sum())
+        self._count += int(ok.sum())
+        self._err_sum += np.where(ok, err, 0.0).sum(0)
+        self._err_n += ok.sum(0)
+        end = list(END_JOINTS)
+        self._end_total += float(err[:, end][ok[:, end]].sum())
+        self._end_count += int(ok[:, end].sum())
+        for p in range(truth.shape[1]):
+            s, j = swapped_frames(pj[:, p], truth[:, p])
+            self._swaps, self._judged = self._swaps + int(s.sum()), self._judged + int(j.sum())
+            seen = matching.body_id[:, p][matching.body_id[:, p] >= 0]
+            if len(seen):
+                chain = seen if self._last_id[p] < 0 else np.concatenate([[self._last_id[p]], seen])
+                self._switches[p] += int(np.count_nonzero(np.diff(chain)))
+                self._last_id[p] = seen[-1]
+        self._persons |= present.any(0)
+        self._add_bones(pj)
+        self._add_jitter(t, pj, truth)
+
+    def _add_bones(self, pj: np.ndarray) -> None:
+        """Running count, mean and sum of squared deviations of each person's bone lengths, chunks
+        combined as Chan et al. do (`bone_length_std` in one pass would need the take)."""
+        lengths = np.linalg.norm(pj[:, :, _BONES[:, 1]] - pj[:, :, _BONES[:, 0]], axis=-1)  # (n, P, 24)
+        ok = np.isfinite(lengths)
+        nb = ok.sum(0).astype(np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mb = np.where(ok, lengths, 0).sum(0) / nb
+            m2b = np.where(ok, (lengths - mb) ** 2, 0).sum(0)
+            na, ma, m2a = self._bones
+            n = na + nb
+            delta = mb - ma
+            mean = np.where(na == 0, mb, np.where(nb == 0, ma, ma + delta * nb / n))
+            m2 = np.where(na == 0, m2b, np.where(nb == 0, m2a, m2a + m2b + delta**2 * na * nb / n))
+        self._bones = (n, np.where(n > 0, mean, 0.0), np.where(n > 0, m2, 0.0))
+
+    def _add_jitter(self, t: np.ndarray, pj: np.ndarray, truth: np.ndarray) -> None:
+        """Per triple of consecutive frames (across chunks) and person, the sum and count of the finite
+        acceleration magnitudes of the source and of the truth (`jitter`)."""
+        if self._tail is not None:
+            t = np.concatenate([self._tail[0], t])
+            pj = np.concatenate([self._tail[1], pj])
+            truth = np.concatenate([self._tail[2], truth])
+        self._tail = (t[-2:], pj[-2:], truth[-2:])
+        if len(t) < 3:
+            return
+        dt = np.diff(t)
+        d0, d1 = dt[:-1, None, None, None], dt[1:, None, None, None]
+        sums = []
+        for j in (pj, truth):
+            acc = 2 * ((j[2:] - j[1:-1]) / d1 - (j[1:-1] - j[:-2]) / d0) / (d0 + d1)
+            mag = np.linalg.norm(acc, axis=-1)  # (n, P, 25)
+            ok = np.isfinite(mag)
+            sums += [np.where(ok, mag, 0.0).sum(-1), ok.sum(-1).astype(np.uint8)]
+        self._jitter.append(tuple(sums))
+
+    def report(self, max_gap_factor: float = 2.5) -> SourceReport:
+        t = np.concatenate(self._t) if self._t else np.zeros(0)
+        per_joint = self._err_sum / np.where(self._err_n > 0, self._err_n, np.nan)
+        err = Mpjpe(overall=self._err_total / self._count if self._count else float("nan"),
+                    per_joint=per_joint,
+                    end_joints=self._end_total / self._end_count if self._end_count else float("nan"),
+                    count=self._count)
+        jit, truth_jit = [np.nan] * len(self._persons), [np.nan] * len(self._persons)
+        if len(t) >= 3 and self._jitter:
+            dt = np.diff(t)
+            step_ok = np.maximum(dt[:-1], dt[1:]) <= max_gap_factor * np.median(dt)  # (F - 2,)
+            s, c, s_truth, c_truth = (np.concatenate(a)[step_ok] for a in zip(*self._jitter))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                jit = s.sum(0) / c.sum(0, dtype=np.int64)
+                truth_jit = s_truth.sum(0) / c_truth.sum(0, dtype=np.int64)
+        n, _, m2 = self._bones
+        with np.errstate(invalid="ignore", divide="ignore"):
+            bone_std = np.where(n >= 2, np.sqrt(m2 / n), np.nan)  # (P, 24)
+        persons = np.flatnonzero(self._persons)
+        return SourceReport(
+            name=self.name, frames=len(t), tracking=TrackingCount(self._tracked, self._lost), mpjpe=err,
+            swap_rate=self._swaps / self._judged if self._judged else float("nan"), swaps=self._swaps,
+            jitter=_finite_mean([jit[p] for p in persons]),
+            truth_jitter=_finite_mean([truth_jit[p] for p in persons]),
+            bone_std=_finite_mean([_finite_mean(bone_std[p]) for p in persons]),
+            id_switches=int(self._switches.sum()), persons=len(persons),
+            duration_s=float(t[-1] - t[0]) if len(t) else 0.0)
 
 
 @dataclass(frozen=True, eq=False)

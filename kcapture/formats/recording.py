@@ -18,7 +18,7 @@ from typing import Final
 
 from kcapture.errors import FormatError
 from kcapture.formats.fileio import atomic_write
-from kcapture.formats.protocol import Frame, ProtocolError, decode
+from kcapture.formats.protocol import Frame, Kind, ProtocolError, decode
 
 log = logging.getLogger(__name__)
 
@@ -168,3 +168,47 @@ def count_datagrams(path: str | os.PathLike, salvage: bool = False,
             continue
         counts["ok"] += 1
     return counts
+
+
+def iter_body_frames(path: str | os.PathLike, chunk: int = 1024) -> Iterator[list[tuple[Frame, float]]]:
+    """A recording's body frames in timestamp order, the first of each timestamp (as
+    `sync.track_from_frames` picks them from `decode_recording`), with their arrival times (s), in
+    lists of up to `chunk`, for reading a long take without holding it: a first pass keeps each
+    valid datagram's timestamp (8 bytes), the second decodes the frames again and hands them on in
+    order, holding only those that arrived before an earlier-stamped one."""
+    import numpy as np
+
+    stamps = []  # timestamp of each valid datagram, -1 for a heartbeat
+    for _, data in read_recording(path):
+        try:
+            frame = decode(data)
+        except ProtocolError:
+            continue
+        stamps.append(frame.timestamp_us if frame.kind == Kind.BODY_FRAME else -1)
+    stamps = np.array(stamps, np.int64)
+    body = np.flatnonzero(stamps >= 0)
+    _, first = np.unique(stamps[body], return_index=True)  # sorted timestamps, first arrival of each
+    position = np.full(len(stamps), -1, np.int64)  # valid datagram -> place in timestamp order
+    position[body[first]] = np.arange(len(first))
+    del stamps, body, first
+    pending: dict[int, tuple[Frame, float]] = {}
+    out: list[tuple[Frame, float]] = []
+    n_next, valid = 0, -1
+    for arrival_us, data in read_recording(path):
+        try:
+            frame = decode(data)
+        except ProtocolError:
+            continue
+        valid += 1
+        k = int(position[valid])
+        if k < 0:
+            continue
+        pending[k] = (frame, arrival_us * 1e-6)
+        while n_next in pending:
+            out.append(pending.pop(n_next))
+            n_next += 1
+            if len(out) == chunk:
+                yield out
+                out = []
+    if out:
+        yield out
