@@ -10,9 +10,13 @@ by the author's simple calibration): bone-length std (mean over bones, lower is 
 jitter (mean second difference, mm per frame^2) of each view and of robust fusion alone, with the
 rig correction, and with limb-consistent sources.
 Run: .venv/bin/python benchmarks/rig_error.py [--seeds 0] [--layouts front-back,ring,arc]
-     .venv/bin/python benchmarks/rig_error.py --worst-case MODE [worst_case.py's options]: issue 20's
-     worst-case benchmark (benchmarks/worst_case.py, the true rig) with the rig correction in MODE
-     (off, monitor, auto, on) around its robust fuser: the correction's cost where there is no error.
+     .venv/bin/python benchmarks/rig_error.py --worst-case MODE[+nolimbs] [worst_case.py's options]:
+     issue 20's worst-case benchmark (benchmarks/worst_case.py, the true rig) with the rig correction
+     in MODE (off, monitor, auto, on) around its robust fuser, and limb chains off with +nolimbs:
+     what the defaults cost where the rig is right.
+     .venv/bin/python benchmarks/rig_error.py --speed: ms per fusion step of robust fusion alone and
+     with the defaults (rig correction auto, limb chains on), interleaved in one run (ring of 4, 3
+     people; front-back), each the best of 3 passes over a 20 s take.
 """
 
 from __future__ import annotations
@@ -111,18 +115,52 @@ def worst_case(mode: str, argv: list[str]) -> int:
     import worst_case as wc
 
     from kcapture.fusion.rigcorrection import with_rig_correction
-    from kcapture.fusion.robust import RobustFuser
+    from kcapture.fusion.robust import RobustFuser, RobustOptions
 
-    def corrected(rig, *args, **kwargs):
-        return with_rig_correction(RobustFuser(rig, *args, **kwargs), rig, mode)
+    mode, _, limbs = mode.partition("+")
+    options = RobustOptions(limb_chains=limbs != "nolimbs")
+
+    def corrected(rig, **kwargs):
+        return with_rig_correction(RobustFuser(rig, options, **kwargs), rig, mode)
 
     wc.RobustFuser = corrected
     sys.argv = [sys.argv[0], *argv]
-    print(f"worst case with the rig correction {mode}")
+    print(f"worst case with the rig correction {mode}, limb chains {'on' if options.limb_chains else 'off'}")
     return wc.main()
 
 
+def speed() -> None:
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from fusion import ticks
+
+    from kcapture.fusion.rigcorrection import with_rig_correction
+    from kcapture.fusion.robust import RobustFuser, RobustOptions
+    from kcapture.simulator import build_rig, simulate_take
+
+    variants = {"robust alone": ("off", False), "+ limb chains": ("off", True),
+                "+ rig correction (auto)": ("auto", False), "defaults (both)": ("auto", True)}
+    for layout, n, people in (("ring", 4, 3), ("front-back", 2, 1)):
+        config = SimConfig(layout, n, people, duration=20.0, seed=0)
+        sim_rig = build_rig(config)
+        tick_list = ticks(simulate_take(config, sim_rig), sim_rig)
+        rig = sim_rig.to_rig()
+        best = {k: np.inf for k in variants}
+        for _ in range(3):
+            for k, (mode, limbs) in variants.items():
+                fuser = with_rig_correction(RobustFuser(rig, RobustOptions(limb_chains=limbs)), rig, mode)
+                start = time.perf_counter()
+                for frame, t, views in tick_list:
+                    fuser.step(frame, t, views)
+                best[k] = min(best[k], (time.perf_counter() - start) / len(tick_list))
+        base = best["robust alone"]
+        print(f"{layout} ({n} sensors, {people} people): " + ", ".join(
+            f"{k} {v * 1e3:.2f} ms ({v / base:.2f}x)" for k, v in best.items()))
+
+
 def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--speed":
+        speed()
+        return 0
     if len(sys.argv) > 2 and sys.argv[1] == "--worst-case":
         return worst_case(sys.argv[2], sys.argv[3:])
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

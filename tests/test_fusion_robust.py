@@ -95,7 +95,8 @@ def test_leftright_corrects_back_views_while_turning():
     rng = np.random.default_rng(1)
     body = standing_body()
     cases = {"all": RobustOptions(), "leftright only": RobustOptions(outliers=False, weight_prediction=False),
-             "none": RobustOptions(leftright=False, outliers=False, weight_prediction=False)}
+             "none": RobustOptions(leftright=False, outliers=False, weight_prediction=False,
+                                   limb_chains=False)}  # limb chains would take a mirrored arm from one view
     results = {}
     for name, opts in cases.items():
         for start in (0.0, np.pi):  # facing away from sensor 0, then towards it

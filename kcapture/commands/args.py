@@ -51,10 +51,12 @@ MAX_LATENCY_MS: Final = 10_000.0
 
 def add_alignment_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fusion", default=None, help="fusion mode (default: robust)")
-    p.add_argument("--limb-chains", action="store_true",
-                   help="robust fusion: take each arm and leg from one view where the views disagree "
-                        "by more than 0.15 m (steadier bones on real rigs; slightly less accurate "
-                        "where views agree)")
+    p.add_argument("--limb-chains", action="store_const", const=True, default=None,
+                   help="robust fusion (the default there): take each arm and leg from one view where "
+                        "the views disagree by more than 0.2 m, blended from 0.1 m (steadier bones on "
+                        "real rigs)")
+    p.add_argument("--no-limb-chains", dest="limb_chains", action="store_const", const=False,
+                   help="robust fusion: mix the views joint by joint, whatever the limbs' disagreement")
     p.add_argument("--rig-correction", nargs="?", const="on", default="auto",
                    choices=("off", "monitor", "auto", "on"), metavar="MODE",
                    help="each sensor's pose error estimated online from the skeletons and reported "

@@ -53,26 +53,29 @@ def _paper(rig: Rig) -> Fuser:
     return PaperFuser(rig)
 
 
-def _robust(rig: Rig, limb_chains: bool = False) -> Fuser:
+def _robust(rig: Rig, limb_chains: bool | None = None) -> Fuser:
     from kcapture.fusion.robust import RobustFuser, RobustOptions
 
-    return RobustFuser(rig, RobustOptions(limb_chains=limb_chains), intrinsics=rig.intrinsics_found())
+    options = RobustOptions() if limb_chains is None else RobustOptions(limb_chains=limb_chains)
+    return RobustFuser(rig, options, intrinsics=rig.intrinsics_found())
 
 
 FUSERS: dict[str, Callable[[Rig], Fuser]] = {"mean": _mean, "paper": _paper, "robust": _robust}
 
 
-def make_fuser(name: str, rig: Rig, *, limb_chains: bool = False, rig_correction: str | None = None) -> Fuser:
+def make_fuser(name: str, rig: Rig, *, limb_chains: bool | None = None,
+               rig_correction: str | None = None) -> Fuser:
     """The fusion mode called `name` for `rig`; ValueError names the known modes. limb_chains: the
-    robust mode takes each arm and leg from one view where the views disagree (`--limb-chains`).
+    robust mode takes each arm and leg from one view where the views disagree (`--limb-chains`;
+    None: RobustOptions' default, on; False: off).
     rig_correction: the online rig correction around it (`kcapture.fusion.rigcorrection`): off,
     monitor, auto or on; None is the default, auto (estimated and reported, applied when trusted)."""
     from kcapture.fusion.rigcorrection import with_rig_correction
 
     if name not in FUSERS:
         raise ValueError(f"unknown fusion mode {name!r} (known: {', '.join(FUSERS)})")
+    if limb_chains is not None and name == "robust":
+        return with_rig_correction(_robust(rig, limb_chains=limb_chains), rig, rig_correction)
     if limb_chains:
-        if name != "robust":
-            raise UsageError(f"--limb-chains goes with the robust fusion, not {name}")
-        return with_rig_correction(_robust(rig, limb_chains=True), rig, rig_correction)
+        raise UsageError(f"--limb-chains goes with the robust fusion, not {name}")
     return with_rig_correction(FUSERS[name](rig), rig, rig_correction)

@@ -59,8 +59,9 @@ FIT_PAIRS: Final = 3000  # a fit uses at most this many of the window's pairs (e
 @dataclass(frozen=True)
 class RigCorrectionOptions:
     """window_s: the time constant of the pairs' exponential forgetting; update_every: ticks between
-    refits; min_pairs: label-free point pairs in the window before a sensor is corrected; inlier_m:
-    the Huber scale of a pair's residual; match_m: the largest distance between a view's body and a
+    refits; observe_every: ticks between two that give pairs (neighbouring ticks add little);
+    min_pairs: label-free point pairs in the window before a sensor is corrected; inlier_m: the Huber
+    scale of a pair's residual; match_m: the largest distance between a view's body and a
     fused body of the same person (their centres); max_angle_deg, max_shift_m: the bound of a
     correction (beyond: clamped, and a warning); prior_spread_m: the prior that holds a rotation the
     points do not determine (a spread of points smaller than this lets the prior win); recent_s: the
@@ -71,6 +72,7 @@ class RigCorrectionOptions:
 
     window_s: float = 4.0
     update_every: int = 10
+    observe_every: int = 2
     min_pairs: int = 120
     inlier_m: float = 0.08
     match_m: float = 0.5
@@ -299,7 +301,8 @@ class RigCorrected:
         self._ease(t)
         corrected = [self._corrected(v) for v in views]
         fused = self.fuser.step(frame, t, corrected)
-        self._observe(t, views, fused)
+        if self._ticks % self.options.observe_every == 0:
+            self._observe(t, views, fused)
         self._ticks += 1
         if self._ticks % self.options.update_every == 0:
             self._refit(t)

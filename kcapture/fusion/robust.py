@@ -40,6 +40,7 @@ from kcapture.fusion.association import Associator, dense, planar, rig_up
 from kcapture.fusion.bodymodel import BoneModel
 from kcapture.fusion.filters import KalmanBank, KalmanParams
 from kcapture.fusion.leftright import LeftRight
+from kcapture.fusion.limbs import limb_sources
 from kcapture.fusion.people import PersonTable
 from kcapture.skeleton import (
     BONES,
@@ -47,7 +48,6 @@ from kcapture.skeleton import (
     MIRROR_INDEX,
     N_JOINTS,
     PARENT,
-    Joint,
     TrackingState,
     facing_direction,
 )
@@ -61,13 +61,6 @@ MIN_DEPTH_M: Final = 0.1  # a point nearer the camera plane than this (or behind
 # Body model mobility of a joint fused from >= 2 Tracked observations, from 1, from none.
 MOBILITY: Final = (0.1, 0.3, 0.9)
 TRUSTED_SOURCES: Final = 2  # Tracked observations a joint needs to teach the body model
-J = Joint
-LIMB_CHAINS: Final = tuple(np.array(c) for c in (  # each arm and leg, shoulder or hip to the tips
-    (J.ShoulderLeft, J.ElbowLeft, J.WristLeft, J.HandLeft, J.HandTipLeft, J.ThumbLeft),
-    (J.ShoulderRight, J.ElbowRight, J.WristRight, J.HandRight, J.HandTipRight, J.ThumbRight),
-    (J.HipLeft, J.KneeLeft, J.AnkleLeft, J.FootLeft),
-    (J.HipRight, J.KneeRight, J.AnkleRight, J.FootRight)))
-del J
 
 
 def _default_psd() -> tuple[float, ...]:
@@ -97,8 +90,9 @@ class RobustOptions:
     prediction_sigma_m: float = 0.25
     outlier_gate_m: float = 0.25
     measurement_sigma_m: float = 0.03
-    limb_chains: bool = False
-    limb_gate_m: float = 0.15
+    limb_chains: bool = True
+    limb_gate_m: float = 0.20
+    limb_blend_m: float = 0.10
     kalman: KalmanParams = field(default_factory=lambda: KalmanParams(accel_psd=_default_psd()))
 
 
@@ -408,32 +402,10 @@ class RobustFuser:
         return reject_outliers(tick.joints, weights, predicted, self.options.outlier_gate_m)
 
     def _limb_sources(self, tick: Tick, weights: np.ndarray) -> np.ndarray:
-        """The weights (S, G, 25) with each limb chain taken from one view where the views' Tracked
-        joints of that chain disagree by more than limb_gate_m (a joint's distance from the chain's
-        weighted mean; Inferred guesses are already weighed down):
-        the view with the most weight over the chain keeps it, the others give none of the joints it
-        tracks, so one arm or leg is not stitched from joints that different views put in different
-        places (a joint only the others track still comes from them)."""
-        weights = weights.copy()
-        for chain in LIMB_CHAINS:
-            w = weights[:, :, chain]  # (S, G, C)
-            p = np.where(tick.present[:, :, chain, None], tick.joints[:, :, chain], 0.0)
-            total = w.sum(0)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                mean = np.einsum("sgc,sgck->gck", w, p) / total[..., None]
-            d = np.sqrt(squared_norm(p - mean[None]))
-            tracked = (w > 0) & (tick.states[:, :, chain] == TrackingState.Tracked)
-            spread = np.where(tracked, d, 0.0).max(axis=2)  # (S, G) a view's worst Tracked joint
-            views = tracked.any(axis=2).sum(0)  # (G,) views tracking the chain
-            split = (views >= 2) & (spread.max(axis=0) > self.options.limb_gate_m)
-            if not split.any():
-                continue
-            keep = np.argmax(w.sum(axis=2), axis=0)  # (G,) the view with the most weight on the chain
-            kept = np.take_along_axis(tracked, keep[None, :, None], axis=0)[0]  # (G, C) it tracks these
-            other = np.arange(len(w))[:, None] != keep[None, :]  # (S, G)
-            w[(split[None, :] & other)[..., None] & kept[None]] = 0.0  # the rest stays where it is seen
-            weights[:, :, chain] = w
-        return weights
+        """The weights (S, G, 25) with each limb chain moved towards one view where the views
+        disagree on it (`kcapture.fusion.limbs`)."""
+        o = self.options
+        return limb_sources(tick.joints, tick.present, tick.states, weights, o.limb_gate_m, o.limb_blend_m)
 
     def _measure(self, tick: Tick, weights: np.ndarray, evidence: np.ndarray) -> Measurement:
         """The weighted mean of the observations and what it rests on."""

@@ -52,7 +52,7 @@ def merge_records(recordings: Mapping[str, str | os.PathLike], salvage: bool = F
 
 
 def fuse_records(records: Iterable[tuple[int, bytes]], rig: Rig, fusion: str | None = None,
-                 config: AlignerConfig | None = None, *, wrap_fuser=None, limb_chains: bool = False,
+                 config: AlignerConfig | None = None, *, wrap_fuser=None, limb_chains: bool | None = None,
                  sinks: Sequence = (), keep: bool = True) -> tuple[list[FusedFrame], CollectorStats]:
     """Fused frames and the collector's stats for (arrival_us, datagram) records, consumed as they
     come (a generator is not materialised). `wrap_fuser` (fuser -> fuser) adds stages around the
