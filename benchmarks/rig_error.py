@@ -7,13 +7,16 @@ on recorded arrivals) with the true rig and with every non-main sensor off by 1 
 modes, and robust with `--rig-correction`. Baseline: the same mode with the true rig (ratio column).
 Real: KinectMultiTrack's parallel and 45-degree recordings (../shared/data; both views pre-aligned
 by the author's simple calibration): bone-length std (mean over bones, lower is steadier) and
-jitter (mean second difference, mm per frame^2) of each view and of robust fusion alone, with the
-rig correction, and with limb-consistent sources.
+jitter (mean second difference, mm per frame^2) of each view and of robust fusion before (neither
+correction nor limb chains), with the defaults, with the correction on, and with limb chains alone;
+and the share of refits at which auto applied the correction.
 Run: .venv/bin/python benchmarks/rig_error.py [--seeds 0] [--layouts front-back,ring,arc]
      .venv/bin/python benchmarks/rig_error.py --worst-case MODE[+nolimbs] [worst_case.py's options]:
      issue 20's worst-case benchmark (benchmarks/worst_case.py, the true rig) with the rig correction
      in MODE (off, monitor, auto, on) around its robust fuser, and limb chains off with +nolimbs:
      what the defaults cost where the rig is right.
+     .venv/bin/python benchmarks/rig_error.py --limbs: limb chains' variants (gate, blend) on the
+     simulator's true rig (MPJPE change, seed 0, 20 s) and on the real recordings (bones / jitter).
      .venv/bin/python benchmarks/rig_error.py --speed: ms per fusion step of robust fusion alone and
      with the defaults (rig correction auto, limb chains on), interleaved in one run (ring of 4, 3
      people; front-back), each the best of 3 passes over a 20 s take.
@@ -34,7 +37,7 @@ from kcapture.commands.eval import read_truth, truth_path
 from kcapture.evaluation.metrics import bone_length_cv, evaluate, frame_jitter_mm, fused_arrays
 from kcapture.formats.rig import Rig, SensorCalib, read_rig
 from kcapture.formats.session import read_session
-from kcapture.fusion.rigcorrection import RigCorrected
+from kcapture.fusion.rigcorrection import with_rig_correction
 from kcapture.live.alignment import AlignerConfig
 from kcapture.live.offline import fuse_records, merge_records
 from kcapture.simulator import SimConfig
@@ -43,16 +46,20 @@ from kcapture.simulator.session_writer import write_simulated_session
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "kinect2x_kinectmultitrack"
 ERRORS = ((0.0, 0.0), (1.0, 0.020), (2.0, 0.050), (5.0, 0.100))
-MODES = (("paper", False, False), ("mean", False, False), ("robust", False, False), ("robust", True, False),
-         ("robust", False, True))  # (mode, rig correction, limb chains)
+# (label, fusion mode, rig correction mode, limb chains); "defaults" = what run and fuse do unasked
+MODES = (("paper, no correction", "paper", "off", None), ("paper, defaults", "paper", "auto", None),
+         ("mean, no correction", "mean", "off", None), ("mean, defaults", "mean", "auto", None),
+         ("robust, neither (before)", "robust", "off", False), ("robust, defaults", "robust", "auto", True),
+         ("robust, correction on", "robust", "on", True), ("robust, monitor", "robust", "monitor", True))
+SETS = (("parallel", "Study_10_Kinect_0_*.csv"), ("45 degrees", "Study_10_Kinect_1_*.csv"))
 N_SENSORS = {"front-back": 2, "ring": 4, "arc": 3}
 
 
-def fuse(root: Path, rig: Rig, mode: str, corrected: bool, limbs: bool = False):
+def fuse(root: Path, rig: Rig, mode: str, correction: str, limbs: bool | None = None):
     s = read_session(root)
     records = merge_records({n: s.recording(n, "take") for n in s.sensor_names})
-    wrap = (lambda f: RigCorrected(f, rig)) if corrected else None
-    frames, _ = fuse_records(records, rig, mode, AlignerConfig(fps=s.fps), wrap_fuser=wrap, limb_chains=limbs)
+    frames, _ = fuse_records(records, rig, mode, AlignerConfig(fps=s.fps), limb_chains=limbs,
+                             wrap_fuser=lambda f: with_rig_correction(f, rig, correction))
     return evaluate(mode, *fused_arrays(frames), *read_truth(truth_path(s, "take")))
 
 
@@ -68,17 +75,15 @@ def simulated(layouts, seeds) -> None:
                                         progress=False)
                 true_rig = read_rig(root / "truth" / "rig.yaml")
                 print(f"\n{layout}, seed {seed}{'':14s}{header}")
-                for mode, corrected, limbs in MODES:
+                for label, mode, correction, limbs in MODES:
                     cells, base = [], None
                     start = time.perf_counter()
                     for deg, shift in ERRORS:
                         rig = perturbed_rig(true_rig, deg, shift, seed=seed + 100) if deg else true_rig
-                        r = fuse(root, rig, mode, corrected, limbs)
+                        r = fuse(root, rig, mode, correction, limbs)
                         base = base or r.mpjpe.overall
                         cells.append(f"{r.mpjpe.overall * 1e3:7.1f} ({r.mpjpe.overall / base:4.2f}x) "
                                      f"/ {r.bone_std * 1e3:4.1f}")
-                    label = mode + (" + rig correction" if corrected else "")
-                    label += " + limb chains" if limbs else ""
                     print(f"  {label:26s}" + "".join(f"{c:>24}" for c in cells)
                           + f"   {time.perf_counter() - start:5.1f} s")
 
@@ -92,21 +97,29 @@ def real() -> None:
         return
     rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
     options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False)
-    print("\nreal two-Kinect recordings (KinectMultiTrack): bone-length CV / jitter mm per frame^2")
-    print(f"{'set, scenario':28s}{'view 0':>16}{'view 1':>16}{'robust':>16}{'robust + corr':>16}"
-          f"{'+ limb chains':>16}")
-    sets = (("parallel", "Study_10_Kinect_0_*.csv"), ("45 degrees", "Study_10_Kinect_1_*.csv"))
-    for label, pattern in sets:
+    columns = (("before", "off", False), ("defaults", "auto", True), ("correction on", "on", True),
+               ("limbs only", "off", True))
+    print("\nreal two-Kinect recordings (KinectMultiTrack): bone-length CV / jitter mm per frame^2; "
+          "auto: the share of the take the correction was applied")
+    print(f"{'set, scenario':24s}{'view 0':>14}{'view 1':>14}" + "".join(f"{c[0]:>15}" for c in columns)
+          + f"{'auto applied':>14}")
+    for label, pattern in SETS:
         log = read_multitrack(next(DATA.glob(pattern)))
         for scenario, name in ((2, "stepping"), (3, "walking")):
             take = log.select(scenario)
             cells = [f"{bone_length_cv(take.joints[:, v]):.3f} / {frame_jitter_mm(take.joints[:, v]):4.1f}"
                      for v in range(2)]
-            for corrected, limbs in ((False, False), (True, False), (False, True)):
-                fuser = RobustFuser(rig, replace(options, limb_chains=limbs))
-                fused = fuse_views(take, RigCorrected(fuser, rig) if corrected else fuser)
+            applied = ""
+            for _, correction, limbs in columns:
+                robust = RobustFuser(rig, replace(options, limb_chains=limbs))
+                fuser = with_rig_correction(robust, rig, correction)
+                fused = fuse_views(take, fuser)
                 cells.append(f"{bone_length_cv(fused):.3f} / {frame_jitter_mm(fused):4.1f}")
-            print(f"{label + ', ' + name:28s}" + "".join(f"{c:>16}" for c in cells))
+                if correction == "auto":
+                    shares = [not np.allclose(Ta, np.eye(4)) for _, _, _, Ta in fuser.history]
+                    applied = f"{100 * np.mean(shares):.0f} %" if shares else "-"
+            print(f"{label + ', ' + name:24s}" + "".join(f"{c:>14}" for c in cells[:2])
+                  + "".join(f"{c:>15}" for c in cells[2:]) + f"{applied:>14}")
 
 
 def worst_case(mode: str, argv: list[str]) -> int:
@@ -114,7 +127,6 @@ def worst_case(mode: str, argv: list[str]) -> int:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     import worst_case as wc
 
-    from kcapture.fusion.rigcorrection import with_rig_correction
     from kcapture.fusion.robust import RobustFuser, RobustOptions
 
     mode, _, limbs = mode.partition("+")
@@ -133,7 +145,6 @@ def speed() -> None:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from fusion import ticks
 
-    from kcapture.fusion.rigcorrection import with_rig_correction
     from kcapture.fusion.robust import RobustFuser, RobustOptions
     from kcapture.simulator import build_rig, simulate_take
 
@@ -157,7 +168,59 @@ def speed() -> None:
             f"{k} {v * 1e3:.2f} ms ({v / base:.2f}x)" for k, v in best.items()))
 
 
+LIMB_VARIANTS = {"off": (False, 0.15, 0.0), "hard 0.15": (True, 0.15, 0.0), "0.10-0.15": (True, 0.15, 0.05),
+                 "0.05-0.15": (True, 0.15, 0.10), "0.15-0.20": (True, 0.20, 0.05),
+                 "0.10-0.20 (default)": (True, 0.20, 0.10)}  # (on, limb_gate_m, limb_blend_m)
+
+
+def _limb_mpjpe(root: Path, rig: Rig, on: bool, gate: float, blend: float) -> float:
+    """MPJPE (m) of robust fusion (no rig correction) with limb chains as given, offline path."""
+    def wrap(fuser):
+        fuser = with_rig_correction(fuser, rig, "off")
+        fuser.options = replace(fuser.options, limb_chains=on, limb_gate_m=gate, limb_blend_m=blend)
+        return fuser
+
+    s = read_session(root)
+    records = merge_records({k: s.recording(k, "take") for k in s.sensor_names})
+    frames, _ = fuse_records(records, rig, "robust", AlignerConfig(fps=s.fps), wrap_fuser=wrap)
+    return evaluate("robust", *fused_arrays(frames), *read_truth(truth_path(s, "take"))).mpjpe.overall
+
+
+def limbs() -> None:
+    from kcapture.evaluation.kinectmultitrack import fuse_views, read_multitrack
+    from kcapture.fusion.robust import RobustFuser, RobustOptions
+
+    print("limb chains: MPJPE on the simulator's true rig, mm (change against off)")
+    print(f"{'':12s}" + "".join(f"{k:>22s}" for k in LIMB_VARIANTS))
+    with tempfile.TemporaryDirectory() as tmp:
+        for layout, n in N_SENSORS.items():
+            root = Path(tmp) / layout
+            write_simulated_session(root, SimConfig(layout=layout, n_sensors=n, duration=20.0, seed=0),
+                                    images=False, progress=False)
+            rig = read_rig(root / "truth" / "rig.yaml")
+            cells = [_limb_mpjpe(root, rig, *variant) for variant in LIMB_VARIANTS.values()]
+            print(f"{layout:12s}" + "".join(f"{c * 1e3:13.2f} ({c / cells[0] - 1:+5.1%})" for c in cells))
+    if not DATA.is_dir():
+        return
+    rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
+    options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False)
+    print("real: bone-length CV / jitter mm per frame^2")
+    for label, pattern in SETS:
+        log = read_multitrack(next(DATA.glob(pattern)))
+        for scenario, name in ((2, "stepping"), (3, "walking")):
+            take = log.select(scenario)
+            cells = []
+            for on, gate, blend in LIMB_VARIANTS.values():
+                fused = fuse_views(take, RobustFuser(rig, replace(options, limb_chains=on, limb_gate_m=gate,
+                                                                   limb_blend_m=blend)))
+                cells.append(f"{bone_length_cv(fused):.3f} / {frame_jitter_mm(fused):4.1f}")
+            print(f"{label + ', ' + name:22s}" + "".join(f"{c:>22s}" for c in cells))
+
+
 def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--limbs":
+        limbs()
+        return 0
     if len(sys.argv) > 1 and sys.argv[1] == "--speed":
         speed()
         return 0

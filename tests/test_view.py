@@ -101,6 +101,11 @@ def test_sensor_panel_puts_its_warnings_first():
     assert stale.warnings == ["clock: frames out of line held",
                               "time_offset re-estimated by +200 ms: run calibrate-sync"]
     assert "arrival lag vs main +4.0 ms" in panel_markdown(stale)
+    moved = SensorHealth("k1", 30.0, 90, 90, {}, 0.0, 0.0, None, 0, True, 0, rig_deg=6.0, rig_mm=210.0,
+                         rig_status="monitored", rig_gate="beyond the bound", rig_clamped=True)
+    assert moved.warnings == ["rig correction beyond the bound (6.0 deg, 210 mm): recalibrate the rig"]
+    assert "rig correction 6.00 deg · 210 mm · monitored (beyond the bound)" in panel_markdown(moved)
+    assert "rig correction" not in panel_markdown(ok)  # the main sensor, or the correction off
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -49,7 +49,7 @@ from kcapture.transforms import (
 log = logging.getLogger(__name__)
 
 WINDOW_TAUS: Final = 3.0  # pairs older than 3 time constants weigh under 5 %: dropped
-WARN_EVERY_S: Final = 30.0  # a sensor's "moved" warning at most this often (every restart is counted)
+WARN_EVERY_S: Final = 30.0  # a sensor's "moved" or "beyond" warning at most this often (restarts are counted)
 GAUSS_NEWTON_STEPS: Final = 2  # corrections are a few degrees: two steps converge
 MODES: Final = ("monitor", "auto", "on")  # and "off": no RigCorrected stage at all
 DEFAULT_MODE: Final = "auto"
@@ -289,6 +289,7 @@ class RigCorrected:
         # (world time, sensor, T fitted, T applied) of every refit
         self.history: list[tuple[float, str, np.ndarray, np.ndarray]] = []
         self._warned: dict[str, float] = {}  # sensor -> world time of its last "moved" warning
+        self._warned_bound: dict[str, float] = {}  # and of its last "beyond the bound" warning
         self._t = 0.0
         self._last_t: float | None = None
 
@@ -400,7 +401,8 @@ class RigCorrected:
             w = np.exp(-age / o.window_s)
             fit = regularised_fit(src, dst, w, c.T, o)
             T, clamped = clamp_correction(fit, o.max_angle_deg, o.max_shift_m, at)
-            if clamped and not c.clamped:
+            if clamped and not c.clamped and t - self._warned_bound.get(name, -np.inf) >= WARN_EVERY_S:
+                self._warned_bound[name] = t
                 angle, shift = correction_size(T, at)
                 log.warning("%s: its skeletons disagree with the rig by more than %.0f deg / %.0f mm; "
                             "the rig needs recalibrating (correction clamped at %.1f deg, %.0f mm)", name,
