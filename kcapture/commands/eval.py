@@ -40,7 +40,7 @@ def truth_path(session, take: str) -> Path:
     return session.truth_dir / name
 
 
-CHUNK_FRAMES = 1024  # frames per chunk of a streamed source: memory flat in the take's length
+CHUNK_FRAMES = 256  # frames per chunk of a streamed source: memory flat in the take's length
 
 
 def read_truth(path: Path):
