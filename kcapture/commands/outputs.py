@@ -43,10 +43,11 @@ class Outputs:
 
     def status(self) -> str:
         """The live status line's part: each estimated sensor's correction so far (`*` applied,
-        `!` beyond the bound), or ''."""
+        `!` beyond the bound; `ok` while it is within noise), or ''."""
         if self.corrected is None:
             return ""
-        shown = [f"{name} {c.angle_deg:.1f}deg/{c.shift_m * 1e3:.0f}mm{'*' if c.applied > 0 else ''}"
+        shown = [f"{name} ok" if c.gate == "within noise" and not c.applied else
+                 f"{name} {c.angle_deg:.1f}deg/{c.shift_m * 1e3:.0f}mm{'*' if c.applied > 0 else ''}"
                  f"{'!' if c.clamped else ''}" for name, c in self.corrected.corrections.items() if c.updates]
         return "rig " + " ".join(shown) if shown else ""
 
