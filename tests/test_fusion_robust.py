@@ -462,20 +462,23 @@ def test_vectorised_parts_match_one_person_at_a_time():
 
 @pytest.mark.parametrize("study", ["Study_10_Kinect_0_", "Study_10_Kinect_1_"], ids=["parallel", "45deg"])
 def test_real_two_kinect_fused_with_limb_chains_steadier_than_both_views(shared_data, study):
-    """Real Kinect v2 pairs: with each arm and leg taken from one view where the views disagree
-    (RobustOptions.limb_chains), the fused skeleton's bones are steadier and its joints less jittery
-    than either view's, stepping and walking; without, 45-degree walking mixes limbs (bones worse)."""
+    """Real Kinect v2 pairs, fused as shipped (limb chains on, the rig correction in auto): with each
+    arm and leg taken from one view where the views disagree (RobustOptions.limb_chains), the fused
+    skeleton's bones are steadier and its joints less jittery than either view's, stepping and
+    walking; without, 45-degree walking mixes limbs (bones worse). The views disagree non-rigidly
+    there: the rig correction's gate keeps it out most of the time (forced on, bones get worse)."""
     from kcapture.evaluation.kinectmultitrack import fuse_views, read_multitrack
     from kcapture.evaluation.metrics import bone_length_cv as bone_cv
     from kcapture.evaluation.metrics import frame_jitter_mm as jitter_mm
+    from kcapture.fusion.rigcorrection import with_rig_correction
 
     log = read_multitrack(next((shared_data / "kinect2x_kinectmultitrack").glob(f"{study}*.csv")))
     rig = Rig("k0", {"k0": SensorCalib("k0", 0, np.eye(4)), "k1": SensorCalib("k1", 1, np.eye(4))})
-    options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False,
-                            limb_chains=True)
+    options = RobustOptions(leftright=False, weight_distance=False, weight_angle=False, weight_border=False)
+    assert options.limb_chains  # the default
     for scenario in (2, 3):  # stepping, walking
         take = log.select(scenario)
-        fused = fuse_views(take, RobustFuser(rig, options))
+        fused = fuse_views(take, with_rig_correction(RobustFuser(rig, options), rig))  # auto
         for v in range(2):
             assert bone_cv(fused) < bone_cv(take.joints[:, v]), (scenario, v)
             assert jitter_mm(fused) < jitter_mm(take.joints[:, v]), (scenario, v)
