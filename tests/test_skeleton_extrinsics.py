@@ -83,7 +83,7 @@ def test_arc_from_skeletons_then_icp_cli(arc, tmp_path, capsys):
     assert "pose graph" in capsys.readouterr().err
 
 
-def test_arc_from_skeletons_in_the_floor_world(arc, tmp_path):
+def test_arc_from_skeletons_in_the_floor_world(arc, tmp_path, capsys):
     import yaml
 
     root = arc[0]
@@ -98,6 +98,9 @@ def test_arc_from_skeletons_in_the_floor_world(arc, tmp_path):
         up_seen = s.T_world_from_sensor[1, :3]  # the world's +Y in the sensor frame
         up_true = T_room_from_sensor[1, :3]
         assert np.degrees(np.arccos(np.clip(up_seen @ up_true, -1, 1))) < 1.0, name
+    printed = capsys.readouterr()
+    for name in rig.sensors:  # the devices' own floor planes (written by simulate) cross-checked
+        assert f"floor: {name}'s device floor plane agrees" in printed.out + printed.err
 
 
 def test_back_view_converges_only_with_left_right_mirroring(front_back):

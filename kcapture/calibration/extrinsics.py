@@ -399,11 +399,10 @@ def calibrate_session(session, intrinsics_dir: Path | None = None, icp: bool = F
     T_final = {n: stage.sensors[n].T_final if stage else T_start[n] for n in names}
     floor = None
     if world == "floor":
-        from kcapture.calibration.floor import DEVICE_FLOOR_FILE, level_with_floor, read_device_floor
+        from kcapture.calibration.floor import level_with_floor, session_device_floors
 
-        planes = {n: read_device_floor(session.extrinsics_dir(n) / DEVICE_FLOOR_FILE) for n in names
-                  if (session.extrinsics_dir(n) / DEVICE_FLOOR_FILE).is_file()}
-        T_floor_from_main, floor = level_with_floor(clouds, T_final, session.main, log, planes)
+        T_floor_from_main, floor = level_with_floor(clouds, T_final, session.main, log,
+                                                    session_device_floors(session, names))
         T_final = {n: T_floor_from_main @ T for n, T in T_final.items()}
         T_start = {n: T_floor_from_main @ T for n, T in T_start.items()}
     sensors = {}

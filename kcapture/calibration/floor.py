@@ -250,6 +250,12 @@ def read_device_floor(path: Path) -> np.ndarray:
     return np.array(plane, dtype=np.float64)
 
 
+def session_device_floors(session, names) -> dict[str, np.ndarray]:
+    """The device floor planes a session recorded (`read_device_floor` per sensor that has one)."""
+    paths = {n: session.extrinsics_dir(n) / DEVICE_FLOOR_FILE for n in names}
+    return {n: read_device_floor(p) for n, p in paths.items() if p.is_file()}
+
+
 def _is_plane(plane) -> bool:
     return (isinstance(plane, (list, tuple)) and len(plane) == 4
             and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in plane)
@@ -291,5 +297,5 @@ def level_with_floor(clouds: dict[str, np.ndarray], T_world_from_sensor: dict[st
 
 __all__ = ["FloorPlane", "fit_floor", "T_floor_from_world", "floor_frame", "floor_from_device",
            "floor_clip_plane", "DeviceFloorCheck", "check_device_floors", "devices_against_depth",
-           "level_with_floor", "read_device_floor", "write_device_floor", "DEVICE_FLOOR_FILE",
-           "FLOOR_AGREE_DEG", "FLOOR_AGREE_M"]
+           "level_with_floor", "read_device_floor", "session_device_floors", "write_device_floor",
+           "DEVICE_FLOOR_FILE", "FLOOR_AGREE_DEG", "FLOOR_AGREE_M"]

@@ -140,9 +140,10 @@ def calibrate_session_from_skeletons(session, take: str = "calib_motion", rig=No
                 log_line("warning: " + r.warning.replace("marker pose", "skeleton pose"))
     T_final = {n: stage.sensors[n].T_final if stage else T_skeleton[n] for n in names}
     if world == "floor":
-        from kcapture.calibration.floor import level_with_floor
+        from kcapture.calibration.floor import level_with_floor, session_device_floors
 
-        T_floor_from_world = level_with_floor(clouds, T_final, main, log_line)[0]
+        T_floor_from_world = level_with_floor(clouds, T_final, main, log_line,
+                                              session_device_floors(session, names))[0]
         T_final = {n: T_floor_from_world @ T for n, T in T_final.items()}
     sensors = {}
     for s in session.sensors:
