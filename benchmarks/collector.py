@@ -377,7 +377,7 @@ def rates(args) -> None:
     print(f"   {'rate/s':>8} {'receiver':>9} {'sent/s':>8} {'dropped':>8} {'drain s':>8} "
           f"{'CPU us/dgram':>12} sustained")
     ratios, loads, bests = [], [], []
-    cpu: dict[str, list[float]] = {"bare": [], "collector": []}
+    cpu: dict[str, list[tuple[float, float]]] = {"bare": [], "collector": []}  # (rate, us)
     for run in range(args.repeat):
         best = {"bare": 0.0, "collector": 0.0}
         for rate in (float(r) for r in args.rates.split(",")):
@@ -386,7 +386,7 @@ def rates(args) -> None:
                 print(f"   {rate:8.0f} {receiver:>9} {r['sent_rate']:8.0f} {r['dropped']:8d} "
                       f"{r['drain_s']:8.3f} {r['cpu_us']:12.1f} {'yes' if r['sustained'] else 'no'}",
                       flush=True)
-                cpu[receiver].append(r["cpu_us"])
+                cpu[receiver].append((rate, r["cpu_us"]))
                 if r["sustained"]:
                     best[receiver] = max(best[receiver], rate)
         ratio = best["collector"] / best["bare"] if best["bare"] else float("nan")
@@ -401,13 +401,16 @@ def rates(args) -> None:
           f"{np.nanmin(ratios):.2f}-{np.nanmax(ratios):.2f}; load average "
           f"{min(loads):.1f}-{max(loads):.1f}); "
           f"target 0.7: {'met' if np.nanmedian(ratios) >= 0.7 else 'not met'}")
-    b, c = float(np.median(cpu["bare"])), float(np.median(cpu["collector"]))
-    bare_best = max(x["bare"] for x in bests)
+    # At 20,000/s and more, where the collector's batches are full (at a low rate a receive reads a
+    # datagram or two and the per-batch numpy calls dominate): the cost that sets its capacity.
+    high = min(max(r for r, _ in cpu["collector"]), 20000.0)
+    b, c = (float(np.median([us for r, us in cpu[k] if r >= high])) for k in ("bare", "collector"))
+    bare_best = max(x["bare"] for x in bests) or float("nan")
     free = 1e6 / c
-    print(f"   CPU per datagram in the receive loop (thread time, median of every run): baseline {b:.1f} us, "
-          f"collector {c:.1f} us (ratio {c / b:.1f}); one free core would sustain about {free:,.0f} "
-          f"datagrams/s, {min(free, bare_best) / bare_best:.2f}x the baseline's highest sustained "
-          f"{bare_best:,.0f}/s")
+    print(f"   CPU per datagram in the receive loop (thread time, median of the runs at {high:,.0f}/s and "
+          f"more): baseline {b:.1f} us, collector {c:.1f} us (ratio {c / b:.1f}); one free core would "
+          f"sustain about {free:,.0f} datagrams/s, {min(free, bare_best) / bare_best:.2f}x the "
+          f"baseline's highest sustained {bare_best:,.0f}/s")
 
 
 if __name__ == "__main__":

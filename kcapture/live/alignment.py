@@ -49,6 +49,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Final
 
+import numpy as np
+
 from kcapture.formats.protocol import Frame, seq_delta
 from kcapture.formats.rig import Rig
 from kcapture.live.clock import BUCKET_S, ClockHealth, Held, SensorClock, find_cluster
@@ -128,6 +130,19 @@ class TrackStats:
     active: bool
     implausible: int = 0  # held as out of line with the clock and never confirmed
     clock: ClockHealth | None = None
+
+
+def _detached(frame: Frame) -> Frame:
+    """`frame` with arrays of its own where it has views (a batch-decoded frame's are views of its
+    batch's arrays): a held frame may stay long (a sensor never trusted), and must not keep a whole
+    batch alive."""
+    views = {k: v.copy() for k, v in frame.__dict__.items()
+             if isinstance(v, np.ndarray) and v.base is not None}
+    if not views:
+        return frame
+    out = object.__new__(Frame)
+    out.__dict__.update(frame.__dict__, **views)
+    return out
 
 
 class _Track:
@@ -341,7 +356,7 @@ class Aligner:
                 self._note(tr, frame, arrival, t)
                 out.append((arrival, frame, t))
                 return out
-        c.held.append(Held(arrival, frame))
+        c.held.append(Held(arrival, _detached(frame)))
         if len(c.held) > self.config.buffer_frames:
             del c.held[0]
             c.implausible += 1

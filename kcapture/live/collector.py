@@ -583,6 +583,20 @@ _CONTROL = 64  # control bytes per datagram: a timespec cmsg (32) and a drop-cou
 _MSG_DONTWAIT = getattr(socket, "MSG_DONTWAIT", 0x40)
 
 
+_SO_MEMINFO = getattr(socket, "SO_MEMINFO", 55)
+_MEMINFO = struct.Struct("9I")  # Linux's sk_meminfo; the last: the datagrams the socket dropped
+
+
+def _kernel_drops(sock: socket.socket) -> int:
+    """The datagrams the kernel dropped for this socket so far (its buffer full), -1 where not told."""
+    if not sys.platform.startswith("linux"):
+        return -1
+    try:
+        return _MEMINFO.unpack(sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _MEMINFO.size))[-1]
+    except (OSError, struct.error):
+        return -1
+
+
 def _enable_kernel_stamps(sock: socket.socket) -> bool:
     if not sys.platform.startswith("linux"):
         return False
@@ -617,6 +631,13 @@ class _Received:
         """The arrival times (collector clock, us) of what the last receive read, at `now_us` just
         after it: each the kernel's stamp (realtime, `offset_ns` = realtime - monotonic) where there
         is one and not after now, else now; never before `floor_us` or an earlier arrival."""
+        if self.count <= SMALL_BATCH:
+            out = []
+            for stamp in self.stamps_ns[:self.count].tolist():
+                arrival = now_us if stamp < 0 else min((stamp - offset_ns) // 1000, now_us)
+                floor_us = arrival if arrival > floor_us else floor_us
+                out.append(floor_us)
+            return out
         stamps = self.stamps_ns[:self.count]
         arrivals = np.where(stamps >= 0, np.minimum((stamps - offset_ns) // 1000, now_us), now_us)
         arrivals[0] = max(arrivals[0], floor_us)
@@ -704,6 +725,14 @@ class _MmsgReceiver(_Received):
                                        MMsgHdr.msg_len.offset], "itemsize": c.sizeof(MMsgHdr)})
         self._fields = np.frombuffer(self._msgs, fields)
         self._address_names: dict[int, str] = {}
+        # the few-datagram case, read with struct (numpy's per-call cost dominates there)
+        self._raw = memoryview(self._msgs).cast("B")
+        self._msg_size = c.sizeof(MMsgHdr)
+        self._len_at = (MMsgHdr.msg_len.offset, hdr + MsgHdr.msg_controllen.offset)
+        self._size_t = struct.Struct("I" if c.sizeof(c.c_size_t) == 4 else "Q")
+        self._cmsg = struct.Struct(self._size_t.format + "ii")
+        self._control_raw = memoryview(self._control).cast("B")
+        self._names_raw = memoryview(self._names).cast("B")
 
     def receive(self) -> int:
         f = self._fields
@@ -720,6 +749,8 @@ class _MmsgReceiver(_Received):
         if not r:
             self.lengths, self.sources, self.ports = [], [], []
             return 0
+        if r <= SMALL_BATCH:
+            return self._receive_few(r)
         self.lengths = f["len"][:r].tolist()
         ctl = self._control[:r]
         filled = f["controllen"][:r].astype(np.int64)
@@ -751,6 +782,43 @@ class _MmsgReceiver(_Received):
         return r
 
 
+    def _receive_few(self, r: int) -> int:
+        """What `receive` reads from the headers, for a few datagrams: the same, with struct."""
+        raw, ctl, names = self._raw, self._control_raw, self._names_raw
+        size, (len_at, ctl_at) = self._msg_size, self._len_at
+        size_t, cmsg, known = self._size_t.unpack_from, self._cmsg.unpack_from, self._address_names
+        sol, lengths, sources, ports = socket.SOL_SOCKET, [], [], []
+        for k in range(r):
+            lengths.append(_U32.unpack_from(raw, k * size + len_at)[0])
+            filled, base, at, stamp = size_t(raw, k * size + ctl_at)[0], k * _CONTROL, 0, -1
+            while at + _CMSG_HEADER <= filled:
+                length, level, kind = cmsg(ctl, base + at)
+                if length < _CMSG_HEADER:
+                    break
+                if level == sol and kind == _SO_TIMESTAMPNS and length >= _CMSG_HEADER + 16:
+                    sec, nsec = _TIMESPEC.unpack_from(ctl, base + at + _CMSG_HEADER)
+                    stamp = sec * 1_000_000_000 + nsec
+                elif level == sol and kind == _SO_RXQ_OVFL and length >= _CMSG_HEADER + 4:
+                    self.overflow = max(self.overflow, _U32.unpack_from(ctl, base + at + _CMSG_HEADER)[0])
+                at += (length + 7) & ~7
+            self.stamps_ns[k] = stamp
+            port, address = _SOCKADDR_IN.unpack_from(names, 16 * k + 2)
+            ports.append(port)
+            name = known.get(address)
+            if name is None:
+                name = socket.inet_ntoa(address.to_bytes(4, "big"))
+                if len(known) < 4096:
+                    known[address] = name
+            sources.append(name)
+        self.lengths, self.sources, self.ports = lengths, sources, ports
+        return r
+
+
+_U32 = struct.Struct("I")
+_SOCKADDR_IN = struct.Struct(">HI")  # sin_port, sin_addr (network order), after sin_family
+SMALL_BATCH = 8  # at most this many datagrams: the headers are read with struct, not numpy
+
+
 def _receiver(sock: socket.socket, stamps: bool, slots: int = RING_SLOTS) -> _Received:
     if sys.platform.startswith("linux") and sock.family == socket.AF_INET:
         try:
@@ -773,7 +841,8 @@ def serve(collector: Collector, sock: socket.socket, stop: threading.Event | Non
     (Linux), so time spent queued in the socket while a tick is being fused counts in the latency;
     they never go back before an earlier arrival or poll, so a replay of the recorded arrivals takes
     the same decisions. Datagrams the kernel dropped because the socket buffer was full are counted
-    (`CollectorStats.overflow`, Linux). Ctrl-C propagates; the caller flushes and closes.
+    (`CollectorStats.overflow`, Linux: from each datagram's `SO_RXQ_OVFL` count and, whenever the
+    socket is empty, `SO_MEMINFO`). Ctrl-C propagates; the caller flushes and closes.
     """
     stop = stop or threading.Event()
     sock.setblocking(False)
@@ -794,9 +863,13 @@ def serve(collector: Collector, sock: socket.socket, stop: threading.Event | Non
             if rx.overflow > collector.overflow:
                 collector.overflow = rx.overflow
             feed_batch(rx.rows, rx.lengths, arrivals, rx.sources, rx.ports)
-        elif not wait(poll_ms):
-            floor_us = max(floor_us, int(monotonic() * 1e6))
-            collector.poll(floor_us * 1e-6)
+        else:  # the socket is empty: the kernel's drop count, then wait
+            drops = _kernel_drops(sock)
+            if drops > collector.overflow:
+                collector.overflow = drops
+            if not wait(poll_ms):
+                floor_us = max(floor_us, int(monotonic() * 1e6))
+                collector.poll(floor_us * 1e-6)
         if frames is not None and collector.fused >= frames:
             return
         now_s = monotonic()
