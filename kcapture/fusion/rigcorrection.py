@@ -28,6 +28,7 @@ withdrawn, eased in and out over `blend_s`.
 from __future__ import annotations
 
 import logging
+from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Final
 
@@ -53,6 +54,7 @@ WARN_EVERY_S: Final = 30.0  # a sensor's "moved" or "beyond" warning at most thi
 GAUSS_NEWTON_STEPS: Final = 2  # corrections are a few degrees: two steps converge
 MODES: Final = ("monitor", "auto", "on")  # and "off": no RigCorrected stage at all
 DEFAULT_MODE: Final = "auto"
+HISTORY: Final = 10_000  # refits kept in RigCorrected.history (about an hour of one sensor's)
 FIT_PAIRS: Final = 3000  # a fit uses at most this many of the window's pairs (evenly spaced in time)
 
 
@@ -286,8 +288,8 @@ class RigCorrected:
         self._position = {name: s.T_world_from_sensor[:3, 3] for name, s in rig.sensors.items()}
         self._pairs = {name: _Pairs() for name in self.corrections}
         self._ticks = 0
-        # (world time, sensor, T fitted, T applied) of every refit
-        self.history: list[tuple[float, str, np.ndarray, np.ndarray]] = []
+        # (world time, sensor, T fitted, T applied) of the last HISTORY refits (a run of days stays bounded)
+        self.history: deque[tuple[float, str, np.ndarray, np.ndarray]] = deque(maxlen=HISTORY)
         self._warned: dict[str, float] = {}  # sensor -> world time of its last "moved" warning
         self._warned_bound: dict[str, float] = {}  # and of its last "beyond the bound" warning
         self._t = 0.0
