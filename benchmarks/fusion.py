@@ -192,8 +192,9 @@ def _studio(rng, S: int, G: int, n_ticks: int = 150):
     return rig, seq
 
 
-ROBUST_STAGES = ("_correct_leftright", "_predict", "_weights", "_reject", "_measure", "_filter",
-                 "_hold_unseen", "_body_model", "_bodies")
+ROBUST_STAGES = ("_correct_leftright", "_predict", "_weights", "_reject", "_limb_sources", "_measure",
+                 "_filter", "_hold_unseen", "_body_model", "_bodies")
+SPEED_RUNS = 3  # whole runs of the interleaved timing; the worst run's ratio is the figure
 
 
 class StageTimer:
@@ -272,14 +273,20 @@ def speed() -> None:
             print(f"{S:>2} x {G:<13} {F:>6} {1000 * t_loop:10.3f} {1000 * t_fast:12.4f} "
                   f"{t_loop / t_fast:7.0f} {1 / t_fast:9.0f} {diff:9.1e}")
     print("\nwhole Fuser.step (association, fusion, and for robust left/right, filter, body model);")
-    print("CPU ms per step, best of 6 interleaved runs of 30 steps; target robust / paper <= 2 at 10 x 6")
-    print(f"{'sensors x bodies':<18} {'paper ms':>9} {'robust ms':>10} {'mean ms':>9} {'robust/paper':>13}")
+    print(f"CPU ms per step, best of 6 interleaved rounds of 30 steps, in each of {SPEED_RUNS} runs; the run")
+    print("with the highest robust / paper shown, with the range over the runs; target robust / paper <= 2")
+    print("at 10 x 6")
+    print(f"{'sensors x bodies':<18} {'paper ms':>9} {'robust ms':>10} {'mean ms':>9} {'robust/paper':>13} "
+          f"{'range':>11}")
     costs = {}
     for S, G in ((2, 1), (10, 6)):
         rig, seq = _studio(rng, S, G, n_ticks=210)
-        times = _step_times([make(rig) for make in (PaperFuser, RobustFuser, MeanFuser)], seq)
+        runs = [_step_times([make(rig) for make in (PaperFuser, RobustFuser, MeanFuser)], seq)
+                for _ in range(SPEED_RUNS)]
+        ratios = [times[1] / times[0] for times in runs]
+        times = runs[int(np.argmax(ratios))]
         print(f"{S:>2} x {G:<13} {1000 * times[0]:9.3f} {1000 * times[1]:10.3f} {1000 * times[2]:9.3f} "
-              f"{times[1] / times[0]:13.2f}")
+              f"{max(ratios):13.2f} {min(ratios):5.2f}-{max(ratios):.2f}")
         costs[(S, G)] = (_part_costs(RobustFuser(rig), seq, ROBUST_STAGES),
                          _part_costs(PaperFuser(rig), seq, ()))
     print("\nper-part cost of one step, CPU ms (mean of 120 steps with each stage timed; 'rest' = the")

@@ -176,22 +176,22 @@ def _camera_rows(intrinsics: list[Intrinsics]) -> np.ndarray:
 
 
 def _margin_rows(K: np.ndarray) -> np.ndarray:
-    """Cameras K (S, 6) of `_camera_rows` as `_margin_weight` takes them: (6, S, 1, 1) fx, fy, cx,
-    cy and the last pixel's u and v (width - 1, height - 1)."""
-    K = np.array(K, np.float64).T  # (6, S), a copy
-    K[4:] -= 1
-    return np.ascontiguousarray(K)[:, :, None, None]
+    """Cameras K (S, 6) of `_camera_rows` as `_margin_weight` takes them: (3, 2, S, 1, 1) the focal
+    lengths (fx, fy), the principal point (cx, cy) and the last pixel (width - 1, height - 1)."""
+    K = np.array(K, np.float64).T.reshape(3, 2, -1)  # a copy
+    K[2] -= 1
+    return np.ascontiguousarray(K)[..., None, None]
 
 
 def _margin_weight(p_cv: np.ndarray, K: np.ndarray, border_px: float) -> np.ndarray:
     """border_weight of points p_cv (S, G, 25, 3) in each sensor's OpenCV camera frame, cameras K
     as `_margin_rows` gives them. Call it under np.errstate(invalid="ignore", divide="ignore")."""
-    fx, fy, cx, cy, u_last, v_last = K
-    x, y, z = np.moveaxis(p_cv, -1, 0).copy()  # contiguous coordinates: faster than strided views
-    z = np.where(z > MIN_DEPTH_M, z, np.nan)
-    u = fx * x / z + cx
-    v = fy * y / z + cy
-    margin = np.minimum(np.minimum(u, u_last - u), np.minimum(v, v_last - v))
+    focal, centre, last = K  # (2, S, 1, 1) each
+    p = np.moveaxis(p_cv, -1, 0).copy()  # (3, S, G, 25): contiguous coordinates, u and v computed as one
+    z = np.where(p[2] > MIN_DEPTH_M, p[2], np.nan)
+    uv = focal * p[:2] / z + centre  # (2, S, G, 25) pixels
+    margin = np.minimum(uv, last - uv)  # to the left and top, and to the right and bottom edges
+    margin = np.minimum(margin[0], margin[1])
     return np.fmin(np.fmax(margin / border_px, 0.0), 1.0)  # clipped to [0, 1], NaN (unseen) to 0
 
 
