@@ -37,8 +37,8 @@ OUTLIER_MARGIN_PX: Final = 0.2  # ... and at least 0.2 px above the median (so s
 # standard deviations off (and this many times the views' median) pulls the intrinsics on its own:
 # another camera's view, a moved zoom or focus. Its pose absorbs most of its residual, so the residual
 # rule misses it; a near-frontal view carries no focal information and is neither caught nor harmful.
-# 4.5: on 60 clean simulated sets of 30 views, 4.0 rejected 3 good views and 4.5 one, with the same
-# strays caught (docs/decisions.md, "Intrinsics: a stray view's sigma from its own focal fit").
+# 4.5: on 100 simulated sets of 30 good views and 3 strays, 4.0 caught no stray more and rejected more
+# good views (docs/decisions.md, "Intrinsics: a view's focal sigma from its own focal fit").
 INFLUENCE_MIN_SIGMA: Final = 4.5
 INFLUENCE_FACTOR: Final = 4.0
 # Once views are rejected by influence, a kept view whose focal length is better explained by theirs

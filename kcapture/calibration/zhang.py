@@ -231,11 +231,12 @@ def fit(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
     own = np.array([s + 2 * g_i @ dq + dq @ S_i @ dq for s, S_i, g_i, dq in zip(sq, S_views, g_views, steps)])
     own2 = np.maximum(own - b ** 2 / a, 0.0) / np.maximum(2 * n_corners - 7, 1)
     focal_offset = -b / a
-    # variance: the view's corner noise (the fit's, or its own where larger) plus that of the other
-    # views' relative focal length (fx and fy averaged)
-    w = M.T @ np.concatenate([[0.5 / K[0, 0], 0.5 / K[1, 1]], np.zeros(M.shape[0] - 2)])
+    # variance: the view's corner noise (the fit's, or its own where larger) plus what the other views'
+    # intrinsics carry into it: their error dq moves the view's best focal scale by -(u S_i dq) / a
+    # (their focal length directly, the principal point and distortion through the view's geometry)
+    v = [S_i @ u / a_i for S_i, a_i in zip(S_views, a)]
     noise2 = np.maximum(sigma2, own2)
-    focal_sigma = np.sqrt(noise2 / a + sigma2 * np.array([w @ inv @ w for inv in loo_inv]))
+    focal_sigma = np.sqrt(noise2 / a + sigma2 * np.array([v_i @ inv @ v_i for v_i, inv in zip(v, loo_inv)]))
     return ZhangFit(float(np.sqrt(sq.sum() / n_points)), K, dist,
                     tuple(np.ravel(r) for r in rvecs), tuple(np.ravel(t) for t in tvecs),
                     per_view, np.sqrt(np.clip(np.diag(cov), 0.0, None)), influence, focal_offset, focal_sigma,
