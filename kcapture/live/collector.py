@@ -340,8 +340,9 @@ class Collector:
         """Datagrams in arrival order, row k of `rows` (N, SLOT_SIZE) uint8 holding `lengths[k]` bytes
         that arrived at `arrivals_us[k]` from `sources[k]`, `ports[k]` (None: no address check):
         the same decisions as `feed` on each in turn, whatever the batch boundaries, with the decoding
-        done for the whole batch at once (`decode_rows`); a row it does not accept goes through `feed`
-        (which names the reason). Returns the number of fused frames written."""
+        done for the whole batch at once (`decode_rows`, then the world frame); a row it refuses, or of
+        an id not in the rig, goes through `decode`, which names the reason. Returns the number of
+        fused frames written."""
         count = len(lengths)
         if not count:
             return 0
@@ -724,20 +725,30 @@ class _MmsgReceiver(_Received):
                            "offsets": [hdr + MsgHdr.msg_namelen.offset, hdr + MsgHdr.msg_controllen.offset,
                                        MMsgHdr.msg_len.offset], "itemsize": c.sizeof(MMsgHdr)})
         self._fields = np.frombuffer(self._msgs, fields)
+        self._fields["namelen"] = 16
+        self._fields["controllen"] = _CONTROL
         self._address_names: dict[int, str] = {}
         # the few-datagram case, read with struct (numpy's per-call cost dominates there)
         self._raw = memoryview(self._msgs).cast("B")
         self._msg_size = c.sizeof(MMsgHdr)
         self._len_at = (MMsgHdr.msg_len.offset, hdr + MsgHdr.msg_controllen.offset)
+        self._reset_at = (hdr + MsgHdr.msg_namelen.offset, hdr + MsgHdr.msg_controllen.offset)
         self._size_t = struct.Struct("I" if c.sizeof(c.c_size_t) == 4 else "Q")
         self._cmsg = struct.Struct(self._size_t.format + "ii")
         self._control_raw = memoryview(self._control).cast("B")
         self._names_raw = memoryview(self._names).cast("B")
 
     def receive(self) -> int:
-        f = self._fields
-        f["namelen"] = 16
-        f["controllen"] = _CONTROL
+        f, dirty = self._fields, self.count  # the headers the last call filled: reset their lengths
+        if dirty > SMALL_BATCH:
+            f["namelen"][:dirty] = 16
+            f["controllen"][:dirty] = _CONTROL
+        else:
+            raw, size, (name_at, ctl_at) = self._raw, self._msg_size, self._reset_at
+            pack = self._size_t.pack_into
+            for k in range(dirty):
+                _U32.pack_into(raw, k * size + name_at, 16)
+                pack(raw, k * size + ctl_at, _CONTROL)
         r = self._fn(self._fd, self._msgs, self._slots, _MSG_DONTWAIT, None)
         if r < 0:
             err = self._errno()
