@@ -95,7 +95,7 @@ def _rotate(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
 def _cue_matrix(basis: np.ndarray) -> np.ndarray:
     """(30, 18) M: the _JOINTS of a body flattened (30,) @ M = the 8 differences (`_DIFF_A`,
     `_DIFF_B`, `_DIFF_SCALE`) in floor-plane coordinates (16,), then the sum of the torso joints'
-    (2,)."""
+    floor-plane coordinates (2,)."""
     D = np.zeros((len(_DIFF_A), len(_JOINTS)))
     D[np.arange(len(D)), _DIFF_A] = _DIFF_SCALE[:, 0]
     D[np.arange(len(D)), _DIFF_B] -= _DIFF_SCALE[:, 0]
@@ -116,7 +116,7 @@ def torso_cues(joints: np.ndarray, states: np.ndarray, present: np.ndarray, basi
     `skeleton.facing_direction`. The feet: each foot - its ankle, both Tracked (label-free: a foot
     lies ahead of its ankle whatever the labels).
 
-    joints (S, G, 25, 3), states (S, G, 25), present (S, G, 25) the joints with a position;
+    joints (S, G, 25, 3), states (S, G, 25), present (S, G, 25) `finite_points(joints)`;
     matrix `_cue_matrix(basis)` if at hand -> normals (S, G, 2) unit, NaN without a usable pair;
     weight (S, G) in [0, 2] (2 for a torso all Tracked, 2/3 for one side of it); feet (G, 2) the
     mean floor-plane step over the contributing feet of all sensors, NaN if none, and their number
@@ -209,8 +209,8 @@ class LeftRight:
                      joints: np.ndarray, states: np.ndarray, up: np.ndarray,
                      present: np.ndarray | None = None):
         """`correct` for G people (ids) at once: joints (S, G, 25, 3), states (S, G, 25), present
-        (S, G, 25) the joints with a position if known -> joints, states (swapped copies, or the
-        inputs when no view is swapped) and back (S, G) bool."""
+        (S, G, 25) the joints with a position (`finite_points(joints)`) if at hand -> joints,
+        states (swapped copies, or the inputs when no view is swapped) and back (S, G) bool."""
         S, G = joints.shape[:2]
         cols = self._columns(sensor_ids)
         basis, matrix = self._floor(up)
