@@ -164,6 +164,12 @@ class RigPoses:
         positions[0, :n], states[0, :n] = frame.positions, frame.states
         return self.to_world(positions, states, np.array([self.index[name]]))[0, :n]
 
+    def attach_one(self, name: str, frame) -> None:
+        """`attach` for one frame of sensor `name` (decoded alone)."""
+        joints = self.frame_world(name, frame)
+        joints.flags.writeable = False
+        frame.__dict__[_WORLD] = joints
+
 
 _new = object.__new__
 
@@ -290,7 +296,6 @@ class Collector:
     def __post_init__(self):
         self.aligner = Aligner(self.rig, self.config)
         self._poses = RigPoses(self.rig)
-        self._one_row = np.empty((1, SLOT_SIZE), np.uint8)  # feed()'s batch of one
         self._by_id = {s.sensor_id: s for s in self.rig.sensors.values()}
         self._allowed_any = (set().union(*(s.address for s in self.rig.sensors.values()))
                              if all(s.address for s in self.rig.sensors.values()) else None)
@@ -313,18 +318,13 @@ class Collector:
 
     def feed(self, data: bytes, arrival_us: int, source: str | None = None, port: int | None = None) -> int:
         """One datagram that arrived at `arrival_us` (collector clock, microseconds) from address
-        `source` (None: no address check, as offline) and UDP `port`: `feed_batch` of one. Returns
-        the number of fused frames written."""
-        if len(data) > SLOT_SIZE:  # longer than a receive reads: malformed, the general path
-            return self._feed_one(data, arrival_us, source, port)
-        row = self._one_row
-        row[0, :len(data)] = np.frombuffer(data, np.uint8)
-        return self.feed_batch(row, [len(data)], [arrival_us], None if source is None else [source],
-                               None if port is None else [port])
+        `source` (None: no address check, as offline) and UDP `port`: the decisions `feed_batch`
+        takes for it in a batch. Returns the number of fused frames written."""
+        return self._feed_one(data, arrival_us, source, port)
 
     def _feed_one(self, data: bytes, arrival_us: int, source: str | None, port: int | None) -> int:
-        """One datagram that `decode_rows` refused (malformed) or of an unknown sensor id: `decode`
-        names the reason."""
+        """One datagram decoded alone (`decode` names the reason of a malformed one), its joints
+        mapped to the world frame as `feed_batch` maps a batch's."""
         if len(data) > AUTH_FLAG_OFFSET and data[AUTH_FLAG_OFFSET] & AUTH_FLAG:
             body, tag = split_tag(data)
         else:  # what split_tag returns for an untagged datagram, without the call
@@ -333,6 +333,8 @@ class Collector:
             frame, reason = decode(body), None
         except ProtocolError as e:
             frame, reason = None, e.reason
+        if frame is not None and frame.sensor_id in self._by_id:
+            self._poses.attach_one(self._by_id[frame.sensor_id].name, frame)
         return self._accept(frame, reason, data, tag, arrival_us, source, port)
 
     def feed_batch(self, rows: np.ndarray, lengths: Sequence[int], arrivals_us: Sequence[int],
