@@ -23,8 +23,8 @@ def merged(streams: dict, drop=None) -> list[tuple[float, str, Frame, float]]:
     return sorted(items, key=lambda x: x[0])
 
 
-def run_aligner(rig, items, config=None, poll_every: float | None = None, rng=None):
-    al = Aligner(rig, config or AlignerConfig())
+def run_aligner(rig, items, config=None, poll_every: float | None = None, rng=None, aligner=None):
+    al = aligner or Aligner(rig, config or AlignerConfig())
     ticks = []
     last = None
     for a, name, f, _ in items:
@@ -238,3 +238,39 @@ def test_late_frames_are_counted_and_not_used():
 def test_config_rejects_bad_values():
     with pytest.raises(ValueError, match="latency_s"):
         AlignerConfig(latency_s=0)
+
+
+def test_the_one_pass_case_takes_the_general_paths_decisions():
+    """`Aligner.push`'s one-pass case for an in-line frame against the general path for every frame,
+    on streams with loss, reordering, a pause of every sensor, a stall, a clock jump, a restart and
+    a forged frame: the same ticks (times, frames, ready times, reasons) and the same counters."""
+    rig = make_rig(3)
+    streams = make_streams(rig, duration=8.0, jitter=0.02, seed=21)
+    rng = np.random.default_rng(21)
+    items = []
+    for a, name, f, t in merged(streams, drop=lambda name, f: rng.random() < 0.05):
+        if 102.0 < t < 103.5 or (name == "k2" and 105.0 < t < 105.4):  # all pause; k2 stalls
+            continue
+        if name == "k1" and t > 106.0:  # k1's clock jumps +2 s, seq running on
+            f = Frame(f.sensor_id, f.seq, f.timestamp_us + 2_000_000, f.kind, f.tracking_ids,
+                      f.positions, f.states)
+        if name == "k2" and t > 107.0:  # k2's sender restarts: seq and clock from 0
+            f = Frame(f.sensor_id, f.seq - 1200, f.timestamp_us - 107_000_000, f.kind, f.tracking_ids,
+                      f.positions, f.states)
+        items.append((a, name, f, t))
+    items.append((104.0, "k1", Frame(1, 77, 2**40), 0.0))  # forged: held, then dropped
+    items.sort(key=lambda x: x[0])
+
+    def summary(in_line):
+        al = Aligner(rig, AlignerConfig())
+        if not in_line:
+            al._push_in_line = lambda *args: False
+        _, ticks = run_aligner(rig, items, aligner=al)
+        return ([(k.index, k.t, k.ready_s, k.reason, sorted((n, f.seq, ft) for (n, f), ft
+                                                             in zip(k.frames.items(), k.frame_t.values())))
+                 for k in ticks], al.stats())
+
+    fast, general = summary(True), summary(False)
+    assert len(fast[0]) > 150 and fast == general
+    stats = fast[1]
+    assert stats["k1"].resyncs == 1 and stats["k2"].restarts == 1 and stats["k1"].implausible >= 1
