@@ -3,8 +3,9 @@
 A 4-sensor, 3-person take is simulated once (60 s by default) and tiled to 1, 5 and 20 minutes:
 each repetition shifts the datagrams' arrival times, sensor timestamps and seq numbers (and the
 ground truth) by the length of the take, so the long takes are the same motion played again. Each
-command runs in its own process; its peak RSS comes from `wait4`. Streaming holds when peak RSS
-stays flat across the lengths and the time per minute stays constant: the ratios against the
+command runs in its own process; its peak RSS and CPU time (user + system: the machine is shared,
+and wall time counts the other jobs' load) come from `wait4`. Streaming holds when peak RSS stays
+flat across the lengths and the CPU time per minute of take stays constant: the ratios against the
 1-minute take of the same run are printed.
 
     .venv/bin/python benchmarks/memory.py                      # 1, 5, 20 minutes, mean fusion
@@ -68,8 +69,8 @@ def tile(base: Path, out: Path, repeats: int) -> None:
              joints=np.concatenate([joints] * repeats), present=np.concatenate([present] * repeats))
 
 
-def measure(argv: list[str]) -> tuple[float, float]:
-    """(wall seconds, peak RSS in MB) of one kcapture command in its own process.
+def measure(argv: list[str]) -> tuple[float, float, float]:
+    """(wall seconds, CPU seconds, peak RSS in MB) of one kcapture command in its own process.
 
     The child's ru_maxrss starts at this process's resident size when it forks (and the mark
     survives exec), so this process stays small: the tiling runs in a child of its own."""
@@ -81,7 +82,7 @@ def measure(argv: list[str]) -> tuple[float, float]:
     proc.stderr.close()
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"kcapture {' '.join(argv)} failed:\n{err}")
-    return elapsed, usage.ru_maxrss / 1024.0  # ru_maxrss is in KB on Linux
+    return elapsed, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0  # ru_maxrss: KB on Linux
 
 
 def flood(base: Path, n_forged: int, fusion: str) -> None:
@@ -159,10 +160,10 @@ def main() -> None:
             subprocess.run([sys.executable, __file__, "--tile", str(base), str(session), str(repeats)],
                            check=True)
             fused = session / "fused.jsonl"
-            fuse_s, fuse_mb = measure(["fuse", "--session", str(session), "--rig",
+            _, fuse_s, fuse_mb = measure(["fuse", "--session", str(session), "--rig",
                                        str(session / "truth/rig.yaml"), "--fusion", args.fusion,
                                        "--out", str(fused)])
-            eval_s, eval_mb = measure(["eval", "--session", str(session), "--fused", str(fused)])
+            _, eval_s, eval_mb = measure(["eval", "--session", str(session), "--fused", str(fused)])
             size_mb = sum(f.stat().st_size for f in session.glob("*/take.kcrec")) / 2**20
             rows.append((m, size_mb, fuse_mb, fuse_s / m, eval_mb, eval_s / m))
             if args.keep is None:
@@ -172,6 +173,7 @@ def main() -> None:
         if not rows:
             return
         print(f"4 sensors (ring), 3 people, fusion {args.fusion}; each command in its own process")
+        print("s/min: CPU seconds (user + system) per minute of take")
         print(f"{'minutes':>8}{'kcrec MB':>10}{'fuse RSS MB':>13}{'fuse s/min':>12}{'eval RSS MB':>13}"
               f"{'eval s/min':>12}")
         for m, size, fmb, fs, emb, es in rows:
