@@ -268,16 +268,16 @@ def _detect_chessboard(gray: np.ndarray, board: Board) -> Detection:
     exhaustive = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
     # OpenCV's histogram equalisation rescues some photos but loses a small board on a dark frame
     flag_sets = (exhaustive | cv2.CALIB_CB_NORMALIZE_IMAGE, exhaustive)
-    inconsistent = False
+    refused = False
     for flip in (False, True):
-        if flip and not inconsistent:  # the mirrored image only when a grid was found but refused
+        if flip and not refused:  # the mirrored image only when a grid was found but refused
             break
         image = np.ascontiguousarray(gray[:, ::-1]) if flip else gray
         for flags in flag_sets:
             pts = _chessboard_corners(image, (nx, ny), flags)
             if pts is None:
                 continue
-            inconsistent = True
+            refused = True  # unless it passes the check below
             if flip:
                 pts = pts.reshape(ny, nx, 2)[:, ::-1].reshape(-1, 2)
                 pts[:, 0] = (gray.shape[1] - 1) - pts[:, 0]
