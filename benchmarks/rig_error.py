@@ -63,7 +63,7 @@ def fuse(root: Path, rig: Rig, mode: str, correction: str, limbs: bool | None = 
     return evaluate(mode, *fused_arrays(frames), *read_truth(truth_path(s, "take")))
 
 
-def simulated(layouts, seeds) -> None:
+def simulated(layouts, seeds, rows=()) -> None:
     print("simulated: MPJPE mm (x the same mode on the true rig) / mean bone-length std mm")
     header = "".join(f"{f'{d:g} deg {m * 1e3:g} mm':>24}" for d, m in ERRORS)
     with tempfile.TemporaryDirectory() as tmp:
@@ -76,6 +76,8 @@ def simulated(layouts, seeds) -> None:
                 true_rig = read_rig(root / "truth" / "rig.yaml")
                 print(f"\n{layout}, seed {seed}{'':14s}{header}")
                 for label, mode, correction, limbs in MODES:
+                    if rows and not any(r in label for r in rows):
+                        continue
                     cells, base = [], None
                     start = time.perf_counter()
                     for deg, shift in ERRORS:
@@ -230,8 +232,11 @@ def main() -> int:
     parser.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
     parser.add_argument("--layouts", default="front-back,ring,arc")
     parser.add_argument("--no-real", action="store_true", help="skip the real recordings")
+    parser.add_argument("--rows", default="", help="only the simulated rows whose label contains one of "
+                        "these comma-separated words, e.g. 'robust, defaults,neither'")
     args = parser.parse_args()
-    simulated(args.layouts.split(","), [int(s) for s in args.seeds.split(",")])
+    rows = [r.strip() for r in args.rows.split(",") if r.strip()]
+    simulated(args.layouts.split(","), [int(s) for s in args.seeds.split(",")], rows)
     if not args.no_real:
         real()
     return 0
