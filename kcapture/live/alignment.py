@@ -393,7 +393,9 @@ class Aligner:
         if not cluster:
             return []
         lag = min(lags[i] for i in cluster)
-        if ref is not None:
+        if ref is not None and abs(lag - ref) <= self._tol:  # in line: the newest frame was merely late
+            lag = ref
+        elif ref is not None:
             size = lag - ref
             c.offset += size
             c.reestimates += 1
