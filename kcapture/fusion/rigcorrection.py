@@ -287,6 +287,9 @@ class RigCorrected:
         self.corrections = {name: SensorCorrection() for name in rig.sensors if name != self.main}
         self._position = {name: s.T_world_from_sensor[:3, 3] for name, s in rig.sensors.items()}
         self._pairs = {name: _Pairs() for name in self.corrections}
+        # each sensor refits on its own tick of every update_every, so no tick refits them all
+        every = self.options.update_every
+        self._phase = {name: i * every // len(self.corrections) for i, name in enumerate(self.corrections)}
         self._ticks = 0
         # (world time, sensor, T fitted, T applied) of the last HISTORY refits (a run of days stays bounded)
         self.history: deque[tuple[float, str, np.ndarray, np.ndarray]] = deque(maxlen=HISTORY)
@@ -307,16 +310,19 @@ class RigCorrected:
         if self._ticks % self.options.observe_every == 0:
             self._observe(t, views, fused)
         self._ticks += 1
-        if self._ticks % self.options.update_every == 0:
-            self._refit(t)
-            if any(c.updates for c in self.corrections.values()):
-                fused = replace(fused, rig_correction=self.sensor_report())
+        every = self.options.update_every
+        due = [name for name, phase in self._phase.items() if (self._ticks + phase) % every == 0]
+        if due:
+            self._refit(t, due)
+            report = self.sensor_report(due)
+            if report:
+                fused = replace(fused, rig_correction=report)
         return fused
 
-    def sensor_report(self) -> dict[str, SensorRigCorrection]:
-        """Each estimated sensor's correction as the fused file reports it."""
+    def sensor_report(self, names=None) -> dict[str, SensorRigCorrection]:
+        """Each estimated sensor's correction (of `names`, default all) as the fused file reports it."""
         return {name: SensorRigCorrection(c.angle_deg, c.shift_m * 1e3, c.applied > 0.0, c.warnings())
-                for name, c in self.corrections.items() if c.updates}
+                for name, c in self.corrections.items() if c.updates and (names is None or name in names)}
 
     def _ease(self, t: float) -> None:
         """auto: move each sensor's applied share towards 1 (trusted) or 0 over blend_s ("on"
@@ -384,10 +390,11 @@ class RigCorrected:
         nearest = np.argmin(d, axis=1)
         return np.where(d[np.arange(len(d)), nearest] <= self.options.match_m, nearest, -1)
 
-    def _refit(self, t: float) -> None:
+    def _refit(self, t: float, names: list[str]) -> None:
         o = self.options
         self._t = t
-        for name, pairs in self._pairs.items():
+        for name in names:
+            pairs = self._pairs[name]
             pairs.drop_before(t - WINDOW_TAUS * o.window_s)
             n = len(pairs)
             if n < o.min_pairs:
