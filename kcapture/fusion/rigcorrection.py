@@ -54,7 +54,7 @@ WARN_EVERY_S: Final = 30.0  # a sensor's "moved" or "beyond" warning at most thi
 GAUSS_NEWTON_STEPS: Final = 2  # corrections are a few degrees: two steps converge
 MODES: Final = ("monitor", "auto", "on")  # and "off": no RigCorrected stage at all
 DEFAULT_MODE: Final = "auto"
-HISTORY: Final = 10_000  # refits kept in RigCorrected.history (about an hour of one sensor's)
+HISTORY: Final = 2_000  # refits kept in RigCorrected.history (10 min of one sensor, 1 min of 10)
 FIT_PAIRS: Final = 3000  # a fit uses at most this many of the window's pairs (evenly spaced in time)
 
 
