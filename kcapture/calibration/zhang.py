@@ -236,7 +236,9 @@ def fit(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
     # (their focal length directly, the principal point and distortion through the view's geometry)
     v = [S_i @ u / a_i for S_i, a_i in zip(S_views, a)]
     noise2 = np.maximum(sigma2, own2)
-    focal_sigma = np.sqrt(noise2 / a + sigma2 * np.array([v_i @ inv @ v_i for v_i, inv in zip(v, loo_inv)]))
+    with np.errstate(over="ignore", invalid="ignore"):  # views that do not fix the focal length: inf
+        carried = np.array([v_i @ inv @ v_i for v_i, inv in zip(v, loo_inv)])
+        focal_sigma = np.sqrt(noise2 / a + sigma2 * carried)
     return ZhangFit(float(np.sqrt(sq.sum() / n_points)), K, dist,
                     tuple(np.ravel(r) for r in rvecs), tuple(np.ravel(t) for t in tvecs),
                     per_view, np.sqrt(np.clip(np.diag(cov), 0.0, None)), influence, focal_offset, focal_sigma,
