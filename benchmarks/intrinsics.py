@@ -146,18 +146,6 @@ def speed(skip_hd: bool) -> None:
         print(f"{w:>5}x{h:<4} {t_plain:7.2f} {t_k:9.2f} {t_k / t_plain:6.2f}")
 
 
-def _detect(images: dict) -> dict:
-    from kcapture.calibration.detection import BoardNotFound, detect_board, normalize_contrast
-
-    out = {}
-    for name, img in images.items():
-        try:
-            out[name] = detect_board(normalize_contrast(img), BOARD)
-        except BoardNotFound as e:
-            out[name] = e.reason
-    return out
-
-
 def tilt_deg(T: np.ndarray) -> float:
     """Angle between the board's normal and the optical axis (0 = frontal), degrees."""
     return float(np.degrees(np.arccos(min(1.0, abs(T[2, 2])))))
@@ -185,6 +173,7 @@ def stray_poses(intr: Intrinsics, rng: np.random.Generator, n: int, tilted: bool
 
 
 def strays(seeds: int, first: int = 0, frontal: bool = False) -> None:
+    from kcapture.calibration.detection import detect_views
     from kcapture.calibration.zhang import focal_offsets
 
     kind = "frontal (< 10 deg)" if frontal else "tilted (>= 20 deg)"
@@ -197,15 +186,15 @@ def strays(seeds: int, first: int = 0, frontal: bool = False) -> None:
     for seed in range(first, first + seeds):
         rng = np.random.default_rng(seed)
         poses = [T for T in sample_intrinsic_views(BOARD, IR, 40, rng) if T is not None][:30]
-        good = _detect({f"g{i:02d}": render_board_image(BOARD, IR, T, rng, supersample=2)
-                        for i, T in enumerate(poses)})
+        good = detect_views({f"g{i:02d}": render_board_image(BOARD, IR, T, rng, supersample=2)
+                             for i, T in enumerate(poses)}, BOARD)
         clean = calibrate(good, IR.image_size, BOARD)
         clean_bad += [f"{seed}:{n}" for n, r in clean.views_rejected.items() if r.startswith("influence")]
         for pct in (3, 6, 10):
             other = IR.with_(fx=IR.fx * (1 + pct / 100), fy=IR.fy * (1 + pct / 100))
             r2 = np.random.default_rng(1000 * seed + pct + (500 if frontal else 0))
-            found = _detect({f"s{i}": render_board_image(BOARD, other, T, r2, supersample=2)
-                             for i, T in enumerate(stray_poses(other, r2, 3, not frontal))})
+            found = detect_views({f"s{i}": render_board_image(BOARD, other, T, r2, supersample=2)
+                                  for i, T in enumerate(stray_poses(other, r2, 3, not frontal))}, BOARD)
             views = {**good, **found}
             result = calibrate(views, IR.image_size, BOARD)
             dets = [v for v in views.values() if not isinstance(v, str)]

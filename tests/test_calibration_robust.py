@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcapture.calibration.detection import BoardNotFound, detect_board, normalize_contrast
+from kcapture.calibration.detection import BoardNotFound, detect_board, detect_views, normalize_contrast
 from kcapture.calibration.intrinsics import calibrate, find_images
 from kcapture.cli import main
 from kcapture.formats.board import Board, write_board
@@ -28,16 +28,6 @@ VARIANTS = {
     "mirrored": lambda g: np.ascontiguousarray(g[:, ::-1]),
     "inverted-mirrored": lambda g: np.ascontiguousarray(255 - g[:, ::-1]),
 }
-
-
-def detect_all(grays: dict[str, np.ndarray], board: Board) -> dict:
-    views = {}
-    for name, gray in grays.items():
-        try:
-            views[name] = detect_board(gray, board)
-        except BoardNotFound as e:
-            views[name] = e.reason
-    return views
 
 
 def params(intr: Intrinsics) -> np.ndarray:
@@ -61,9 +51,9 @@ def sim_grays():
 
 
 def test_inverted_and_mirrored_copies_of_simulated_views_give_the_same_intrinsics(sim_grays):
-    original = calibrate(detect_all(sim_grays, BOARD), IR.image_size, BOARD).intrinsics
+    original = calibrate(detect_views(sim_grays, BOARD), IR.image_size, BOARD).intrinsics
     for variant, op in VARIANTS.items():
-        views = detect_all({n: op(g) for n, g in sim_grays.items()}, BOARD)
+        views = detect_views({n: op(g) for n, g in sim_grays.items()}, BOARD)
         found = [v for v in views.values() if not isinstance(v, str)]
         assert found and all(v.variant == variant for v in found)
         assert_same_intrinsics(calibrate(views, IR.image_size, BOARD).intrinsics, original)
@@ -121,7 +111,7 @@ def real_set(shared_data: Path, name: str):
     if name not in _REAL_CACHE:
         board, kw, min_views = REAL_SETS[name]
         grays = {p.name: load_gray(p) for p in find_images(shared_data / name)}
-        _REAL_CACHE[name] = (board, kw, min_views, grays, detect_all(grays, board))
+        _REAL_CACHE[name] = (board, kw, min_views, grays, detect_views(grays, board))
     return _REAL_CACHE[name]
 
 
@@ -133,7 +123,7 @@ def test_inverted_and_mirrored_copies_of_real_sets(shared_data, name):
     # The detector is on trial here, not the rejection rules (the influence rule has its own test below).
     original = calibrate(views, (w, h), board, min_views=min_views, influence=False, **kw)
     for variant in ("inverted", "mirrored"):
-        copy = detect_all({n: VARIANTS[variant](g) for n, g in grays.items()}, board)
+        copy = detect_views({n: VARIANTS[variant](g) for n, g in grays.items()}, board)
         found = calibrate(copy, (w, h), board, min_views=min_views, influence=False, **kw)
         assert set(found.views_used) == set(original.views_used), variant
         want = original.intrinsics
@@ -180,7 +170,7 @@ def good_views():
     poses = [T for T in sample_intrinsic_views(BOARD, IR, 40, rng) if T is not None][:30]
     grays = {f"g{i:02d}.png": normalize_contrast(render_board_image(BOARD, IR, T, rng, supersample=2))
              for i, T in enumerate(poses)}
-    return detect_all(grays, BOARD)
+    return detect_views(grays, BOARD)
 
 
 @pytest.mark.parametrize("percent", [3, 6, 10])
@@ -189,7 +179,7 @@ def test_stray_views_of_a_longer_focal_length_are_rejected_by_influence(good_vie
     rng = np.random.default_rng(100 + percent)
     strays = {f"stray{i}.png": normalize_contrast(render_board_image(BOARD, other, T, rng, supersample=2))
               for i, T in enumerate(tilted_poses(other, 3, rng))}
-    views = {**good_views, **detect_all(strays, BOARD)}
+    views = {**good_views, **detect_views(strays, BOARD)}
     assert sum(not isinstance(views[n], str) for n in strays) == 3
     result = calibrate(views, IR.image_size, BOARD)
     rejected = {n for n in result.views_rejected if n.startswith("stray")}
@@ -220,8 +210,8 @@ def test_video_calibrates_like_the_same_frames_as_stills(tmp_path, capsys):
     for f in frames:
         writer.write(f)
     writer.release()
-    stills = calibrate(detect_all({f"frame_{i:06d}": f for i, f in enumerate(frames)}, BOARD), IR.image_size,
-                       BOARD, min_views=8)
+    stills = calibrate(detect_views({f"frame_{i:06d}": f for i, f in enumerate(frames)}, BOARD),
+                       IR.image_size, BOARD, min_views=8)
     board_yaml = tmp_path / "board.yaml"
     write_board(board_yaml, BOARD)
     out = tmp_path / "k0.yaml"

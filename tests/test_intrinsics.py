@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kcapture.calibration.detection import BoardNotFound, Detection, detect_board, normalize_contrast
+from kcapture.calibration.detection import Detection, detect_board, detect_views
 from kcapture.calibration.intrinsics import calibrate, coverage_cells
 from kcapture.cli import main
 from kcapture.errors import CalibrationError
@@ -22,16 +22,6 @@ ROOT = Path(__file__).resolve().parents[1]
 BOARD_YAML = ROOT / "calibration" / "board.yaml"
 BOARD = Board()
 IR = Intrinsics((512, 424), 366.1, 365.2, 256.3, 207.9, (0.088, -0.262, 0.0004, -0.0002, 0.091), "k0_ir")
-
-
-def detect_all(images: dict[str, np.ndarray], board: Board) -> dict:
-    views = {}
-    for name, img in images.items():
-        try:
-            views[name] = detect_board(normalize_contrast(img), board)
-        except BoardNotFound as e:
-            views[name] = e.reason
-    return views
 
 
 def assert_close_to_truth(found: Intrinsics, truth: Intrinsics, rel_f=0.003, px_c=1.0):
@@ -103,7 +93,7 @@ def test_hd_views_recover_true_intrinsics():
     poses = sample_intrinsic_views(BOARD, hd, 12, rng)
     images = {f"c_{i:02d}.png": render_board_image(BOARD, hd, T, rng, supersample=2)
               for i, T in enumerate(poses)}
-    result = calibrate(detect_all(images, BOARD), hd.image_size, BOARD, min_views=8)
+    result = calibrate(detect_views(images, BOARD), hd.image_size, BOARD, min_views=8)
     assert_close_to_truth(result.intrinsics, hd)
     assert result.rms_px < 0.25
     assert set(result.views_rejected) == {n for n, T in zip(images, poses) if T is None}
@@ -116,7 +106,7 @@ def test_16_and_8_bit_versions_agree_on_fx():
         images = {f"v{i}": render_board_image(BOARD, IR, T, np.random.default_rng(100 + i), bit_depth=depth)
                   for i, T in enumerate(poses)}
         assert all(img.dtype == (np.uint16 if depth == 16 else np.uint8) for img in images.values())
-        fx[depth] = calibrate(detect_all(images, BOARD), IR.image_size, BOARD).intrinsics.fx
+        fx[depth] = calibrate(detect_views(images, BOARD), IR.image_size, BOARD).intrinsics.fx
     assert abs(fx[16] / fx[8] - 1) < 0.001
 
 

@@ -319,6 +319,18 @@ def _grid_consistent(det: Detection, board: Board) -> bool:
     return not bool(np.any(residual > CHESSBOARD_GRID_FACTOR * side))
 
 
-__all__ = ["BoardNotFound", "Detection", "load_gray", "read_image", "detect_board", "normalize_contrast",
-           "variants_to_try", "VARIANTS",
+def detect_views(images: dict[str, np.ndarray], board: Board) -> dict[str, Detection | str]:
+    """Each named gray image's `detect_board` after `normalize_contrast` (as `load_gray` reads a
+    file), or the reason the board was not found: the views `intrinsics.calibrate` takes."""
+    views: dict[str, Detection | str] = {}
+    for name, image in images.items():
+        try:
+            views[name] = detect_board(normalize_contrast(image), board)
+        except BoardNotFound as e:
+            views[name] = e.reason
+    return views
+
+
+__all__ = ["BoardNotFound", "Detection", "load_gray", "read_image", "detect_board", "detect_views",
+           "normalize_contrast", "variants_to_try", "VARIANTS",
            "MIN_CORNERS", "IMAGE_SUFFIXES"]
