@@ -221,13 +221,9 @@ def decode_rows(rows: np.ndarray, lengths) -> RowBatch:
         if count == MAX_BODIES:
             frame.__dict__.update(sensor_id=sensor_id, seq=seq, timestamp_us=ts, kind=_KINDS[k],
                                   tracking_ids=i, positions=p, states=st)
-        elif count:
+        else:  # (a heartbeat's: empty slices, of the dtypes and shapes `decode` gives)
             frame.__dict__.update(sensor_id=sensor_id, seq=seq, timestamp_us=ts, kind=_KINDS[k],
                                   tracking_ids=i[:count], positions=p[:count], states=st[:count])
-        else:
-            frame.__dict__.update(sensor_id=sensor_id, seq=seq, timestamp_us=ts, kind=_KINDS[k],
-                                  tracking_ids=np.zeros(0, np.uint64), positions=np.zeros((0, N_JOINTS, 3)),
-                                  states=np.zeros((0, N_JOINTS), np.uint8))
         append(frame)
     return RowBatch(frames, tagged.tolist(), head["sensor_id"], positions, states)
 

@@ -782,24 +782,25 @@ class _MmsgReceiver(_Received):
         self.stamps_ns[:r] = stamps
         names = self._names[:r]
         self.ports = (names[:, 2].astype(np.int64) * 256 + names[:, 3]).tolist()
-        known = self._address_names
-        out = []
-        for a in names[:, 4:8].copy().view(">u4")[:, 0].tolist():
-            name = known.get(a)
-            if name is None:
-                name = socket.inet_ntoa(a.to_bytes(4, "big"))
-                if len(known) < 4096:  # bounded under a flood of forged source addresses
-                    known[a] = name
-            out.append(name)
-        self.sources = out
+        known, new_name = self._address_names, self._address_name
+        self.sources = [known.get(a) or new_name(a) for a in names[:, 4:8].copy().view(">u4")[:, 0].tolist()]
         return r
+
+    def _address_name(self, address: int) -> str:
+        """The dotted name of an IPv4 address (host order int), remembered for the first
+        ADDRESS_NAMES addresses (bounded under a flood of forged source addresses)."""
+        name = socket.inet_ntoa(address.to_bytes(4, "big"))
+        if len(self._address_names) < ADDRESS_NAMES:
+            self._address_names[address] = name
+        return name
 
 
     def _receive_few(self, r: int) -> int:
         """What `receive` reads from the headers, for a few datagrams: the same, with struct."""
         raw, ctl, names = self._raw, self._control_raw, self._names_raw
         size, (len_at, ctl_at) = self._msg_size, self._len_at
-        size_t, cmsg, known = self._size_t.unpack_from, self._cmsg.unpack_from, self._address_names
+        size_t, cmsg = self._size_t.unpack_from, self._cmsg.unpack_from
+        known, new_name = self._address_names, self._address_name
         sol, lengths, sources, ports = socket.SOL_SOCKET, [], [], []
         for k in range(r):
             lengths.append(_U32.unpack_from(raw, k * size + len_at)[0])
@@ -817,12 +818,7 @@ class _MmsgReceiver(_Received):
             self.stamps_ns[k] = stamp
             port, address = _SOCKADDR_IN.unpack_from(names, 16 * k + 2)
             ports.append(port)
-            name = known.get(address)
-            if name is None:
-                name = socket.inet_ntoa(address.to_bytes(4, "big"))
-                if len(known) < 4096:
-                    known[address] = name
-            sources.append(name)
+            sources.append(known.get(address) or new_name(address))
         self.lengths, self.sources, self.ports = lengths, sources, ports
         return r
 
@@ -830,6 +826,7 @@ class _MmsgReceiver(_Received):
 _U32 = struct.Struct("I")
 _SOCKADDR_IN = struct.Struct(">HI")  # sin_port, sin_addr (network order), after sin_family
 SMALL_BATCH = 8  # at most this many datagrams: the headers are read with struct, not numpy
+ADDRESS_NAMES = 4096  # source addresses whose dotted names the receiver remembers
 
 
 def _receiver(sock: socket.socket, stamps: bool, slots: int = RING_SLOTS) -> _Received:
