@@ -43,16 +43,32 @@ def session(request, tmp_path_factory):
     return root
 
 
-def _fuse(root, rig, records=None, mode=None):
+class _Probed:
+    """A fuser stepping a RigCorrected stage that records (sensor, status, gate) after every step."""
+
+    def __init__(self, stage: RigCorrected, seen: list):
+        self.stage, self.seen = stage, seen
+
+    def step(self, frame, t, views):
+        fused = self.stage.step(frame, t, views)
+        self.seen += [(name, c.status, c.gate) for name, c in self.stage.corrections.items()]
+        return fused
+
+    def __getattr__(self, name):
+        return getattr(self.stage, name)
+
+
+def _fuse(root, rig, records=None, mode=None, seen=None):
     """(MPJPE, the RigCorrected stage or None, the fused frames) of a session's take fused with `rig`
-    through the offline path, the rig correction in `mode` (None: the default, auto)."""
+    through the offline path, the rig correction in `mode` (None: the default, auto); each step's
+    (sensor, status, gate) appended to `seen` when given."""
     s = read_session(root)
     records = records or list(merge_records({n: s.recording(n, "take") for n in s.sensor_names}))
     stage = {}
 
     def wrap(fuser):  # make_fuser's own stage, in the mode asked for
         stage["rc"] = with_rig_correction(fuser, rig, mode)
-        return stage["rc"]
+        return stage["rc"] if seen is None else _Probed(stage["rc"], seen)
 
     frames, _ = fuse_records(records, rig, "robust", AlignerConfig(fps=s.fps), wrap_fuser=wrap)
     report = evaluate("fused", *fused_arrays(frames), *read_truth(truth_path(s, "take")))
@@ -76,7 +92,8 @@ def test_rig_2deg_50mm_off_costs_little_and_the_correction_recovers_it(session):
     bad_rig = perturbed_rig(true_rig, 2.0, 0.050, seed=4)
     reference, *_ = _fuse(session, true_rig, mode="off")
     uncorrected, *_ = _fuse(session, bad_rig, mode="off")
-    corrected, stage, frames = _fuse(session, bad_rig)  # the default: auto
+    seen = []
+    corrected, stage, frames = _fuse(session, bad_rig, seen=seen)  # the default: auto
     assert uncorrected > 1.4 * reference  # the error matters without the correction
     assert corrected <= 1.3 * reference, (reference, uncorrected, corrected)
     centre = _person_centre(session)
@@ -88,6 +105,10 @@ def test_rig_2deg_50mm_off_costs_little_and_the_correction_recovers_it(session):
         assert angle < 0.5 and at_people < 0.010, (name, angle, at_people)
         assert not c.clamped
         assert c.status == "applied" and c.gate == "", (name, c.gate)  # auto's gate let it through
+        # before that, a passing correction said it was earning its trust
+        held = [g for n, status, g in seen if n == name and status == "monitored" and g]
+        reasons = list(dict.fromkeys(held))  # in order, once each
+        assert reasons[-2:] == ["passed 1 of 3 refits", "passed 2 of 3 refits"], reasons
     # the fused file's sensor report (its optional rig_correction key), written and read back
     reported = [f for f in frames if f.rig_correction]
     assert len(reported) > 0.05 * len(frames)  # on every refit tick

@@ -103,8 +103,9 @@ class SensorCorrection:
     """One sensor's current correction: T (4, 4) world from the world the sensor's rig pose implies;
     angle_deg and shift_m its size; pairs used in the last fit; clamped when the fit exceeded the bound.
     The gate (auto): explained, the share of the squared disagreement T removes; stability_m, how far
-    apart the window's halves' fits put the people; gate, why it is not applied ("" when it passes);
-    trusted; applied (0 to 1), the share of T applied now, T_applied the correction applied."""
+    apart the window's halves' fits put the people; gate, why it is not applied: the test it failed,
+    or "passed 1 of 3 refits" while it is not yet trusted ("" when it passes and is trusted); trusted;
+    applied (0 to 1), the share of T applied now, T_applied the correction applied."""
 
     T: np.ndarray = field(default_factory=lambda: np.eye(4))
     angle_deg: float = 0.0
@@ -433,20 +434,21 @@ class RigCorrected:
         c.stability_m = self._stability(src, dst, w, age, c.T)
         angle, shift = correction_size(fit, at)
         if age.max() < o.min_span_s:
-            c.gate = "warming up"
+            failed = "warming up"
         elif c.explained < o.explain_min:
-            c.gate = "within noise"
+            failed = "within noise"
         elif angle > o.beyond_margin * o.max_angle_deg or shift > o.beyond_margin * o.max_shift_m:
-            c.gate = "beyond the bound"
+            failed = "beyond the bound"
         elif not c.stability_m <= o.stable_m + o.stable_share * self._at_people(src, w, c.T):
-            c.gate = "not rigid"
+            failed = "not rigid"
         else:
-            c.gate = ""
-        c.streak = (max(c.streak, 0) + 1) if not c.gate else (min(c.streak, 0) - 1)
+            failed = ""
+        c.streak = (max(c.streak, 0) + 1) if not failed else (min(c.streak, 0) - 1)
         if c.streak >= o.trust_refits:
             c.trusted = True
         elif -c.streak >= o.distrust_refits:
             c.trusted = False
+        c.gate = failed or ("" if c.trusted else f"passed {c.streak} of {o.trust_refits} refits")
 
     @staticmethod
     def _at_people(src, w, T) -> float:
