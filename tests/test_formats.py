@@ -1,6 +1,7 @@
 """Round trips and named errors for the formats.md files."""
 
 import json
+import logging
 import math
 
 import numpy as np
@@ -163,6 +164,19 @@ def test_recording_round_trip_and_truncation(tmp_path):
     (tmp_path / "x.kcrec").write_bytes(b"hello")
     with pytest.raises(FormatError, match="not a kcapture recording"):
         list(read_recording(tmp_path / "x.kcrec"))
+
+
+def test_recording_whose_arrival_times_step_back_is_read_in_file_order_with_a_warning(tmp_path, caplog):
+    records = [(10_000_000 + 1000 * i, bytes([i])) for i in range(6)]
+    records[3:] = [(a - 501_000, d) for a, d in records[3:]]  # a wall clock set back by 0.501 s at record 3
+    records[5] = (0, records[5][1])  # and once more: said once
+    write_recording(tmp_path / "back.kcrec", records)
+    with caplog.at_level(logging.WARNING, logger="kcapture.formats.recording"):
+        assert list(read_recording(tmp_path / "back.kcrec")) == records
+    said = [r.getMessage() for r in caplog.records]
+    assert said == [f"{tmp_path / 'back.kcrec'}: record 3 arrives 0.500 s before record 2: its arrival "
+                    "times step back (a capture's wall clock set back, or files joined); records are read "
+                    "in file order"], said
 
 
 def test_session_round_trip(tmp_path):

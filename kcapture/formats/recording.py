@@ -103,7 +103,8 @@ def read_recording(path: str | os.PathLike, salvage: bool = False,
                    cuts: list[RecordingCut] | None = None) -> Iterator[tuple[int, bytes]]:
     """Yield (arrival_us, datagram) from a recording, one record at a time (memory does not grow
     with the file). A foreign file raises FormatError. A truncated last record raises FormatError,
-    or with `salvage` ends the iteration: the cut is logged as a warning and appended to `cuts`."""
+    or with `salvage` ends the iteration: the cut is logged as a warning and appended to `cuts`. The
+    first record that arrives before its predecessor is logged as a warning; records keep file order."""
     path = Path(path)
     try:
         f = open(path, "rb")
@@ -112,7 +113,7 @@ def read_recording(path: str | os.PathLike, salvage: bool = False,
     with f:
         if f.read(len(RECORDING_MAGIC)) != RECORDING_MAGIC:
             raise FormatError(f"{path}: not a kcapture recording (no KCREC1 header)")
-        index = 0
+        index, last_us, stepped_back = 0, 0, False
         while True:
             head = f.read(_RECORD.size)
             if not head:
@@ -122,6 +123,13 @@ def read_recording(path: str | os.PathLike, salvage: bool = False,
                 arrival_us, length = _RECORD.unpack(head)
                 data = f.read(length)
                 if len(data) == length:
+                    if arrival_us < last_us and not stepped_back:  # said once per file
+                        stepped_back = True
+                        log.warning("%s: record %d arrives %.3f s before record %d: its arrival times step "
+                                    "back (a capture's wall clock set back, or files joined); records are "
+                                    "read in file order", path, index, (last_us - arrival_us) * 1e-6,
+                                    index - 1)
+                    last_us = arrival_us
                     yield arrival_us, data
                     index += 1
                     continue
