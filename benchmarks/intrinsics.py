@@ -13,8 +13,11 @@ Run: .venv/bin/python benchmarks/intrinsics.py [--seeds 3] [--skip-hd] [--strays
    tilted >= 20 deg (board normal to optical axis; --frontal: < 10 deg) of a camera with a 3, 6 and
    10 % longer focal length: strays rejected, good views rejected by influence (also on the clean
    30), the fx error of kcapture (against the truth and the clean set's) and of plain OpenCV on the
-   same detections, and for every stray kept its own focal evidence (z against the true intrinsics)
-   and the fx shift it causes.
+   same detections, and for every stray kept its focal information (the other camera's offset in
+   units of the stray's own focal sigma at the true intrinsics: z), the chance that a test knowing
+   both cameras' focal lengths would catch it while rejecting 0.1 % of good views that informative, and
+   the fx shift it causes (% and standard deviations of fx); the share of good views with no more
+   focal information than the kept strays (any rule that rejected those strays would reject them).
 4. --memory: peak resident memory and time of OpenCV's calibrateCameraExtended against kcapture's
    linear-memory fit (kcapture.calibration.zhang) on 100 to 800 synthetic views, each in a fresh
    subprocess (ru_maxrss), and the ratio of the two at each size.
@@ -172,6 +175,15 @@ def stray_poses(intr: Intrinsics, rng: np.random.Generator, n: int, tilted: bool
     return out
 
 
+def oracle_power(z: float, false_rejection: float = 0.001) -> float:
+    """The chance that a one-sided test knowing both cameras' focal lengths exactly rejects a stray whose
+    offset is z of its own sigmas, when it may reject `false_rejection` of good views as informative
+    (0.1 %, about the rate of kcapture's rules on these sets: docs/benchmarks.md)."""
+    from scipy.stats import norm
+
+    return float(norm.cdf(z - norm.ppf(1 - false_rejection)))
+
+
 def strays(seeds: int, first: int = 0, frontal: bool = False) -> None:
     from kcapture.calibration.detection import detect_views
     from kcapture.calibration.zhang import focal_offsets
@@ -180,15 +192,21 @@ def strays(seeds: int, first: int = 0, frontal: bool = False) -> None:
     print(f"\n3. 30 good views + 3 whole-board {kind} views of a camera with a longer focal length "
           f"(512 x 424), seeds {first}..{first + seeds - 1}")
     print(f"{'seed':>4} {'longer':>6} {'strays rejected':>16} {'good rejected':>14} {'kcapture fx %':>14} "
-          f"{'vs clean %':>11} {'plain fx %':>11}  missed strays: own z against the truth, fx shift")
+          f"{'vs clean %':>11} {'plain fx %':>11}  kept strays: focal information z (offset / own sigma), "
+          "the chance an oracle knowing both cameras would catch it, fx shift")
     worst: dict = {}
     clean_bad = []
+    good_sigma: list[float] = []
     for seed in range(first, first + seeds):
         rng = np.random.default_rng(seed)
         poses = [T for T in sample_intrinsic_views(BOARD, IR, 40, rng) if T is not None][:30]
         good = detect_views({f"g{i:02d}": render_board_image(BOARD, IR, T, rng, supersample=2)
                              for i, T in enumerate(poses)}, BOARD)
         clean = calibrate(good, IR.image_size, BOARD)
+        found_good = [v for v in good.values() if not isinstance(v, str)]
+        _, sigma = focal_offsets([d.object_points for d in found_good], [d.image_points for d in found_good],
+                                 IR.K, np.array(IR.dist), 0.0)
+        good_sigma += list(sigma)
         clean_bad += [f"{seed}:{n}" for n, r in clean.views_rejected.items() if r.startswith("influence")]
         for pct in (3, 6, 10):
             other = IR.with_(fx=IR.fx * (1 + pct / 100), fy=IR.fy * (1 + pct / 100))
@@ -207,30 +225,35 @@ def strays(seeds: int, first: int = 0, frontal: bool = False) -> None:
             e_k, e_p = 100 * (result.intrinsics.fx / IR.fx - 1), 100 * (K[0, 0] / IR.fx - 1)
             e_c = 100 * (result.intrinsics.fx / clean.intrinsics.fx - 1)
             missed = [n for n in result.views_used if n.startswith("s")]
-            kept = []  # (name, own z against the truth, offset, sigma, fx shift it causes)
+            kept = []  # (name, information z, oracle power, fx shift %, fx shift in fx std)
             if missed:  # how much focal information each kept stray carries, and what it does to fx
-                o, sg = focal_offsets([views[n].object_points for n in missed],
+                _, sg = focal_offsets([views[n].object_points for n in missed],
                                       [views[n].image_points for n in missed], IR.K, np.array(IR.dist), 0.0)
-                for n, oi, si in zip(missed, o, sg):
+                std_pct = 100 * result.std_px["fx"] / result.intrinsics.fx
+                for n, si in zip(missed, sg):
                     without = calibrate({k: v for k, v in views.items() if k != n}, IR.image_size, BOARD)
                     shift = 100 * (result.intrinsics.fx / without.intrinsics.fx - 1)
-                    kept.append((n, oi / si, oi, si, shift))
+                    z = pct / 100 / si
+                    kept.append((n, z, oracle_power(z), shift, shift / std_pct))
             w = worst.setdefault(pct, {"fewest": 3, "good": 0, "k": 0.0, "c": 0.0, "p": 0.0, "sets_missed": 0,
-                                       "missed_z": 0.0, "missed_shift": 0.0, "n": 0})
+                                       "missed_z": 0.0, "missed_shift": 0.0, "missed_std": 0.0, "n": 0})
             w.update(fewest=min(w["fewest"], n_s), good=max(w["good"], n_g), k=max(w["k"], abs(e_k)),
                      c=max(w["c"], abs(e_c)), p=max(w["p"], abs(e_p)), n=w["n"] + 1,
                      sets_missed=w["sets_missed"] + bool(missed),
                      missed_z=max([w["missed_z"]] + [k[1] for k in kept]),
-                     missed_shift=max([w["missed_shift"]] + [abs(k[4]) for k in kept]))
+                     missed_shift=max([w["missed_shift"]] + [abs(k[3]) for k in kept]),
+                     missed_std=max([w["missed_std"]] + [abs(k[4]) for k in kept]))
             print(f"{seed:>4} {pct:>5}% {n_s:>14}/3 {n_g:>14} {e_k:14.3f} {e_c:11.3f} {e_p:11.3f}  "
-                  + "; ".join(f"{n} z {z:.1f} ({100 * oi:+.1f} % +- {100 * si:.1f}), fx {sh:+.3f} %"
-                              for n, z, oi, si, sh in kept), flush=True)
+                  + "; ".join(f"{n} z {z:.1f} (oracle {100 * pw:.0f} %), fx {sh:+.3f} % ({sd:.2f} std)"
+                              for n, z, pw, sh, sd in kept), flush=True)
     print(f"clean sets (30 good views): good views rejected by influence {len(clean_bad)} in {seeds} sets "
           f"{clean_bad}")
     for pct, w in worst.items():
         print(f"worst over {w['n']} seeds, {pct} % {kind}: fewest strays rejected {w['fewest']}/3 "
               f"(sets with a stray kept: {w['sets_missed']}; largest own z of a kept stray "
-              f"{w['missed_z']:.1f}, largest fx shift it causes {w['missed_shift']:.3f} %), most good views "
+              f"{w['missed_z']:.1f}, largest fx shift it causes {w['missed_shift']:.3f} % = "
+              f"{w['missed_std']:.2f} std of fx; good views with no more focal information: "
+              f"{100 * np.mean(pct / 100 / np.array(good_sigma) <= w['missed_z']):.1f} %), most good views "
               f"rejected {w['good']}, largest |fx error| kcapture {w['k']:.3f} % (against the clean set's "
               f"{w['c']:.3f} %), plain OpenCV {w['p']:.3f} %")
 

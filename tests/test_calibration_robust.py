@@ -195,6 +195,30 @@ def test_stray_views_of_a_longer_focal_length_are_rejected_by_influence(good_vie
     assert abs(result.intrinsics.fy / IR.fy - 1) < 0.003
 
 
+
+def test_a_stray_that_is_kept_has_too_little_focal_information_to_tell_or_to_harm(good_views):
+    """The strays a set keeps (a few sets in a hundred at 3 %, docs/calibration.md) are far or small
+    boards: even against the true intrinsics their focal length is within the rejection limit of its
+    sigmas, and leaving them out moves fx by less than its standard deviation."""
+    from kcapture.calibration.intrinsics import INFLUENCE_MIN_SIGMA
+    from kcapture.calibration.zhang import focal_offsets
+
+    other = IR.with_(fx=IR.fx * 1.03, fy=IR.fy * 1.03)
+    rng = np.random.default_rng(202)  # a set where one of the three strays is kept
+    strays = detect_views({f"stray{i}.png": normalize_contrast(render_board_image(BOARD, other, T, rng,
+                                                                                    supersample=2))
+                           for i, T in enumerate(tilted_poses(other, 3, rng))}, BOARD)
+    views = {**good_views, **strays}
+    result = calibrate(views, IR.image_size, BOARD)
+    kept = [n for n in result.views_used if n.startswith("stray")]
+    assert len(kept) == 1, result.views_rejected
+    offset, sigma = focal_offsets([strays[kept[0]].object_points], [strays[kept[0]].image_points],
+                                  IR.K, np.array(IR.dist), 0.0)
+    assert offset[0] / sigma[0] < INFLUENCE_MIN_SIGMA  # kept by the rule even if it knew the truth
+    without = calibrate({n: v for n, v in views.items() if n != kept[0]}, IR.image_size, BOARD)
+    assert abs(result.intrinsics.fx - without.intrinsics.fx) < result.std_px["fx"]
+    assert abs(result.intrinsics.fx / IR.fx - 1) < 0.003
+
 # -- a video of the board -----------------------------------------------------------------------------------
 
 def test_video_calibrates_like_the_same_frames_as_stills(tmp_path, capsys):
