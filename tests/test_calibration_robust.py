@@ -165,20 +165,29 @@ def tilted_poses(intr: Intrinsics, n: int, rng: np.random.Generator, min_tilt_de
 
 
 @pytest.fixture(scope="module")
-def good_views():
+def good_grays():
     rng = np.random.default_rng(5)
     poses = [T for T in sample_intrinsic_views(BOARD, IR, 40, rng) if T is not None][:30]
-    grays = {f"g{i:02d}.png": normalize_contrast(render_board_image(BOARD, IR, T, rng, supersample=2))
-             for i, T in enumerate(poses)}
-    return detect_views(grays, BOARD)
+    return {f"g{i:02d}.png": normalize_contrast(render_board_image(BOARD, IR, T, rng, supersample=2))
+            for i, T in enumerate(poses)}
+
+
+@pytest.fixture(scope="module")
+def good_views(good_grays):
+    return detect_views(good_grays, BOARD)
+
+
+def stray_grays(percent: float, seed: int) -> dict[str, np.ndarray]:
+    """3 whole-board views, tilted, of a camera with a `percent` longer focal length."""
+    other = IR.with_(fx=IR.fx * (1 + percent / 100), fy=IR.fy * (1 + percent / 100))
+    rng = np.random.default_rng(seed)
+    return {f"stray{i}.png": normalize_contrast(render_board_image(BOARD, other, T, rng, supersample=2))
+            for i, T in enumerate(tilted_poses(other, 3, rng))}
 
 
 @pytest.mark.parametrize("percent", [3, 6, 10])
 def test_stray_views_of_a_longer_focal_length_are_rejected_by_influence(good_views, percent):
-    other = IR.with_(fx=IR.fx * (1 + percent / 100), fy=IR.fy * (1 + percent / 100))
-    rng = np.random.default_rng(100 + percent)
-    strays = {f"stray{i}.png": normalize_contrast(render_board_image(BOARD, other, T, rng, supersample=2))
-              for i, T in enumerate(tilted_poses(other, 3, rng))}
+    strays = stray_grays(percent, 100 + percent)
     views = {**good_views, **detect_views(strays, BOARD)}
     assert sum(not isinstance(views[n], str) for n in strays) == 3
     result = calibrate(views, IR.image_size, BOARD)
@@ -196,6 +205,9 @@ def test_stray_views_of_a_longer_focal_length_are_rejected_by_influence(good_vie
 
 
 
+KEPT_STRAY_SEED = 202  # a set of 3 % strays where the influence rule keeps one of the three
+
+
 def test_a_stray_that_is_kept_has_too_little_focal_information_to_tell_or_to_harm(good_views):
     """The strays a set keeps (a few sets in a hundred at 3 %, docs/calibration.md) are far or small
     boards: even against the true intrinsics their focal length is within the rejection limit of its
@@ -203,11 +215,7 @@ def test_a_stray_that_is_kept_has_too_little_focal_information_to_tell_or_to_har
     from kcapture.calibration.intrinsics import INFLUENCE_MIN_SIGMA
     from kcapture.calibration.zhang import focal_offsets
 
-    other = IR.with_(fx=IR.fx * 1.03, fy=IR.fy * 1.03)
-    rng = np.random.default_rng(202)  # a set where one of the three strays is kept
-    strays = detect_views({f"stray{i}.png": normalize_contrast(render_board_image(BOARD, other, T, rng,
-                                                                                    supersample=2))
-                           for i, T in enumerate(tilted_poses(other, 3, rng))}, BOARD)
+    strays = detect_views(stray_grays(3, KEPT_STRAY_SEED), BOARD)
     views = {**good_views, **strays}
     result = calibrate(views, IR.image_size, BOARD)
     kept = [n for n in result.views_used if n.startswith("stray")]
@@ -218,6 +226,33 @@ def test_a_stray_that_is_kept_has_too_little_focal_information_to_tell_or_to_har
     without = calibrate({n: v for n, v in views.items() if n != kept[0]}, IR.image_size, BOARD)
     assert abs(result.intrinsics.fx - without.intrinsics.fx) < result.std_px["fx"]
     assert abs(result.intrinsics.fx / IR.fx - 1) < 0.003
+
+
+def test_views_of_another_device_by_their_png_source_are_rejected_whatever_their_focal_length(
+        tmp_path, capsys, good_grays):
+    """The agents name their device in each PNG (`Source`): a view copied from another sensor's folder
+    is rejected by that, even the stray the influence rule keeps (the test above)."""
+    from kcapture.formats.images import encode_png
+
+    folder = tmp_path / "k0" / "intrinsics"
+    folder.mkdir(parents=True)
+    strays = stray_grays(3, KEPT_STRAY_SEED)
+    for name, gray in {**good_grays, **strays}.items():
+        source = "kinect2 000123" if name.startswith("g") else "kinect2 000456"
+        (folder / name).write_bytes(encode_png(gray, source))
+    board_yaml = tmp_path / "board.yaml"
+    write_board(board_yaml, BOARD)
+    out = tmp_path / "k0.yaml"
+    assert main(["calibrate-intrinsics", "--images", str(folder), "--board", str(board_yaml),
+                 "--out", str(out)]) == 0
+    found = read_intrinsics(out)
+    assert sorted(n for n in found.views_rejected if n.startswith("stray")) == sorted(strays)
+    assert not [n for n in found.views_rejected if n.startswith("g")]
+    assert abs(found.fx / IR.fx - 1) < 0.003
+    text = capsys.readouterr().out
+    assert ("stray0.png: another camera: its PNG Source is 'kinect2 000456', not 'kinect2 000123' "
+            "(30 of 33 views)") in text, text
+
 
 # -- a video of the board -----------------------------------------------------------------------------------
 

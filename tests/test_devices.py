@@ -10,6 +10,7 @@ import pytest
 from kcapture.calibration.detection import detect_board, normalize_contrast
 from kcapture.devices import Cue, open_device
 from kcapture.devices.sim import HOLD_S, SimDevice
+from kcapture.formats.images import png_source, read_image
 from kcapture.formats.protocol import seq_from_timestamp
 from kcapture.simulator import SimConfig, build_rig, simulate_take
 from kcapture.simulator.scene import WORLD_BOARD
@@ -85,7 +86,7 @@ def test_cued_take_is_the_simulators_and_every_sensor_sees_the_same_people():
     assert np.max(np.linalg.norm(np.array(spine) - spine[0], axis=1)) < 0.15
 
 
-def test_board_views_and_room_frames_match_their_truth():
+def test_board_views_and_room_frames_match_their_truth(tmp_path):
     clock = FakeClock(T0)
     d = _device(2, clock)
     d.cue(Cue("intrinsics", board=SESSION_BOARD))
@@ -118,3 +119,7 @@ def test_board_views_and_room_frames_match_their_truth():
     result, files = Jobs(d).grab_extrinsics({"board": WORLD_BOARD.to_dict(), "n_depth": 1})
     assert result["floor_clip_plane"] == pytest.approx(plane.tolist())
     assert [name for name, _ in files] == ["ir.png", "depth.png"]
+    for name, data in files:  # each names the device that took it
+        (tmp_path / name).write_bytes(data)
+        assert png_source(tmp_path / name) == f"sim {d.info.serial}"
+    assert read_image(tmp_path / "depth.png").dtype == np.uint16  # the text chunk leaves the image as it was

@@ -179,6 +179,22 @@ def test_recording_whose_arrival_times_step_back_is_read_in_file_order_with_a_wa
                     "in file order"], said
 
 
+def test_png_source_text_round_trip(tmp_path):
+    import cv2
+
+    from kcapture.formats.images import encode_png, png_source, read_image
+
+    image = np.random.default_rng(1).integers(0, 65535, (424, 512), dtype=np.uint16)
+    (tmp_path / "named.png").write_bytes(encode_png(image, "kinect2 000123"))
+    np.testing.assert_array_equal(read_image(tmp_path / "named.png"), image)
+    assert png_source(tmp_path / "named.png") == "kinect2 000123"
+    (tmp_path / "plain.png").write_bytes(encode_png(image))
+    cv2.imwrite(str(tmp_path / "photo.jpg"), (image >> 8).astype(np.uint8))
+    (tmp_path / "cut.png").write_bytes(encode_png(image, "kinect2 000123")[:45])  # inside the text chunk
+    names = ("plain.png", "photo.jpg", "cut.png", "missing.png")
+    assert [png_source(tmp_path / n) for n in names] == [None] * 4
+
+
 def test_session_round_trip(tmp_path):
     s = Session(tmp_path, "k0", "board.yaml",
                 (SessionSensor("k0", 0), SessionSensor("k1", 1, np.eye(4))), 30.0)

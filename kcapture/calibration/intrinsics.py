@@ -8,7 +8,9 @@ top-left pixel at (0, 0)); image sizes are (width, height).
 from __future__ import annotations
 
 import glob
+import logging
 import os
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,7 +31,10 @@ from kcapture.calibration.zhang import fit as zhang_fit
 from kcapture.errors import CalibrationError, FormatError
 from kcapture.formats.board import Board
 from kcapture.formats.camera import Intrinsics
+from kcapture.formats.images import png_source
 from kcapture.transforms import transform_from_rvec
+
+log = logging.getLogger(__name__)
 
 OUTLIER_FACTOR: Final = 3.0     # a view is an outlier above 3x the median per-view RMS ...
 OUTLIER_MARGIN_PX: Final = 0.2  # ... and at least 0.2 px above the median (so sharp sets keep their views)
@@ -243,14 +248,31 @@ def find_images(spec: str | os.PathLike) -> list[Path]:
     return images
 
 
+def _other_camera(paths: Sequence[Path]) -> dict[str, str]:
+    """{file name: reason} of the images whose PNG `Source` differs from the one most images name
+    (when more than half of those that name one do); images that name none are kept."""
+    sources = {p.name: png_source(p) for p in paths}
+    named = Counter(s for s in sources.values() if s is not None)
+    if not named:
+        return {}
+    (common, n_common), n_named = named.most_common(1)[0], sum(named.values())
+    if len(named) > 1 and 2 * n_common <= n_named:
+        log.warning("the images name %d devices in their PNG Source (%s), none in most of them: none is "
+                    "left out for it", len(named), ", ".join(f"{k!r} {v}" for k, v in named.most_common()))
+        return {}
+    return {name: f"another camera: its PNG Source is {src!r}, not {common!r} ({n_common} of {n_named} views)"
+            for name, src in sources.items() if src is not None and src != common}
+
+
 def detect_images(paths: Sequence[Path], board: Board,
                   progress: Callable[[int, int], None] | None = None
                   ) -> tuple[tuple[int, int], dict[str, Detection | str]]:
     """Read and detect every image: ((width, height), {file name: Detection or reason}).
 
-    An unreadable image, or one whose size differs from the first readable one, is not fatal: it is
-    reported like a view without a board (its reason names the problem). FormatError when no image
-    can be read at all (naming the first).
+    An unreadable image, one whose size differs from the first readable one, or one whose PNG
+    `Source` (the device that took it) differs from the Source most of the images name, is not
+    fatal: it is reported like a view without a board (its reason names the problem). FormatError
+    when no image can be read at all (naming the first).
     """
     if not paths:
         raise FormatError("no images to detect")
@@ -258,7 +280,13 @@ def detect_images(paths: Sequence[Path], board: Board,
     first = ""
     views: dict[str, Detection | str] = {}
     first_error: FormatError | None = None
+    other_camera = _other_camera(paths)
     for i, path in enumerate(paths):
+        if path.name in other_camera:
+            views[path.name] = other_camera[path.name]
+            if progress:
+                progress(i + 1, len(paths))
+            continue
         try:
             gray = load_gray(path)
         except FormatError as e:

@@ -8,22 +8,70 @@ millimetres, 0 = no depth. Converting to metres is `depth_mm_to_m`, done once wh
 from __future__ import annotations
 
 import os
+import struct
+import zlib
 from pathlib import Path
+from typing import Final
 
 import numpy as np
 
 from kcapture.errors import FormatError
 from kcapture.formats.fileio import atomic_write_bytes
 
+PNG_SIGNATURE: Final = b"\x89PNG\r\n\x1a\n"
+SOURCE_KEY: Final = "Source"  # PNG's registered keyword: "device used to create the image"
+MAX_TEXT_CHUNK: Final = 1 << 16  # a text chunk larger than this is skipped, not read
+
+
+def encode_png(image: np.ndarray, source: str | None = None, compression: int = 9) -> bytes:
+    """PNG bytes of an image in OpenCV's layout (gray uint8/uint16, or BGR); `source`, the device that
+    took it, in a tEXt chunk under PNG's registered keyword `Source` (formats.md, image files).
+    ValueError when OpenCV cannot encode it."""
+    import cv2
+
+    ok, data = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, compression])
+    if not ok:
+        raise ValueError("OpenCV could not encode the picture as PNG")
+    png = data.tobytes()
+    if source is None:
+        return png
+    text = SOURCE_KEY.encode("latin-1") + b"\0" + source.encode("latin-1", "replace")
+    chunk = struct.pack(">I", len(text)) + b"tEXt" + text + struct.pack(">I", zlib.crc32(b"tEXt" + text))
+    after_header = len(PNG_SIGNATURE) + 8 + 13 + 4  # the IHDR chunk comes first and has 13 bytes
+    return png[:after_header] + chunk + png[after_header:]
+
+
+def png_source(path: str | os.PathLike) -> str | None:
+    """The `Source` text of a PNG file (the device that took it), or None: not a PNG, no such text, or
+    a damaged file (reading the image reports that). Only the text chunks are read."""
+    key = SOURCE_KEY.encode("latin-1") + b"\0"
+    try:
+        with open(path, "rb") as f:
+            if f.read(len(PNG_SIGNATURE)) != PNG_SIGNATURE:
+                return None
+            while len(head := f.read(8)) == 8:
+                length, kind = struct.unpack(">I4s", head)
+                if kind == b"IEND":
+                    return None
+                if kind == b"tEXt" and length <= MAX_TEXT_CHUNK:
+                    data = f.read(length)
+                    if data.startswith(key):
+                        return data[len(key):].decode("latin-1")
+                    f.seek(4, os.SEEK_CUR)
+                else:
+                    f.seek(length + 4, os.SEEK_CUR)
+    except OSError:
+        return None
+    return None
+
 
 def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     """Write an image as stored in OpenCV's layout (gray uint8/uint16, or BGR) as PNG, atomically."""
-    import cv2
-
-    ok, data = cv2.imencode(".png", np.ascontiguousarray(image), [cv2.IMWRITE_PNG_COMPRESSION, 9])
-    if not ok:
-        raise FormatError(f"{path}: OpenCV could not encode the picture as PNG")
-    atomic_write_bytes(path, data.tobytes())
+    try:
+        data = encode_png(image)
+    except ValueError as e:
+        raise FormatError(f"{path}: {e}") from e
+    atomic_write_bytes(path, data)
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
@@ -66,4 +114,4 @@ def depth_mm_to_m(depth_mm: np.ndarray) -> np.ndarray:
     return np.where(d > 0, d.astype(np.float64) / 1000.0, np.nan)
 
 
-__all__ = ["read_image", "read_depth_png", "depth_mm_to_m"]
+__all__ = ["encode_png", "png_source", "write_png", "read_image", "read_depth_png", "depth_mm_to_m"]

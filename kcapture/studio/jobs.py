@@ -2,8 +2,9 @@
 result and the files it produced as (name, bytes), names chosen here (never by the server).
 
 Files: intrinsics views `ir_NNNN.png` (16-bit IR, un-mirrored), extrinsics `ir.png`, `depth.png`,
-`depth_NNN.png` (uint16 mm), a recording `recording.kcrec` (formats.md section 7, arrival_us =
-the agent's wall clock in microseconds when the frame was read from the device).
+`depth_NNN.png` (uint16 mm), each PNG naming the device in its `Source` text, a recording
+`recording.kcrec` (formats.md section 7, arrival_us = the agent's wall clock in microseconds when the
+frame was read from the device).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import numpy as np
 
 from kcapture.devices import Cue, Device
 from kcapture.formats.board import Board
+from kcapture.formats.images import encode_png
 from kcapture.formats.protocol import encode
 from kcapture.formats.recording import encode_records
 
@@ -27,15 +29,6 @@ log = logging.getLogger(__name__)
 MAX_RECORD_S: Final = 3600.0
 MAX_DEPTH_FRAMES: Final = 30
 RECORDING_FILE: Final = "recording.kcrec"
-
-
-def png_bytes(image: np.ndarray) -> bytes:
-    import cv2
-
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise OSError("PNG encoding failed")
-    return data.tobytes()
 
 
 def depth_names(n: int) -> list[str]:
@@ -71,6 +64,11 @@ class Jobs:
     views: int = 0
     truth: dict = field(default_factory=dict)
 
+    def png(self, image: np.ndarray) -> bytes:
+        """PNG bytes of a grabbed image, its `Source` the device's kind and serial (a view copied
+        into another sensor's folder is then told apart by calibrate-intrinsics)."""
+        return encode_png(image, f"{self.device.info.kind} {self.device.info.serial}", compression=1)
+
     def cue(self, args: dict) -> tuple[dict, list]:
         board = board_from(args) if args.get("board") else None
         cue = Cue(
@@ -101,7 +99,7 @@ class Jobs:
             mirrored=bool(det.mirrored),
             truth=_matrix(images.truth.get("T_cv_from_board")) if images.truth else None,
         )
-        return result, [(name, png_bytes(images.ir))]
+        return result, [(name, self.png(images.ir))]
 
     def grab_extrinsics(self, args: dict) -> tuple[dict, list]:
         """The world board's IR view and `n_depth` depth frames of the static scene, and the device's
@@ -112,8 +110,8 @@ class Jobs:
             raise ValueError(f"n_depth: expected 1 to {MAX_DEPTH_FRAMES}, got {n_depth}")
         images = self.device.grab(n_depth, ir=True)
         det, reason = detect(images.ir, board)
-        files = [("ir.png", png_bytes(images.ir))]
-        files += [(name, png_bytes(d)) for name, d in zip(depth_names(n_depth), images.depth)]
+        files = [("ir.png", self.png(images.ir))]
+        files += [(name, self.png(d)) for name, d in zip(depth_names(n_depth), images.depth)]
         pose = _matrix(images.truth.get("T_cv_from_board")) if images.truth else None
         plane = self.device.floor_plane()
         result = {
