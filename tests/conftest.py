@@ -175,17 +175,26 @@ class Live:
         self.thread = threading.Thread(target=serve, args=(self.collector, self.sock, self.stop))
         self.thread.start()
 
-    def play(self, schedule, sources=None, settle=0.3):
-        """schedule: [(send time s, datagram, source name)], sources: name -> bound socket."""
+    def play(self, schedule, sources=None, settle=0.3, taken_in_s=20.0):
+        """schedule: [(send time s, datagram, source name)], sources: name -> bound socket.
+
+        Then waits until the collector has taken in every datagram sent (a collector thread on a
+        loaded machine runs behind, and `close` stops it whatever the socket still holds; at most
+        `taken_in_s`), and `settle` s more for the time-driven ticks (deadlines, inactivity)."""
         sources = sources or {}
         default = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         start = time.monotonic()
+        sent = 0
         for t, data, src in sorted(schedule, key=lambda x: x[0]):
             wait = start + t - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
             sources.get(src, default).sendto(data, self.address)
+            sent += 1
         default.close()
+        give_up = time.monotonic() + taken_in_s
+        while self.collector.datagrams < sent and time.monotonic() < give_up:
+            time.sleep(0.005)
         time.sleep(settle)
 
     def close(self):

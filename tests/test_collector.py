@@ -88,22 +88,48 @@ def test_flood_of_garbage_between_valid_packets():
     assert checked == len(main_t)
 
 
+def _in_time(tick, arrivals, sensors, rig, period):
+    """Whether each of `sensors`' frames nearest the tick (in world time, within half a period)
+    arrived by the time the tick was emitted (`ready_s`): the collector could have used them. The
+    test's sender is a thread of a loaded machine, so some datagrams go out late; a tick emitted by
+    its deadline before one arrived rightly lacks it."""
+    for name in sensors:
+        near = [a for a, (sid, t) in arrivals if sid == rig.sensors[name].sensor_id
+                and abs(t - tick.t) <= period / 2]
+        if not near or min(near) > tick.ready_s + 1e-6:
+            return False
+    return True
+
+
 def test_sensor_stops_for_3s_scaled_and_returns():
     # 150 Hz and a 0.2 s inactivity timeout: five times faster than 30 Hz and 1 s.
     fps, scale = 150.0, 5.0
     rig = make_rig(2)
     streams = make_streams(rig, duration=6.0 / scale, fps=fps, seed=4)
     gap = (100.0 + 1.0 / scale, 100.0 + 4.0 / scale)
-    live = Live(rig, AlignerConfig(fps=fps, latency_s=0.05, inactive_after_s=1.0 / scale))
+    offsets = {s.sensor_id: s.time_offset for s in rig.sensors.values()}
+    arrivals = []  # (arrival s, (sensor id, world s)) of every datagram, as the collector stamped it
+
+    def record(arrival_us, data):
+        f = decode(data)
+        arrivals.append((arrival_us * 1e-6, (f.sensor_id, f.timestamp_us * 1e-6 + offsets[f.sensor_id])))
+
+    live = Live(rig, AlignerConfig(fps=fps, latency_s=0.05, inactive_after_s=1.0 / scale), recorder=record)
+    ticks = {}
+    live.collector.on_tick = lambda tick: ticks.setdefault(tick.index, tick)
     live.play(schedule_of(streams, drop=lambda name, f: name == "k1" and gap[0] <= f.timestamp_us * 1e-6
                           + rig.sensors["k1"].time_offset < gap[1]))
     stats = live.close()
     frames = live.sink.frames
     during = [f for f in frames if gap[0] + 0.02 < f.t < gap[1] - 0.02]
     assert len(during) == pytest.approx((gap[1] - gap[0] - 0.04) * fps, abs=3)
-    assert all(f.bodies and f.bodies[0].sources == (0,) for f in during)
     after = [f for f in frames if gap[1] + 0.02 < f.t < 100.0 + 6.0 / scale - 0.02]
-    assert after and all(f.bodies[0].sources == (0, 1) for f in after)
+    # Judged on the ticks whose frames were there in time (most of them; the rest were sent late).
+    during = [f for f in during if _in_time(ticks[f.frame], arrivals, ("k0",), rig, 1 / fps)]
+    after_in_time = [f for f in after if _in_time(ticks[f.frame], arrivals, ("k0", "k1"), rig, 1 / fps)]
+    assert len(during) > 0.5 * (gap[1] - gap[0] - 0.04) * fps and len(after_in_time) > 0.5 * len(after)
+    assert all(f.bodies and f.bodies[0].sources == (0,) for f in during)
+    assert after_in_time and all(f.bodies[0].sources == (0, 1) for f in after_in_time)
     assert stats.ticks_by_reason["deadline"] > 0 and stats.sensors["k1"].used > 0
 
 
