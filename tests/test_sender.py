@@ -67,10 +67,17 @@ def test_rewrite_header_leaves_foreign_bytes_alone():
 
 
 def test_send_paced_keeps_the_schedule_over_udp():
+    # The schedule started 0.19 s before the call: its first ten datagrams are due and go out at once,
+    # the rest at their times (start + t), never before. The late side is judged by medians with a
+    # loose bound: a loaded machine wakes a sleeping sender several ms late (4, 8, 12 ms: the
+    # scheduler tick), where a pacing that lost track of `start` (a sleep per datagram, a restarted
+    # clock) is 0.1 to 0.2 s behind.
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(2.0)
-    schedule = [(i * 0.02, encode(Frame(0, i, i))) for i in range(25)]
+    behind = 0.19
+    times = np.arange(25) * 0.02
+    schedule = [(t, encode(Frame(0, i, i))) for i, t in enumerate(times)]
     got = []
 
     def receive():
@@ -80,13 +87,17 @@ def test_send_paced_keeps_the_schedule_over_udp():
 
     th = threading.Thread(target=receive)
     th.start()
-    start = time.monotonic()
+    called = time.monotonic()
+    start = called - behind
     assert send_paced(schedule, rx.getsockname(), start=start) == len(schedule)
     th.join()
     rx.close()
     assert [s for _, s in got] == list(range(25))
-    lag = np.array([t - start - i * 0.02 for i, (t, _) in enumerate(got)])
-    assert np.median(lag) < 0.005  # on time on loopback (a loaded machine may delay a few)
+    lag = np.array([t for t, _ in got]) - start - times
+    due = times <= behind
+    assert due.sum() == 10 and np.all(lag >= 0)  # never before its time
+    assert np.median(lag[due] + times[due] - behind) < 0.05  # the due ones at once, at the call
+    assert np.median(lag[~due]) < 0.05  # the others on time: the schedule is caught up, not shifted
 
 
 def test_send_command_streams_a_session_sensor(tmp_path, capsys):
