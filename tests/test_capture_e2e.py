@@ -23,6 +23,7 @@ from kcapture.calibration.floor import floor_clip_plane, read_device_floor
 from kcapture.cli import main
 from kcapture.formats.camera import read_intrinsics
 from kcapture.formats.rig import read_rig
+from kcapture.simulator import clocks
 from kcapture.transforms import transform_difference
 
 SEED = 3
@@ -252,11 +253,19 @@ def test_capture_then_calibrate_and_fuse_matches_the_truth(studio, capsys):
     rig = studio_run["rig"]
     # The devices' serials (from <sensor>/device.yaml), which run --studio below checks against the agents.
     assert all(rig.sensors[s].serial == f"sim-{SEED}-ring-3-{i}" for i, s in enumerate(("k0", "k1", "k2")))
+    # calibrate-sync measures the offsets during the calibration motion. truth/rig.yaml holds them at
+    # the take's start, 12 s after the motion's middle on a quiet machine and later on a loaded one,
+    # and k2's clock drifts 47 ppm (0.6 ms in 12 s): the truth compared is that of the motion's middle.
+    clock = yaml.safe_load((session / "truth" / "scene.yaml").read_text())["sensors"]
+    t_calib = float(np.mean(np.load(session / "truth" / "calib_joints.npz")["t"]))
+    true_offset = {s: clocks.time_offset(t_calib, c["clock_offset_s"], c["clock_drift_ppm"])
+                   for s, c in clock.items()}
     for s in ("k1", "k2"):
         got = rig.sensors[s].time_offset - rig.sensors["k0"].time_offset
-        want = truth.sensors[s].time_offset - truth.sensors["k0"].time_offset
-        # 2.2 ms on a quiet machine; 3.2 ms once at load 8, where agents that fall behind drop frames
-        assert abs(got - want) < 0.005, s
+        want = true_offset[s] - true_offset["k0"]
+        # Each run is one draw (the motion starts on the wall clock, every run samples it at other
+        # instants): over 17 starts sd 1.3 ms, at most 3.1 ms, on any load once the agents record it all.
+        assert abs(got - want) < 0.005, (s, got - want)
 
     assert simulate.wait(600) == 0, simulate.stderr.read()
     simulated = _pipeline(baseline, tmp / "cal_simulated")

@@ -229,7 +229,9 @@ def test_occlusion_matches_open3d_raycasting(take, rig):
 
 
 def test_deterministic_for_a_seed(take, rig):
-    again = simulate_take(CONFIG, build_rig(CONFIG))
+    # k1 simulated alone (as a sim agent does) gives the frames it gives in the whole rig
+    again = simulate_take(CONFIG, build_rig(CONFIG), sensors=("k1",))
+    assert set(again.frames) == {"k1"} and len(again.frames["k1"]) == len(take.frames["k1"])
     assert all(a == b for a, b in zip(take.frames["k1"], again.frames["k1"]))
     other = SimConfig(motions=CONFIG.motions, duration=CONFIG.duration, seed=1)
     different = simulate_take(other, build_rig(other))

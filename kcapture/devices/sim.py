@@ -137,7 +137,8 @@ class SimDevice(Device):
 
     # --- people -----------------------------------------------------------------------------------
     def _simulate(self, motions, start: float, duration: float) -> dict[int, Frame]:
-        take = simulate_take(self.config, self.sim_rig, motions=motions, duration=duration, start=start)
+        take = simulate_take(self.config, self.sim_rig, motions=motions, duration=duration, start=start,
+                             sensors=(self.sensor.name,))  # this sensor's frames only: 1/n of the rig's work
         fps = self.config.fps
         return {
             int(f.seq): replace(f, sensor_id=self.sensor_id, seq=seq_from_timestamp(f.timestamp_us, fps))

@@ -8,6 +8,7 @@ own clock (`clocks`), world = sensor + time_offset.
 
 from __future__ import annotations
 
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from typing import Final
 
@@ -155,10 +156,13 @@ class SimTake:
 
 
 def simulate_take(config: SimConfig, sim_rig: SimRig, motions=None, duration: float | None = None,
-                  seed: int | None = None, start: float = TAKE_START_S) -> SimTake:
+                  seed: int | None = None, start: float = TAKE_START_S,
+                  sensors: Collection[str] | None = None) -> SimTake:
     """Simulate people doing `motions` (default config.motions) for `duration` s from world `start`.
 
-    Deterministic for (seed or config.seed, motions, duration, start).
+    Deterministic for (seed or config.seed, motions, duration, start). `sensors`: the names of the
+    sensors to simulate (default all); each sensor's frames are the same whichever others are
+    simulated with it (its own random stream), so one sensor's costs a 1/n of the whole rig's.
     """
     motions = check_motions(config.motions if motions is None else motions)
     duration = float(config.duration if duration is None else duration)
@@ -173,6 +177,8 @@ def simulate_take(config: SimConfig, sim_rig: SimRig, motions=None, duration: fl
     frames, capture, arrival, mirrored = {}, {}, {}, {}
     reported, ids, true_states, observable = {}, {}, {}, {}
     for i, s in enumerate(sim_rig.sensors):
+        if sensors is not None and s.name not in sensors:
+            continue
         rng = np.random.default_rng([seed, 3, i, stream])
         k, stamp_us, t_capture = clocks.capture_frames(start, duration, config.fps, s.clock_offset_s,
                                                        s.clock_drift_ppm, s.frame_phase_s)

@@ -132,6 +132,10 @@ class Jobs:
         if not 0 < duration <= MAX_RECORD_S:
             raise ValueError(f"duration_s: expected 0 to {MAX_RECORD_S:g} s, got {duration}")
         self.cue({**args, "scene": args.get("scene", "take")})
+        late = time.time() - start
+        if late > 0:  # a simulated device's cue (its people simulated) outlasted the lead time
+            log.warning("record: the device was ready %.1f s after the recording's start: its first "
+                        "%.1f s are missing", late, min(late, duration))
         end = start + duration
         records: list[tuple[int, bytes]] = []
         bodies = [0]
