@@ -205,7 +205,7 @@ def test_stray_views_of_a_longer_focal_length_are_rejected_by_influence(good_vie
 
 
 
-KEPT_STRAY_SEED = 202  # a set of 3 % strays where the influence rule keeps one of the three
+KEPT_STRAY_SEED = 234  # a set of 3 % strays where the influence rule keeps one of the three
 
 
 def test_a_stray_that_is_kept_has_too_little_focal_information_to_tell_or_to_harm(good_views):

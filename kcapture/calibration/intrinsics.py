@@ -12,7 +12,7 @@ import logging
 import os
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Final
 
@@ -50,6 +50,13 @@ INFLUENCE_FACTOR: Final = 4.0
 # (their weighted mean) than by the kept views' goes too when the log-likelihood ratio of the two,
 # times 2, exceeds this: odds of e^3 (20 to 1) that it came from the same other camera.
 SAME_CAMERA_LR: Final = 6.0
+# Once no view is rejected, a corner off the fit by more than max(4 x the fit's corner noise, 2 x its
+# view's RMS) is dropped (where 6 remain) and the set refitted, at most twice: one corner pulled by the
+# black border of a marker at a slant (up to 0.8 px) moved fx by 0.27 % (docs/decisions.md,
+# "Intrinsics: corners off the fit").
+CORNER_SIGMAS: Final = 4.0
+CORNER_VIEW_FACTOR: Final = 2.0
+CORNER_PASSES: Final = 2
 # Focal lengths outside 0.1 w .. 20 w (fields of view wider than 157 deg or narrower than 2.9 deg)
 # mean the views did not determine them (all boards nearly parallel to the image plane).
 MIN_FOCAL_WIDTHS: Final = 0.1
@@ -74,6 +81,7 @@ class IntrinsicsResult:
     T_cv_from_board : {name: (4, 4)} board pose of each kept view.
     image_points : {name: (N, 2)} detected corners of every view that had a board (for the report).
     warnings : human-readable warnings (coverage, mirrored images, rejection stopped at min_views).
+    corners_dropped : {name: corners} of the kept views dropped as off the fit (CORNER_SIGMAS).
     """
 
     intrinsics: Intrinsics
@@ -87,6 +95,7 @@ class IntrinsicsResult:
     image_points: dict[str, np.ndarray] = field(repr=False)
     warnings: tuple[str, ...] = ()
     iterations: int = 1
+    corners_dropped: dict[str, int] = field(default_factory=dict)
 
 
 def _same_camera_as_rejected(f, kept: list[str], dets: dict, rejected: dict[str, str]
@@ -114,6 +123,24 @@ def _same_camera_as_rejected(f, kept: list[str], dets: dict, rejected: dict[str,
                    f"(likelihood ratio {lr[worst]:.1f} > {SAME_CAMERA_LR:g})")
 
 
+def _corners_off_the_fit(f, kept: list[str], dets: dict) -> dict[str, Detection]:
+    """The kept views that have corners off the fit `f`, without them: a corner goes when its
+    reprojection error exceeds max(CORNER_SIGMAS x the fit's corner noise, CORNER_VIEW_FACTOR x its
+    view's RMS) and at least MIN_CORNERS of the view remain."""
+    import cv2
+
+    out = {}
+    for name, rvec, tvec, rms in zip(kept, f.rvecs, f.tvecs, f.per_view_rms):
+        d = dets[name]
+        proj, _ = cv2.projectPoints(d.object_points, rvec, tvec, f.K, f.dist)
+        error = np.linalg.norm(proj.reshape(-1, 2) - d.image_points, axis=1)
+        keep = error <= max(CORNER_SIGMAS * f.noise_px, CORNER_VIEW_FACTOR * rms)
+        if not keep.all() and keep.sum() >= MIN_CORNERS:
+            out[name] = replace(d, ids=d.ids[keep], image_points=d.image_points[keep],
+                                object_points=d.object_points[keep])
+    return out
+
+
 def coverage_cells(points: Sequence[np.ndarray], image_size: tuple[int, int],
                    grid: int = COVERAGE_GRID) -> int:
     """Cells of a `grid` x `grid` division of the image that hold at least one of the (N, 2) points."""
@@ -136,8 +163,10 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     or else while its focal length, fitted with the other views' intrinsics, is more than max(4.5, 4 x
     the median) of its standard deviations off (its influence), or else while a view's focal length
     fits that of the views so rejected better than the others' (`_same_camera_as_rejected`), and at
-    least `min_views` remain (`influence=False` leaves both influence rules out). Raises
-    CalibrationError with counts when fewer than `min_views` views have a usable board.
+    least `min_views` remain (`influence=False` leaves both influence rules out); when none is, the
+    corners off the fit are dropped (`_corners_off_the_fit`, at most CORNER_PASSES times) and the
+    rules applied again. Raises CalibrationError with counts when fewer than `min_views` views have a
+    usable board.
     """
     import cv2
 
@@ -150,7 +179,8 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
     dets = {name: views[name] for name in kept}
     errors: dict[str, float] = {}
     warnings: list[str] = []
-    iterations = 0
+    iterations = corner_passes = 0
+    dropped: dict[str, int] = {}
     while True:
         iterations += 1
         try:
@@ -182,6 +212,14 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
                           f"{STD_NAMES[k]} by {moved:+.2f} px ({moved_sigma:.1f} sigma)")
         if reason is None and influence:
             worst, reason = _same_camera_as_rejected(f, kept, dets, rejected)
+        if reason is None and corner_passes < CORNER_PASSES:
+            trimmed = _corners_off_the_fit(f, kept, dets)
+            if trimmed:
+                corner_passes += 1
+                for name, det in trimmed.items():
+                    dropped[name] = dropped.get(name, 0) + dets[name].n_corners - det.n_corners
+                    dets[name] = det
+                continue
         if reason is None:
             break
         if len(kept) <= min_views:
@@ -223,7 +261,8 @@ def calibrate(views: dict[str, Detection | str], image_size: tuple[int, int], bo
         extra={"std_deviations": std_px})
     points = {n: v.image_points for n, v in views.items() if not isinstance(v, str)}
     return IntrinsicsResult(intr, rms, tuple(kept), ordered_rejected, errors, std_px, cells,
-                            T_cv_from_board, points, tuple(warnings), iterations)
+                            T_cv_from_board, points, tuple(warnings), iterations,
+                            {n: k for n, k in dropped.items() if n in kept})
 
 
 def find_images(spec: str | os.PathLike) -> list[Path]:
@@ -383,6 +422,9 @@ def report_text(result: IntrinsicsResult) -> str:
     errs = [result.view_errors_px[n] for n in result.views_used]
     lines.append(f"  per-view RMS: median {np.median(errs):.3f} px, max {np.max(errs):.3f} px "
                  f"({result.views_used[int(np.argmax(errs))]})")
+    if result.corners_dropped:
+        lines.append(f"  corners off the fit, dropped: {sum(result.corners_dropped.values())} in "
+                     f"{len(result.corners_dropped)} views")
     if result.views_rejected:
         lines.append(f"  rejected {len(result.views_rejected)}:")
         shown = list(result.views_rejected.items())
