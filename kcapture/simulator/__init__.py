@@ -162,7 +162,7 @@ def simulate_take(config: SimConfig, sim_rig: SimRig, motions=None, duration: fl
 
     Deterministic for (seed or config.seed, motions, duration, start). `sensors`: the names of the
     sensors to simulate (default all); each sensor's frames are the same whichever others are
-    simulated with it (its own random stream), so one sensor's costs a 1/n of the whole rig's.
+    simulated with it (its own random stream), so one sensor costs 1/n of the whole rig.
     """
     motions = check_motions(config.motions if motions is None else motions)
     duration = float(config.duration if duration is None else duration)
