@@ -127,14 +127,10 @@ def _corners_off_the_fit(f, kept: list[str], dets: dict) -> dict[str, Detection]
     """The kept views that have corners off the fit `f`, without them: a corner goes when its
     reprojection error exceeds max(CORNER_SIGMAS x the fit's corner noise, CORNER_VIEW_FACTOR x its
     view's RMS) and at least MIN_CORNERS of the view remain."""
-    import cv2
-
     out = {}
-    for name, rvec, tvec, rms in zip(kept, f.rvecs, f.tvecs, f.per_view_rms):
+    for name, residual, rms in zip(kept, f.residuals, f.per_view_rms):
         d = dets[name]
-        proj, _ = cv2.projectPoints(d.object_points, rvec, tvec, f.K, f.dist)
-        error = np.linalg.norm(proj.reshape(-1, 2) - d.image_points, axis=1)
-        keep = error <= max(CORNER_SIGMAS * f.noise_px, CORNER_VIEW_FACTOR * rms)
+        keep = np.linalg.norm(residual, axis=1) <= max(CORNER_SIGMAS * f.noise_px, CORNER_VIEW_FACTOR * rms)
         if not keep.all() and keep.sum() >= MIN_CORNERS:
             out[name] = replace(d, ids=d.ids[keep], image_points=d.image_points[keep],
                                 object_points=d.object_points[keep])

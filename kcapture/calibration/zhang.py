@@ -46,6 +46,7 @@ class ZhangFit:
         residual with its own focal scale, so a stray view's focal error is not taken for noise), plus
         that of the other views' focal length.
     noise_px : the corner noise the fit implies, per image axis (px).
+    residuals : per view (n_i, 2) reprojection minus detected corner (px).
     """
 
     rms: float
@@ -59,6 +60,7 @@ class ZhangFit:
     focal_offset: np.ndarray
     focal_sigma: np.ndarray
     noise_px: float = 0.0
+    residuals: tuple[np.ndarray, ...] = ()
 
     @property
     def focal_z(self) -> np.ndarray:
@@ -242,7 +244,7 @@ def fit(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
     return ZhangFit(float(np.sqrt(sq.sum() / n_points)), K, dist,
                     tuple(np.ravel(r) for r in rvecs), tuple(np.ravel(t) for t in tvecs),
                     per_view, np.sqrt(np.clip(np.diag(cov), 0.0, None)), influence, focal_offset, focal_sigma,
-                    float(np.sqrt(sigma2)))
+                    float(np.sqrt(sigma2)), tuple(t[0].reshape(-1, 2) for t in terms))
 
 
 def focal_offsets(object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray], K: np.ndarray,
